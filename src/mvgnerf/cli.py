@@ -1,0 +1,150 @@
+"""The ``mvgnerf`` command: one subcommand per stage.
+
+Each subcommand is a config dataclass (every field documented; tyro builds ``--help``
+from the docstrings) and a function that takes it. The modules are imported lazily so
+that ``mvgnerf --help`` is fast. User mistakes (:class:`MvgnerfError`) print a message
+and a hint, never a traceback.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+from dataclasses import dataclass
+
+from mvgnerf.errors import MvgnerfError, NotBuiltError
+
+EXIT_USER_ERROR = 2
+EXIT_NOT_BUILT = 3
+EXIT_INTERRUPTED = 130
+
+
+@dataclass(frozen=True)
+class Command:
+    summary: str
+    target: str | None  # "module:ConfigClass:function"; None = not built yet
+    planned: str = ""  # for commands not built yet: what they will do
+
+
+COMMANDS: dict[str, Command] = {
+    "scene": Command(
+        "Render a built-in synthetic scene (or your mesh) with exact ground truth into a workspace.",
+        "mvgnerf.scenes.synthetic:SceneConfig:run_scene",
+    ),
+    "sfm": Command(
+        "Photos (or photos with known poses) to a calibrated, undistorted COLMAP workspace.",
+        None,
+        "Runs pycolmap's SIFT extraction, matching and mapping, then undistortion to PINHOLE.",
+    ),
+    "mvs": Command(
+        "PatchMatch multi-view stereo: per-image depth and normal maps in stereo/.",
+        None,
+        "Computes COLMAP-format depth and normal maps for every training image.",
+    ),
+    "confidence": Command(
+        "Per-pixel confidence of the MVS depth from forward-backward reprojection error.",
+        None,
+        "Writes stereo/confidence_maps/NAME.bin with c = exp(-(e/ē)^2) as in MVG-NeRF.",
+    ),
+    "train": Command(
+        "Train a NeRF (nerf, nerf-depth or mvg-nerf) on the training split.",
+        None,
+        "Trains the vanilla or fast radiance field with the MVG-NeRF loss.",
+    ),
+    "mesh": Command(
+        "Marching cubes on the trained density field, written as PLY in world units.",
+        None,
+        "Extracts a mesh at density threshold τ on a 256³ grid.",
+    ),
+    "eval": Command(
+        "Evaluate poses, meshes or images against ground truth.",
+        None,
+        "Pose, mesh (Chamfer, F-score) and image (PSNR, SSIM, LPIPS) metrics.",
+    ),
+    "run": Command(
+        "Run every stage on a folder of photos.",
+        None,
+        "Runs sfm, mvs, confidence, train and mesh in order on your photos.",
+    ),
+    "demo": Command(
+        "Generate the built-in scene and run every stage that is built on it.",
+        "mvgnerf.pipeline:DemoConfig:run_demo",
+    ),
+}
+
+
+def _usage() -> str:
+    width = max(len(n) for n in COMMANDS)
+    lines = [
+        "usage: mvgnerf COMMAND [OPTIONS]",
+        "",
+        "Photos to camera poses, MVS depth/normal/confidence maps, a geometry-supervised",
+        "NeRF (MVG-NeRF), meshes and an evaluation report.",
+        "",
+        "commands:",
+    ]
+    for name, cmd in COMMANDS.items():
+        tag = "" if cmd.target else "  [not built yet]"
+        lines.append(f"  {name:<{width}}  {cmd.summary}{tag}")
+    lines += ["", "Run `mvgnerf COMMAND --help` for a command's options."]
+    return "\n".join(lines)
+
+
+def _not_built(name: str, cmd: Command, argv: list[str]) -> int:
+    text = (
+        f"usage: mvgnerf {name} ...\n\n{cmd.summary}\n\n{cmd.planned}\n\n"
+        f"This stage is not built in mvgnerf yet; it does nothing and exits with status {EXIT_NOT_BUILT}."
+    )
+    if any(a in ("-h", "--help") for a in argv):
+        print(text)
+        return 0
+    print(f"error: `mvgnerf {name}` is not built yet in this version of mvgnerf.", file=sys.stderr)
+    return EXIT_NOT_BUILT
+
+
+def run_command(name: str, argv: list[str]) -> int:
+    """Parse ``argv`` for command ``name`` and run it; returns the exit status."""
+    import tyro
+
+    cmd = COMMANDS[name]
+    if cmd.target is None:
+        return _not_built(name, cmd, argv)
+    module_name, config_name, func_name = cmd.target.split(":")
+    module = importlib.import_module(module_name)
+    config_cls = getattr(module, config_name)
+    config = tyro.cli(config_cls, args=argv, prog=f"mvgnerf {name}", description=cmd.summary)
+    result = getattr(module, func_name)(config)
+    return result if isinstance(result, int) else 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help", "help"):
+        print(_usage())
+        return 0 if argv else EXIT_USER_ERROR
+    if argv[0] == "--version":
+        from mvgnerf import __version__
+
+        print(f"mvgnerf {__version__}")
+        return 0
+    name, rest = argv[0], argv[1:]
+    if name not in COMMANDS:
+        print(f"error: unknown command '{name}'\n\n{_usage()}", file=sys.stderr)
+        return EXIT_USER_ERROR
+    try:
+        return run_command(name, rest)
+    except NotBuiltError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_NOT_BUILT
+    except MvgnerfError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        if exc.hint:
+            print(f"hint: {exc.hint}", file=sys.stderr)
+        return EXIT_USER_ERROR
+    except KeyboardInterrupt:
+        print("interrupted: finished outputs are kept, partial ones were discarded", file=sys.stderr)
+        return EXIT_INTERRUPTED
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,52 @@
+"""COLMAP's dense array format (``stereo/depth_maps/*.bin``, ``normal_maps``).
+
+A text header ``"W&H&C&"`` followed by float32 values, channel planes one after the
+other, each plane in row-major order: the layout of COLMAP's ``Mat<float>`` and of
+its ``read_write_dense.py``.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from mvgnerf.data.atomic import atomic_path
+from mvgnerf.errors import MvgnerfError
+
+
+def read_array(path: str | os.PathLike) -> np.ndarray:
+    """Read a COLMAP array as ``[H, W]`` (one channel) or ``[H, W, C]`` float32."""
+    data = Path(path).read_bytes()
+    header_end = -1
+    for _ in range(3):
+        header_end = data.find(b"&", header_end + 1)
+        if header_end < 0:
+            raise MvgnerfError(f"{path} is not a COLMAP array file (no W&H&C& header)")
+    try:
+        width, height, channels = (int(v) for v in data[:header_end].split(b"&"))
+    except ValueError as exc:
+        raise MvgnerfError(f"{path} has a malformed COLMAP array header") from exc
+    values = np.frombuffer(data, dtype=np.float32, offset=header_end + 1)
+    if values.size != width * height * channels:
+        raise MvgnerfError(
+            f"{path}: header says {width}x{height}x{channels} values, file holds {values.size}"
+        )
+    array = values.reshape(channels, height, width).transpose(1, 2, 0)
+    return array[..., 0].copy() if channels == 1 else array.copy()
+
+
+def write_array(path: str | os.PathLike, array: np.ndarray) -> None:
+    """Write ``[H, W]`` or ``[H, W, C]`` as a COLMAP array, atomically."""
+    array = np.asarray(array, dtype=np.float32)
+    if array.ndim == 2:
+        array = array[..., None]
+    if array.ndim != 3:
+        raise ValueError(f"expected [H, W] or [H, W, C], got shape {array.shape}")
+    height, width, channels = array.shape
+    header = f"{width}&{height}&{channels}&".encode()
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            f.write(header)
+            f.write(np.ascontiguousarray(array.transpose(2, 0, 1)).tobytes())

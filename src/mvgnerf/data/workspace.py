@@ -1,0 +1,161 @@
+"""The workspace directory every stage reads from and writes to.
+
+Layout (COLMAP's own for ``images/``, ``sparse/`` and ``stereo/``, so COLMAP and
+pycolmap open it as an undistorted dense workspace)::
+
+    WS/
+      images/              undistorted PINHOLE images
+      sparse/              COLMAP model (cameras, images, points3D; .bin)
+      stereo/              depth_maps/, normal_maps/, confidence_maps/, *.cfg
+      gt/                  ground truth of synthetic scenes (depth_maps/, normal_maps/,
+                           masks/, mesh.ply, points.ply)
+      manifest.json        which stages ran, with which settings, what they wrote;
+                           the train/test split; the world-to-NeRF normalisation
+
+Every write goes through :mod:`mvgnerf.data.atomic`, so a failed or interrupted
+stage leaves the previous results intact.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+from mvgnerf.data.atomic import atomic_write_text
+from mvgnerf.data.camera import View
+from mvgnerf.data.colmap import SparsePoints, read_model
+from mvgnerf.data.normalization import Normalization
+from mvgnerf.data.split import Split
+from mvgnerf.errors import MvgnerfError
+
+MANIFEST_FORMAT = "mvgnerf-workspace"
+MANIFEST_VERSION = 1
+
+
+def _now() -> str:
+    return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, os.PathLike):
+        return str(value)
+    if hasattr(value, "tolist"):
+        return value.tolist()
+    return value
+
+
+class Workspace:
+    """A workspace rooted at ``root``. Creating the object touches no file."""
+
+    def __init__(self, root: str | os.PathLike) -> None:
+        self.root = Path(root)
+
+    # layout
+    @property
+    def images_dir(self) -> Path:
+        return self.root / "images"
+
+    @property
+    def sparse_dir(self) -> Path:
+        return self.root / "sparse"
+
+    @property
+    def stereo_dir(self) -> Path:
+        return self.root / "stereo"
+
+    @property
+    def gt_dir(self) -> Path:
+        return self.root / "gt"
+
+    @property
+    def manifest_path(self) -> Path:
+        return self.root / "manifest.json"
+
+    # manifest
+    def exists(self) -> bool:
+        return self.manifest_path.exists()
+
+    def read_manifest(self) -> dict:
+        if not self.manifest_path.exists():
+            raise MvgnerfError(
+                f"{self.root} is not an mvgnerf workspace (no manifest.json)",
+                hint="create one with `mvgnerf scene -o WS` or `mvgnerf sfm IMAGES -o WS`",
+            )
+        try:
+            manifest = json.loads(self.manifest_path.read_text())
+        except json.JSONDecodeError as exc:
+            raise MvgnerfError(f"{self.manifest_path} is not valid JSON: {exc}") from exc
+        if manifest.get("format") != MANIFEST_FORMAT:
+            raise MvgnerfError(f"{self.manifest_path} is not an mvgnerf manifest")
+        if manifest.get("version", 0) > MANIFEST_VERSION:
+            raise MvgnerfError(
+                f"{self.manifest_path} was written by a newer mvgnerf (version {manifest['version']})",
+                hint="upgrade mvgnerf",
+            )
+        return manifest
+
+    def _write_manifest(self, manifest: dict) -> None:
+        atomic_write_text(self.manifest_path, json.dumps(_jsonable(manifest), indent=2) + "\n")
+
+    def init(self) -> None:
+        """Create an empty manifest if there is none."""
+        if not self.exists():
+            self._write_manifest({"format": MANIFEST_FORMAT, "version": MANIFEST_VERSION, "stages": {}})
+
+    def update(self, **entries: Any) -> None:
+        """Set top-level manifest entries (e.g. ``split=...``) atomically."""
+        self.init()
+        manifest = self.read_manifest()
+        manifest.update(entries)
+        self._write_manifest(manifest)
+
+    def record_stage(
+        self, stage: str, config: dict, outputs: dict, seconds: float, **extra: Any
+    ) -> None:
+        """Record that ``stage`` finished, with its settings, outputs (paths relative to
+        the workspace) and wall time."""
+        self.init()
+        manifest = self.read_manifest()
+        manifest.setdefault("stages", {})[stage] = {
+            "finished": _now(),
+            "seconds": round(float(seconds), 3),
+            "config": config,
+            "outputs": outputs,
+            **extra,
+        }
+        self._write_manifest(manifest)
+
+    def stage(self, stage: str) -> dict | None:
+        return self.read_manifest().get("stages", {}).get(stage)
+
+    def require_stage(self, stage: str, hint: str) -> dict:
+        entry = self.stage(stage)
+        if entry is None:
+            raise MvgnerfError(f"workspace {self.root} has no '{stage}' results", hint=hint)
+        return entry
+
+    # content
+    def views(self) -> list[View]:
+        return read_model(self.sparse_dir)[0]
+
+    def model(self) -> tuple[list[View], SparsePoints]:
+        return read_model(self.sparse_dir)
+
+    def split(self) -> Split:
+        manifest = self.read_manifest()
+        if "split" not in manifest:
+            raise MvgnerfError(f"workspace {self.root} has no train/test split", hint="run `mvgnerf sfm` first")
+        return Split.from_dict(manifest["split"])
+
+    def normalization(self) -> Normalization:
+        manifest = self.read_manifest()
+        if "normalization" not in manifest:
+            raise MvgnerfError(f"workspace {self.root} has no scene normalisation", hint="run `mvgnerf sfm` first")
+        return Normalization.from_dict(manifest["normalization"])

@@ -1,0 +1,1 @@
+"""Built-in synthetic scenes with exact ground truth."""
