@@ -107,7 +107,7 @@ def bar(p0, p1, radius: float) -> trimesh.Trimesh:
 
 
 # materials ---------------------------------------------------------------------
-WOOD = Material((0.55, 0.35, 0.18), (0.85, 0.70, 0.45), texture_scale=6.0, seed=1)
+WOOD = Material((0.35, 0.18, 0.07), (0.90, 0.72, 0.45), texture_scale=10.0, seed=1)
 STONE = Material((0.25, 0.30, 0.38), (0.80, 0.78, 0.70), texture_scale=10.0, seed=2)
 GRASS = Material((0.15, 0.35, 0.12), (0.70, 0.75, 0.35), texture_scale=5.0, seed=3)
 BRICK = Material((0.50, 0.12, 0.10), (0.90, 0.60, 0.40), texture_scale=12.0, seed=4)

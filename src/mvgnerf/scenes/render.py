@@ -42,7 +42,8 @@ class SceneMesh:
     """The union of a scene's meshes with per-face object ids, ready for ray casting."""
 
     def __init__(self, spec: SceneSpec) -> None:
-        meshes = [o.mesh for o in spec.objects]
+        # Split vertices at creases so smooth shading keeps box edges sharp.
+        meshes = [o.mesh.smooth_shaded for o in spec.objects]
         self.mesh = trimesh.util.concatenate(meshes)
         self.face_object = np.concatenate(
             [np.full(len(m.faces), i + 1, dtype=np.uint8) for i, m in enumerate(meshes)]
@@ -130,19 +131,24 @@ def value_noise(p: np.ndarray, seed: int) -> np.ndarray:
 
 
 def albedo(material: Material, x: np.ndarray) -> np.ndarray:
-    """Solid-texture colour ``[N, 3]`` at world points ``[N, 3]``: four octaves of noise."""
+    """Solid-texture colour ``[N, 3]`` at world points ``[N, 3]``.
+
+    Five octaves of value noise (persistence 0.7, so fine detail keeps contrast for
+    MVS) blend the two colours; a second noise field modulates brightness.
+    """
     a = np.asarray(material.color_a)
     if not material.textured:
         return np.broadcast_to(a, (len(x), 3)).copy()
     b = np.asarray(material.color_b)
     s = np.zeros(len(x))
     amp, total = 1.0, 0.0
-    for octave in range(4):
+    for octave in range(5):
         s += amp * value_noise(x * material.texture_scale * 2.0**octave, material.seed * 7 + octave)
         total += amp
-        amp *= 0.6
-    s = np.clip((s / total - 0.5) * 2.2 + 0.5, 0.0, 1.0)  # stretch contrast
-    return a + (b - a) * s[:, None]
+        amp *= 0.7
+    s = np.clip((s / total - 0.5) * 3.0 + 0.5, 0.0, 1.0)  # stretch contrast
+    shade = 0.7 + 0.6 * value_noise(x * material.texture_scale * 4.0 + 17.0, material.seed * 7 + 5)
+    return (a + (b - a) * s[:, None]) * shade[:, None]
 
 
 def environment(d: np.ndarray) -> np.ndarray:

@@ -173,7 +173,9 @@ def generate_scene(config: SceneConfig) -> Workspace:
         seen = visible_in_views(scene, points, views)
         keep = seen.any(axis=1)
         _write_gt_points(ws.gt_dir / "points.ply", points[keep], scene.face_normals[faces[keep]], scene.face_object[faces[keep]])
-        scene.mesh.export(ws.gt_dir / "mesh.ply")
+        gt_mesh = scene.mesh.copy()
+        gt_mesh.merge_vertices()  # undo the shading split: one connected surface
+        gt_mesh.export(ws.gt_dir / "mesh.ply")
         sparse = _sparse_points(points, seen, views, config.num_sparse_points, config.seed)
         write_model(ws.sparse_dir, views, sparse)
         write_model(ws.gt_dir / "sparse", views, sparse)

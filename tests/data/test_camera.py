@@ -1,0 +1,123 @@
+import numpy as np
+import pytest
+import torch
+
+from mvgnerf.data.camera import (
+    Camera,
+    View,
+    backproject_depth,
+    compose_rigid,
+    generate_rays,
+    invert_rigid,
+    look_at,
+    pixel_centers,
+    project_points,
+    rays_from_pixels,
+    transform_points,
+)
+
+
+def random_pose(rng) -> np.ndarray:
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    if np.linalg.det(q) < 0:
+        q[:, 0] *= -1
+    return np.concatenate([q, rng.normal(size=(3, 1))], axis=1)
+
+
+def test_pixel_centers_follow_colmap_convention():
+    uv = pixel_centers(2, 3)
+    assert uv.shape == (2, 3, 2)
+    assert torch.equal(uv[0, 0], torch.tensor([0.5, 0.5]))
+    assert torch.equal(uv[1, 2], torch.tensor([2.5, 1.5]))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_rays_reproject_to_their_pixel_with_t_as_z_depth(dtype):
+    rng = np.random.default_rng(0)
+    pose = random_pose(rng)
+    K = torch.tensor([[300.0, 0.0, 161.0], [0.0, 310.0, 119.0], [0.0, 0.0, 1.0]], dtype=dtype)
+    P = torch.tensor(pose, dtype=dtype)
+    o, d = generate_rays(K, P, 24, 32)
+    assert o.dtype == dtype and o.shape == (24, 32, 3)
+    t = torch.rand(24, 32, dtype=dtype) * 5 + 0.5
+    x = o + d * t[..., None]
+    uv, z = project_points(x, K, P)
+    tol = 1e-3 if dtype == torch.float32 else 1e-9
+    assert torch.allclose(uv, pixel_centers(24, 32, dtype=dtype), atol=tol)
+    assert torch.allclose(z, t, rtol=tol)
+
+
+def test_generate_rays_matches_per_pixel_brute_force():
+    rng = np.random.default_rng(1)
+    pose = random_pose(rng)
+    K = np.array([[200.0, 0.0, 50.0], [0.0, 180.0, 40.0], [0.0, 0.0, 1.0]])
+    o, d = generate_rays(torch.tensor(K), torch.tensor(pose), 5, 7)
+    R, t = pose[:, :3], pose[:, 3]
+    for i in range(5):
+        for j in range(7):
+            d_ref = R.T @ np.linalg.inv(K) @ np.array([j + 0.5, i + 0.5, 1.0])
+            assert np.allclose(d[i, j].numpy(), d_ref, atol=1e-12)
+            assert np.allclose(o[i, j].numpy(), -R.T @ t, atol=1e-12)
+
+
+def test_rays_with_skew_invert_camera_projection():
+    cam = Camera(64, 48, np.array([[100.0, 0.7, 30.0], [0.0, 90.0, 25.0], [0.0, 0.0, 1.0]]))
+    uv = torch.tensor([[3.5, 4.5], [60.2, 40.1], [32.0, 24.0]], dtype=torch.float64)
+    o, d = rays_from_pixels(uv, torch.tensor(cam.K), torch.tensor(np.eye(3, 4)))
+    assert np.allclose(cam.project(d.numpy()), uv.numpy(), atol=1e-12)
+
+
+def test_backproject_depth_gives_points_at_that_depth():
+    rng = np.random.default_rng(2)
+    pose = random_pose(rng)
+    K = torch.tensor([[50.0, 0.0, 8.0], [0.0, 50.0, 6.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    depth = torch.rand(12, 16, dtype=torch.float64) + 1
+    x = backproject_depth(depth, K, torch.tensor(pose))
+    x_cam = transform_points(pose, x.reshape(-1, 3).numpy())
+    assert np.allclose(x_cam[:, 2], depth.numpy().ravel())
+
+
+def test_rigid_helpers_and_look_at():
+    rng = np.random.default_rng(3)
+    a, b = random_pose(rng), random_pose(rng)
+    x = rng.normal(size=(10, 3))
+    assert np.allclose(transform_points(compose_rigid(a, b), x), transform_points(a, transform_points(b, x)))
+    assert np.allclose(transform_points(invert_rigid(a), transform_points(a, x)), x)
+    eye, target = np.array([3.0, 0.0, 1.0]), np.array([0.0, 0.0, 0.0])
+    P = look_at(eye, target, np.array([0.0, 0.0, 1.0]))
+    view = View("a.png", Camera.pinhole(10, 10, 5, 5, 5, 5), P)
+    assert np.allclose(view.center, eye)
+    assert np.isclose(np.linalg.det(P[:, :3]), 1.0)
+    # the target projects to the principal point, and world-up points up in the image (-v)
+    uv, z = view.project(np.array([target, target + [0, 0, 0.1]]))
+    assert np.allclose(uv[0], [5, 5]) and z[0] > 0
+    assert uv[1, 1] < uv[0, 1]
+
+
+def test_distortion_matches_pycolmap_opencv_model():
+    cam = Camera(640, 480, np.array([[500.0, 0, 321.0], [0, 505.0, 239.0], [0, 0, 1]]), [0.05, -0.08, 0.001, -0.0005])
+    pc = cam.to_pycolmap()
+    assert pc.model.name == "OPENCV"
+    x = np.random.default_rng(4).uniform([-0.5, -0.4, 1.0], [0.5, 0.4, 3.0], size=(50, 3))
+    ref = np.asarray(pc.img_from_cam(x))
+    assert np.allclose(cam.project(x), ref, atol=1e-9)
+    back = Camera.from_pycolmap(pc)
+    assert np.array_equal(back.K, cam.K) and np.array_equal(back.dist, cam.dist)
+
+
+def test_camera_with_k3_and_pinhole_roundtrip_through_pycolmap():
+    cam = Camera(100, 80, np.array([[90.0, 0, 50], [0, 91.0, 40], [0, 0, 1]]), [0.01, 0.02, 0.0, 0.0, 0.003])
+    pc = cam.to_pycolmap()
+    assert pc.model.name == "FULL_OPENCV"
+    x = np.random.default_rng(5).uniform([-0.4, -0.4, 1.0], [0.4, 0.4, 2.0], size=(20, 3))
+    assert np.allclose(cam.project(x), np.asarray(pc.img_from_cam(x)), atol=1e-9)
+    pin = cam.as_pinhole()
+    assert pin.is_pinhole and pin.to_pycolmap().model.name == "PINHOLE"
+
+
+def test_skewed_camera_refuses_pycolmap():
+    from mvgnerf.errors import MvgnerfError
+
+    cam = Camera(10, 10, np.array([[10.0, 0.1, 5], [0, 10, 5], [0, 0, 1]]))
+    with pytest.raises(MvgnerfError, match="skew"):
+        cam.to_pycolmap()

@@ -1,0 +1,52 @@
+import numpy as np
+import pycolmap
+import pytest
+
+from mvgnerf.data.camera import Camera, View, look_at
+from mvgnerf.data.colmap import SparsePoints, read_model, write_model
+from mvgnerf.errors import MvgnerfError
+
+
+def make_views():
+    cam = Camera.pinhole(64, 48, 60.0, 61.0, 32.0, 24.0)
+    other = Camera(64, 48, np.array([[55.0, 0, 31.5], [0, 55.0, 24.5], [0, 0, 1]]), [0.01, -0.02, 0.001, 0.0])
+    views = []
+    for k in range(4):
+        eye = np.array([3 * np.cos(k), 3 * np.sin(k), 1.0])
+        views.append(View(f"v{k}.png", cam if k < 3 else other, look_at(eye, np.zeros(3), np.array([0, 0, 1.0]))))
+    return views
+
+
+@pytest.mark.parametrize("text", [False, True])
+def test_model_roundtrip_keeps_cameras_poses_and_tracks(tmp_path, text):
+    views = make_views()
+    xyz = np.random.default_rng(0).uniform(-0.5, 0.5, size=(20, 3))
+    tracks = []
+    for p in xyz:
+        obs = []
+        for vi, v in enumerate(views[:3]):
+            uv, _ = v.project(p[None])
+            obs.append((vi, float(uv[0, 0]), float(uv[0, 1])))
+        tracks.append(obs)
+    pts = SparsePoints(xyz, np.full((20, 3), 7, np.uint8), tracks)
+    write_model(tmp_path / "m", views, pts, text=text)
+    rec = pycolmap.Reconstruction(str(tmp_path / "m"))
+    assert rec.num_cameras() == 2 and rec.num_reg_images() == 4 and rec.num_points3D() == 20
+    back, pts2 = read_model(tmp_path / "m")
+    tol = 1e-12 if not text else 1e-9  # text stores 17 significant digits
+    for a, b in zip(views, back):
+        assert a.name == b.name
+        assert np.allclose(a.camera.K, b.camera.K, atol=tol) and np.allclose(a.camera.dist, b.camera.dist, atol=tol)
+        assert np.allclose(a.cam_from_world, b.cam_from_world, atol=tol)
+    assert np.allclose(np.sort(pts2.xyz, axis=0), np.sort(xyz, axis=0), atol=tol)
+    assert all(len(t) == 3 for t in pts2.tracks)
+    # observations still project from their 3-D point
+    for p, track in zip(pts2.xyz, pts2.tracks):
+        for vi, u, v in track:
+            uv, _ = back[vi].project(p[None])
+            assert np.allclose(uv[0], [u, v], atol=1e-6)
+
+
+def test_missing_model_is_a_clear_error(tmp_path):
+    with pytest.raises(MvgnerfError, match="holds no COLMAP model"):
+        read_model(tmp_path)

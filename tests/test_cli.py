@@ -1,0 +1,59 @@
+"""The `mvgnerf` command as a user runs it: a subprocess, its exit status and its output."""
+
+import subprocess
+import sys
+
+import pytest
+
+from mvgnerf.cli import COMMANDS
+
+STAGES = ["scene", "sfm", "mvs", "confidence", "train", "mesh", "eval", "run", "demo"]
+
+
+def mvgnerf(*args, cwd=None):
+    return subprocess.run(
+        [sys.executable, "-m", "mvgnerf.cli", *args], capture_output=True, text=True, cwd=cwd, timeout=300
+    )
+
+
+def test_help_lists_one_subcommand_per_stage():
+    out = mvgnerf("--help")
+    assert out.returncode == 0
+    for name in STAGES:
+        assert f"\n  {name} " in out.stdout
+    assert list(COMMANDS) == STAGES
+
+
+@pytest.mark.parametrize("name", STAGES)
+def test_every_subcommand_has_help(name):
+    out = mvgnerf(name, "--help")
+    assert out.returncode == 0, out.stderr
+    assert f"mvgnerf {name}" in out.stdout
+    assert COMMANDS[name].summary.split()[0] in out.stdout
+
+
+def test_unbuilt_stage_says_so_and_fails():
+    unbuilt = [n for n, c in COMMANDS.items() if c.target is None]
+    if not unbuilt:
+        pytest.skip("every stage is built")
+    out = mvgnerf(unbuilt[0], "ws")
+    assert out.returncode == 3
+    assert "not built yet" in out.stderr
+
+
+def test_user_errors_print_message_and_hint_without_traceback(tmp_path):
+    (tmp_path / "file").write_text("x")
+    out = mvgnerf("scene", "-o", str(tmp_path / "file"))
+    assert out.returncode == 2
+    assert "exists and is not a folder" in out.stderr and "Traceback" not in out.stderr
+    out = mvgnerf("scene", "--mesh", str(tmp_path / "missing.obj"), "-o", str(tmp_path / "ws"))
+    assert out.returncode == 2 and "does not exist" in out.stderr and "Traceback" not in out.stderr
+    out = mvgnerf("nonsense")
+    assert out.returncode == 2 and "unknown command" in out.stderr
+
+
+def test_scene_command_writes_a_workspace(tmp_path):
+    out = mvgnerf("scene", "-o", str(tmp_path / "ws"), "--num-views", "3", "--width", "32", "--height", "24",
+                  "--num-gt-points", "2000", "--supersample", "1")
+    assert out.returncode == 0, out.stderr
+    assert "wrote" in out.stdout and (tmp_path / "ws" / "manifest.json").exists()
