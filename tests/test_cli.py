@@ -5,7 +5,7 @@ import sys
 
 import pytest
 
-from mvgnerf.cli import COMMANDS
+from mvgnerf.cli import COMMANDS, main
 
 STAGES = ["scene", "sfm", "mvs", "confidence", "train", "mesh", "eval", "run", "demo"]
 
@@ -24,12 +24,23 @@ def test_help_lists_one_subcommand_per_stage():
     assert list(COMMANDS) == STAGES
 
 
+def run_in_process(capsys, *args):
+    try:
+        code = main(list(args))
+    except SystemExit as exc:  # tyro exits after printing --help
+        code = exc.code
+    return code, capsys.readouterr()
+
+
 @pytest.mark.parametrize("name", STAGES)
-def test_every_subcommand_has_help(name):
-    out = mvgnerf(name, "--help")
-    assert out.returncode == 0, out.stderr
-    assert f"mvgnerf {name}" in out.stdout
-    assert COMMANDS[name].summary.split()[0] in out.stdout
+def test_every_subcommand_has_help(name, capsys):
+    code, out = run_in_process(capsys, name, "--help")
+    assert code == 0, out.err
+    assert f"mvgnerf {name}" in out.out
+    assert COMMANDS[name].summary.split()[0] in out.out
+    for sub, cmd in (COMMANDS[name].subcommands or {}).items():
+        code, out = run_in_process(capsys, name, sub, "--help")
+        assert code == 0 and f"mvgnerf {name} {sub}" in out.out and cmd.summary.split()[0] in out.out
 
 
 def test_unbuilt_stage_says_so_and_fails():

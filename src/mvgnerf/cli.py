@@ -24,6 +24,7 @@ class Command:
     summary: str
     target: str | None  # "module:ConfigClass:function"; None = not built yet
     planned: str = ""  # for commands not built yet: what they will do
+    subcommands: dict[str, "Command"] | None = None  # e.g. `eval poses`
 
 
 COMMANDS: dict[str, Command] = {
@@ -59,7 +60,23 @@ COMMANDS: dict[str, Command] = {
     "eval": Command(
         "Evaluate poses, meshes or images against ground truth.",
         None,
-        "Pose, mesh (Chamfer, F-score) and image (PSNR, SSIM, LPIPS) metrics.",
+        subcommands={
+            "poses": Command(
+                "Camera poses against a reference, after a Sim(3) alignment.",
+                None,
+                "Median and maximum rotation and camera-centre errors after Umeyama alignment.",
+            ),
+            "mesh": Command(
+                "A mesh against ground-truth points or a mesh (Chamfer, accuracy, completeness, F-score).",
+                None,
+                "The paper's squared Chamfer distance and the robust DTU / Tanks-and-Temples metrics.",
+            ),
+            "images": Command(
+                "Rendered images against ground truth (PSNR, SSIM, LPIPS).",
+                None,
+                "PSNR, SSIM (Gaussian 11x11) and LPIPS (AlexNet) when its weights can be loaded.",
+            ),
+        },
     ),
     "run": Command(
         "Run every stage on a folder of photos.",
@@ -73,46 +90,61 @@ COMMANDS: dict[str, Command] = {
 }
 
 
-def _usage() -> str:
-    width = max(len(n) for n in COMMANDS)
-    lines = [
-        "usage: mvgnerf COMMAND [OPTIONS]",
-        "",
-        "Photos to camera poses, MVS depth/normal/confidence maps, a geometry-supervised",
-        "NeRF (MVG-NeRF), meshes and an evaluation report.",
-        "",
-        "commands:",
-    ]
-    for name, cmd in COMMANDS.items():
-        tag = "" if cmd.target else "  [not built yet]"
+def _built(cmd: Command) -> bool:
+    if cmd.subcommands:
+        return any(_built(c) for c in cmd.subcommands.values())
+    return cmd.target is not None
+
+
+def _usage(commands: dict[str, Command] = COMMANDS, prog: str = "mvgnerf") -> str:
+    width = max(len(n) for n in commands)
+    lines = [f"usage: {prog} COMMAND [OPTIONS]", ""]
+    if prog == "mvgnerf":
+        lines += [
+            "Photos to camera poses, MVS depth/normal/confidence maps, a geometry-supervised",
+            "NeRF (MVG-NeRF), meshes and an evaluation report.",
+            "",
+        ]
+    lines.append("commands:")
+    for name, cmd in commands.items():
+        tag = "" if _built(cmd) else "  [not built yet]"
         lines.append(f"  {name:<{width}}  {cmd.summary}{tag}")
-    lines += ["", "Run `mvgnerf COMMAND --help` for a command's options."]
+    lines += ["", f"Run `{prog} COMMAND --help` for a command's options."]
     return "\n".join(lines)
 
 
-def _not_built(name: str, cmd: Command, argv: list[str]) -> int:
+def _not_built(full_name: str, cmd: Command, argv: list[str]) -> int:
     text = (
-        f"usage: mvgnerf {name} ...\n\n{cmd.summary}\n\n{cmd.planned}\n\n"
+        f"usage: {full_name} ...\n\n{cmd.summary}\n\n{cmd.planned}\n\n"
         f"This stage is not built in mvgnerf yet; it does nothing and exits with status {EXIT_NOT_BUILT}."
     )
     if any(a in ("-h", "--help") for a in argv):
         print(text)
         return 0
-    print(f"error: `mvgnerf {name}` is not built yet in this version of mvgnerf.", file=sys.stderr)
+    print(f"error: `{full_name}` is not built yet in this version of mvgnerf.", file=sys.stderr)
     return EXIT_NOT_BUILT
 
 
-def run_command(name: str, argv: list[str]) -> int:
+def run_command(name: str, argv: list[str], commands: dict[str, Command] = COMMANDS, prog: str = "mvgnerf") -> int:
     """Parse ``argv`` for command ``name`` and run it; returns the exit status."""
     import tyro
 
-    cmd = COMMANDS[name]
+    cmd = commands[name]
+    if cmd.subcommands:
+        sub_prog = f"{prog} {name}"
+        if not argv or argv[0] in ("-h", "--help"):
+            print(f"{cmd.summary}\n\n{_usage(cmd.subcommands, sub_prog)}")
+            return 0 if argv else EXIT_USER_ERROR
+        if argv[0] not in cmd.subcommands:
+            print(f"error: unknown command '{sub_prog} {argv[0]}'\n\n{_usage(cmd.subcommands, sub_prog)}", file=sys.stderr)
+            return EXIT_USER_ERROR
+        return run_command(argv[0], argv[1:], cmd.subcommands, sub_prog)
     if cmd.target is None:
-        return _not_built(name, cmd, argv)
+        return _not_built(f"{prog} {name}", cmd, argv)
     module_name, config_name, func_name = cmd.target.split(":")
     module = importlib.import_module(module_name)
     config_cls = getattr(module, config_name)
-    config = tyro.cli(config_cls, args=argv, prog=f"mvgnerf {name}", description=cmd.summary)
+    config = tyro.cli(config_cls, args=argv, prog=f"{prog} {name}", description=cmd.summary)
     result = getattr(module, func_name)(config)
     return result if isinstance(result, int) else 0
 

@@ -201,6 +201,6 @@ def mesh_preset(path: str, up: str = "y", height: float = 0.8) -> SceneSpec:
         box_min=np.array([-half, -half, -0.05]),
         box_max=np.array([half, half, height * 1.1]),
         rig_center=np.array([0.0, 0.0, height / 2]),
-        rig_radius=3.0 * max(half, height) / 1.0,
+        rig_radius=2.5 * max(half / 1.25, height),  # the mesh fills about half the frame
         rig_elevations_deg=(15.0, 30.0, 45.0),
     )
