@@ -44,8 +44,7 @@ COMMANDS: dict[str, Command] = {
     ),
     "confidence": Command(
         "Per-pixel confidence of the MVS depth from forward-backward reprojection error.",
-        None,
-        "Writes stereo/confidence_maps/NAME.bin with c = exp(-(e/ē)^2) as in MVG-NeRF.",
+        "mvgnerf.confidence:ConfidenceConfig:run_confidence",
     ),
     "train": Command(
         "Train a NeRF (nerf, nerf-depth or mvg-nerf) on the training split.",

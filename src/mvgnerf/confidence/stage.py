@@ -1,0 +1,385 @@
+"""``mvgnerf confidence WS``: per-pixel confidence of the MVS depth maps, as in MVG-NeRF.
+
+Reads ``stereo/depth_maps/NAME.geometric.bin`` (or ``.photometric.bin``) of the training
+images (manifest split; test images are never read), the poses in ``sparse/`` and the
+source views in ``stereo/patch-match.cfg``; writes ``stereo/confidence_maps/NAME.bin``,
+one float32 COLMAP array per training image with a depth map, same ``NAME`` (image name
+with its extension, e.g. ``view_000.png.bin``) and same size as its depth map.
+
+``--mode reprojection`` (default, the paper's)
+    For every pixel with depth, the forward-backward reprojection error ``e_s`` against
+    each source view ``s`` (back-project with its depth, project into ``s``, read ``s``'s
+    depth there, back-project, project back; squared pixel distance; see
+    :mod:`mvgnerf.confidence.reprojection`); ``e = mean of the k = 4 smallest valid
+    e_s``; ``ē = mean of e over every pixel of every image where e is defined``; and
+    ``c = exp(-(e / ē)^2)``. Two passes: pass 1 computes ``e`` image by image (to a
+    temporary folder beside the output, so memory stays at one image and its sources);
+    pass 2 normalises by ``ē`` and writes the maps.
+
+    * ``ē`` is floored at ``--e-bar-floor`` (1e-4 px²). The formula is scale-free, so
+      without a floor exact depth maps (``e`` = float rounding, ~1e-10 px²) would get
+      confidences spread over (0, 1]; real MVS errors are orders of magnitude above the
+      floor, where it changes nothing. ``--e-bar-floor 0`` is the paper verbatim.
+
+    * A source observation is *invalid* (not an error, just absent) when the point is
+      behind the source camera, falls outside the source image, or lands where the
+      source has no depth.
+    * Source depth is read by bilinear interpolation of inverse depth (exact on planes;
+      all four neighbours must have depth), or ``--sampling nearest``.
+    * Fewer than ``k`` valid source views: ``e`` is the mean of those available if there
+      are at least ``--min-valid`` (default 1), else ``c = 0``. ``--min-valid k`` makes
+      it strict.
+    * Missing depth (``D <= 0``) gives ``c = 0``; a training image without a depth map
+      gets no confidence map (listed as skipped in the manifest).
+    * Source views: those listed for the image in ``patch-match.cfg`` that have a depth
+      map; all other training views with a depth map when the file is missing, does not
+      list the image, says ``__auto__``/``__all__``, or none of the listed ones has one.
+    * Depth maps smaller than their image (PatchMatch's ``max_image_size``) use the
+      camera scaled to the depth map's size.
+
+``--mode binary`` (the paper's ablation)
+    ``c = 1`` where the pixel contributed to the fused point cloud ``stereo/fused.ply``,
+    else ``0``; contribution is recovered by projecting the fused points into the image
+    and marking pixels within ``--binary-radius`` px whose depth agrees within
+    ``--binary-depth-tol`` (see :mod:`mvgnerf.confidence.binary`).
+
+The manifest's ``confidence`` entry records ``ē`` (px², ``e_bar``; ``e_bar_used`` after
+the floor), counts and the mean confidence, overall and per image. Read a map with
+:func:`read_confidence`.
+"""
+
+from __future__ import annotations
+
+import sys
+import tempfile
+import time
+from collections import OrderedDict
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Annotated, Literal
+
+import numpy as np
+import torch
+import tyro
+from tqdm import tqdm
+
+from mvgnerf.confidence.binary import fused_support_mask, read_fused_points
+from mvgnerf.confidence.inputs import depth_map_path, read_patch_match_config, resolve_depth_kind, source_views
+from mvgnerf.confidence.reprojection import confidence_from_error, pixel_errors
+from mvgnerf.data.arrays import read_array, write_array
+from mvgnerf.data.atomic import atomic_directory
+from mvgnerf.data.camera import View, compose_rigid, invert_rigid
+from mvgnerf.data.workspace import Workspace
+from mvgnerf.errors import MvgnerfError
+
+STAGE = "confidence"
+CONFIDENCE_DIR = "confidence_maps"
+
+
+@dataclass
+class ConfidenceConfig:
+    """Per-pixel confidence of the MVS depth maps (MVG-NeRF): c = exp(-(e/ē)^2)."""
+
+    workspace: Annotated[tyro.conf.Positional[Path], tyro.conf.arg(metavar="WS")]
+    """Workspace with MVS depth maps in stereo/depth_maps/ (from `mvgnerf mvs`); maps go to stereo/confidence_maps/NAME.bin."""
+    mode: Literal["reprojection", "binary"] = "reprojection"
+    """'reprojection': c = exp(-(e/ē)^2) from the forward-backward reprojection error e (the paper); 'binary': c = 1 where the pixel agrees with stereo/fused.ply, else 0 (the paper's ablation)."""
+    k: int = 4
+    """e is the mean of the k smallest reprojection errors over the source views (the paper's K = 4); sources are those in stereo/patch-match.cfg, else all other training views with depth."""
+    min_valid: int = 1
+    """Pixels with fewer valid source views than this get c = 0; with at least this many but fewer than k, e is the mean of those available (1 <= min_valid <= k; missing depth always gives c = 0)."""
+    depth_kind: Literal["auto", "geometric", "photometric"] = "auto"
+    """Read stereo/depth_maps/NAME.geometric.bin or NAME.photometric.bin; 'auto': geometric if any exist, else photometric."""
+    sampling: Literal["bilinear", "nearest"] = "bilinear"
+    """How the source depth is read where a point projects: 'bilinear' interpolates inverse depth between the 4 nearest pixel centres (all must have depth); 'nearest' takes the pixel containing it."""
+    e_bar_floor: float = 1e-4
+    """Normalise by max(ē, this) px², so that exact depth maps (e = rounding noise) give c ≈ 1; real MVS errors are far above it (0 = the paper's formula verbatim)."""
+    binary_depth_tol: float = 0.01
+    """--mode binary: a pixel agrees with a fused point when their z-depths differ by at most this fraction of the pixel's depth (COLMAP fusion's max_depth_error)."""
+    binary_radius: int = 1
+    """--mode binary: pixels up to this many pixels (Chebyshev) from a fused point's projection can be marked (1 = a 3x3 block)."""
+    overwrite: bool = False
+    """Replace existing stereo/confidence_maps/ (only once the new maps are complete)."""
+    device: str = "auto"
+    """Torch device to compute on ('auto': cuda if available, else cpu)."""
+
+
+# ------------------------------------------------------------------ reading the output
+
+
+def confidence_path(ws: Workspace | str | Path, name: str) -> Path:
+    """``stereo/confidence_maps/NAME.bin`` of image ``NAME`` (with its extension)."""
+    ws = ws if isinstance(ws, Workspace) else Workspace(ws)
+    return ws.stereo_dir / CONFIDENCE_DIR / f"{name}.bin"
+
+
+def read_confidence(ws: Workspace | str | Path, name: str) -> np.ndarray:
+    """The confidence map of image ``name`` as float32 ``[H, W]`` in ``[0, 1]`` (0 = no depth).
+
+    ``[H, W]`` is the size of the image's depth map: the image size unless PatchMatch
+    ran at a reduced ``max_image_size``. Only training images with a depth map have one.
+    """
+    path = confidence_path(ws, name)
+    if not path.exists():
+        root = ws.root if isinstance(ws, Workspace) else Path(ws)
+        raise MvgnerfError(
+            f"no confidence map for image {name} ({path} does not exist)",
+            hint=f"run `mvgnerf confidence {root}`; only training images with an MVS depth map have one",
+        )
+    c = read_array(path)
+    if c.ndim != 2:
+        raise MvgnerfError(f"{path} is not a one-channel confidence map (shape {c.shape})")
+    return c
+
+
+# ------------------------------------------------------------------ the stage
+
+
+def _resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        device = torch.device(name)
+    except (RuntimeError, ValueError) as exc:
+        raise MvgnerfError(f"unknown torch device {name!r}", hint="use cpu, cuda, cuda:1 or auto") from exc
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise MvgnerfError(f"--device {name}: CUDA is not available here", hint="use --device cpu or auto")
+    return device
+
+
+def _check_config(config: ConfidenceConfig) -> None:
+    if config.k < 1:
+        raise MvgnerfError(f"--k must be at least 1, got {config.k}")
+    if not 1 <= config.min_valid <= config.k:
+        raise MvgnerfError(f"--min-valid must be between 1 and --k ({config.k}), got {config.min_valid}")
+    if not config.e_bar_floor >= 0:
+        raise MvgnerfError(f"--e-bar-floor must be >= 0, got {config.e_bar_floor}")
+    if config.binary_depth_tol <= 0:
+        raise MvgnerfError(f"--binary-depth-tol must be positive, got {config.binary_depth_tol}")
+    if config.binary_radius < 0:
+        raise MvgnerfError(f"--binary-radius must be >= 0, got {config.binary_radius}")
+
+
+def scaled_intrinsics(view: View, shape: tuple[int, int]) -> np.ndarray:
+    """``K`` of ``view`` for a depth map of ``shape = (H, W)`` (scaled if it is not the image size).
+
+    With COLMAP's corner-origin pixel coordinates, resizing by ``(sx, sy)`` is ``K' = diag(sx, sy, 1) K``.
+    """
+    K = view.camera.K.copy()
+    h, w = shape
+    if (h, w) != (view.camera.height, view.camera.width):
+        K = np.diag([w / view.camera.width, h / view.camera.height, 1.0]) @ K
+    return K
+
+
+class _DepthCache:
+    """Depth maps on the device, least recently used evicted beyond ``budget`` bytes."""
+
+    def __init__(self, paths: dict[str, Path], views: dict[str, View], device: torch.device, budget: int = 1 << 29):
+        self.paths, self.views, self.device, self.budget = paths, views, device, budget
+        self.items: OrderedDict[str, tuple[torch.Tensor, torch.Tensor]] = OrderedDict()
+        self.bytes = 0
+
+    def get(self, name: str) -> tuple[torch.Tensor, torch.Tensor]:  # depth [H, W], K [3, 3]
+        if name in self.items:
+            self.items.move_to_end(name)
+            return self.items[name]
+        depth = read_array(self.paths[name])
+        if depth.ndim != 2:
+            raise MvgnerfError(f"{self.paths[name]} is not a one-channel depth map (shape {depth.shape})")
+        depth = np.where(np.isfinite(depth), depth, 0.0).astype(np.float32)
+        K = scaled_intrinsics(self.views[name], depth.shape)
+        item = (torch.from_numpy(depth).to(self.device), torch.tensor(K, dtype=torch.float32, device=self.device))
+        self.items[name] = item
+        self.bytes += depth.nbytes
+        while self.bytes > self.budget and len(self.items) > 1:
+            _, (old, _) = self.items.popitem(last=False)
+            self.bytes -= old.numel() * old.element_size()
+        return item
+
+
+def _relative_pose(views: dict[str, View], ref: str, src: str, device: torch.device) -> torch.Tensor:
+    """``src_from_ref [3, 4]``, composed in float64."""
+    rel = compose_rigid(views[src].cam_from_world, invert_rigid(views[ref].cam_from_world))
+    return torch.tensor(rel, dtype=torch.float32, device=device)
+
+
+def _gather_inputs(config: ConfidenceConfig, ws: Workspace):
+    """Training views with a depth map, their depth-map paths, and the skipped ones."""
+    views = {v.name: v for v in ws.views()}
+    split = ws.split()
+    train = [n for n in split.train if n in views]
+    if not train:
+        raise MvgnerfError(f"workspace {ws.root} has no registered training image", hint="run `mvgnerf sfm` first")
+    kind = resolve_depth_kind(ws.stereo_dir, train, config.depth_kind)
+    paths = {n: depth_map_path(ws.stereo_dir, n, kind) for n in train}
+    refs = [n for n in train if paths[n].exists()]
+    skipped = [n for n in train if n not in refs]
+    return views, kind, {n: paths[n] for n in refs}, refs, skipped
+
+
+def _check_output(config: ConfidenceConfig, out_dir: Path) -> None:
+    if out_dir.exists() and not out_dir.is_dir():
+        raise MvgnerfError(f"{out_dir} exists and is not a folder", hint="move or delete it")
+    if out_dir.exists() and any(out_dir.iterdir()) and not config.overwrite:
+        raise MvgnerfError(f"{out_dir} already exists", hint="pass --overwrite to replace the confidence maps")
+
+
+def _sample(values: torch.Tensor, limit: int = 20000) -> np.ndarray:
+    """An evenly strided subsample (for quantiles in the manifest)."""
+    step = max(1, values.numel() // limit)
+    return values[::step].double().cpu().numpy()
+
+
+def _reprojection_maps(config, ws, views, paths, refs, out_tmp: Path, device, pm_sources):
+    cache = _DepthCache(paths, views, device)
+    per_image: dict[str, dict] = {}
+    total, count = 0.0, 0  # sum of e (float64) and number of defined pixels
+    samples = []
+    with tempfile.TemporaryDirectory(prefix=".confidence-errors.", dir=ws.stereo_dir) as scratch:
+        scratch = Path(scratch)
+        # Pass 1: e per image, streamed over its sources; summed for ē.
+        for idx, ref in enumerate(tqdm(refs, desc="reprojection errors", unit="image")):
+            depth_ref, K_ref = cache.get(ref)
+            sources = ((*cache.get(s), _relative_pose(views, ref, s, device)) for s in pm_sources[ref])
+            e, n = pixel_errors(depth_ref, K_ref, sources, config.k, config.min_valid, config.sampling)
+            defined = torch.isfinite(e)  # [H, W]
+            vals = e[defined]
+            total += float(vals.double().sum())
+            count += int(vals.numel())
+            samples.append(_sample(vals))
+            has_depth = int((depth_ref > 0).sum())
+            per_image[ref] = {
+                "sources": len(pm_sources[ref]),
+                "pixels_with_depth": has_depth,
+                "pixels_valid": int(vals.numel()),
+                "pixels_too_few_views": has_depth - int(vals.numel()),
+            }
+            np.save(scratch / f"{idx}.npy", e.cpu().numpy())
+        if count == 0:
+            raise MvgnerfError(
+                "no pixel has a valid reprojection error: no depth map overlaps another one",
+                hint="confidence needs at least two training views whose depth maps see the same surface",
+            )
+        e_bar = total / count
+        e_norm = max(e_bar, config.e_bar_floor)
+        # Pass 2: normalise by ē and write.
+        sum_c = 0.0
+        for idx, ref in enumerate(tqdm(refs, desc="confidence maps", unit="image")):
+            e = torch.from_numpy(np.load(scratch / f"{idx}.npy")).to(device)
+            c = confidence_from_error(e, e_norm)  # [H, W]
+            has_depth = per_image[ref]["pixels_with_depth"]
+            s = float(c.double().sum())
+            sum_c += s
+            per_image[ref]["mean_confidence"] = round(s / has_depth, 6) if has_depth else 0.0
+            write_array(out_tmp / f"{ref}.bin", c.cpu().numpy())
+    q = np.quantile(np.concatenate(samples), [0.1, 0.5, 0.9, 0.99])
+    stats = _totals(per_image, sum_c)
+    stats["e_quantiles_px2"] = {p: float(v) for p, v in zip(("p10", "p50", "p90", "p99"), q)}
+    return {"e_bar": e_bar, "e_bar_used": e_norm, "stats": stats, "per_image": per_image}
+
+
+def _binary_maps(config, ws, views, paths, refs, out_tmp: Path, device):
+    fused = ws.stereo_dir / "fused.ply"
+    if not fused.exists():
+        raise MvgnerfError(
+            f"--mode binary needs the fused point cloud {fused}, which does not exist",
+            hint="run the fusion step: `mvgnerf mvs WS` writes stereo/fused.ply",
+        )
+    points = torch.from_numpy(read_fused_points(fused)).to(device=device, dtype=torch.float32)  # [N, 3]
+    if points.shape[0] == 0:
+        raise MvgnerfError(f"{fused} holds no points", hint="re-run `mvgnerf mvs`; fusion found nothing to fuse")
+    cache = _DepthCache(paths, views, device)
+    per_image: dict[str, dict] = {}
+    sum_c = 0.0
+    for ref in tqdm(refs, desc="binary confidence", unit="image"):
+        depth, K = cache.get(ref)
+        P = torch.tensor(views[ref].cam_from_world, dtype=torch.float32, device=device)
+        mask = fused_support_mask(points, depth, K, P, config.binary_depth_tol, config.binary_radius)
+        c = (mask & (depth > 0)).float()  # [H, W]
+        has_depth = int((depth > 0).sum())
+        s = float(c.double().sum())
+        sum_c += s
+        per_image[ref] = {
+            "pixels_with_depth": has_depth,
+            "pixels_valid": int(s),
+            "pixels_too_few_views": 0,
+            "mean_confidence": round(s / has_depth, 6) if has_depth else 0.0,
+        }
+        write_array(out_tmp / f"{ref}.bin", c.cpu().numpy())
+    stats = _totals(per_image, sum_c)
+    stats["fused_points"] = int(points.shape[0])
+    return {"e_bar": None, "e_bar_used": None, "stats": stats, "per_image": per_image}
+
+
+def _totals(per_image: dict[str, dict], sum_c: float) -> dict:
+    with_depth = sum(p["pixels_with_depth"] for p in per_image.values())
+    valid = sum(p["pixels_valid"] for p in per_image.values())
+    return {
+        "images": len(per_image),
+        "pixels_with_depth": with_depth,
+        "pixels_valid": valid,
+        "pixels_too_few_views": sum(p["pixels_too_few_views"] for p in per_image.values()),
+        "mean_confidence": sum_c / with_depth if with_depth else 0.0,
+    }
+
+
+def compute_confidence(config: ConfidenceConfig) -> dict:
+    """Run the stage; returns what it recorded in the manifest (``e_bar``, ``stats``, ...)."""
+    start = time.perf_counter()
+    _check_config(config)
+    ws = Workspace(config.workspace)
+    ws.read_manifest()  # a clear error if this is not a workspace
+    device = _resolve_device(config.device)
+    views, kind, paths, refs, skipped = _gather_inputs(config, ws)
+    out_dir = ws.stereo_dir / CONFIDENCE_DIR
+    _check_output(config, out_dir)
+    for name in skipped:
+        print(f"warning: training image {name} has no {kind} depth map; it gets no confidence map", file=sys.stderr)
+
+    with torch.no_grad(), atomic_directory(out_dir) as out_tmp:
+        if config.mode == "reprojection":
+            pm_file = ws.stereo_dir / "patch-match.cfg"
+            pm = read_patch_match_config(pm_file) if pm_file.exists() else None
+            sources = source_views(refs, set(refs), pm)
+            result = _reprojection_maps(config, ws, views, paths, refs, out_tmp, device, sources)
+        elif config.mode == "binary":
+            result = _binary_maps(config, ws, views, paths, refs, out_tmp, device)
+        else:
+            raise MvgnerfError(f"--mode must be reprojection or binary, got {config.mode!r}")
+
+    config_dict = {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(config).items()}
+    extra = {
+        "mode": config.mode,
+        "depth_kind": kind,
+        "e_bar": result["e_bar"],
+        "e_bar_used": result["e_bar_used"],
+        "stats": result["stats"],
+        "skipped_images": skipped,
+        "per_image": result["per_image"],
+        "device": str(device),
+    }
+    ws.record_stage(
+        STAGE,
+        config_dict,
+        outputs={"confidence_maps": f"stereo/{CONFIDENCE_DIR}"},
+        seconds=time.perf_counter() - start,
+        **extra,
+    )
+    return extra
+
+
+def run_confidence(config: ConfidenceConfig) -> int:
+    """The ``mvgnerf confidence`` command."""
+    result = compute_confidence(config)
+    stats = result["stats"]
+    out = Workspace(config.workspace).stereo_dir / CONFIDENCE_DIR
+    line = f"wrote {stats['images']} confidence maps ({config.mode}, {result['depth_kind']} depth) to {out}: "
+    line += f"mean c = {stats['mean_confidence']:.3f} over pixels with depth"
+    if result["e_bar"] is not None:
+        few = stats["pixels_too_few_views"] / max(stats["pixels_with_depth"], 1)
+        line += f", ē = {result['e_bar']:.4g} px², {100 * few:.1f}% of them with < {config.min_valid} valid source views"
+    else:
+        line += f", {stats['fused_points']} fused points"
+    print(line)
+    return 0
