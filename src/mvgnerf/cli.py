@@ -53,8 +53,11 @@ COMMANDS: dict[str, Command] = {
     ),
     "mesh": Command(
         "Marching cubes on the trained density field, written as PLY in world units.",
-        None,
-        "Extracts a mesh at density threshold τ on a 256³ grid.",
+        "mvgnerf.mesh:MeshConfig:run_mesh",
+    ),
+    "baseline": Command(
+        "The classical baseline: COLMAP stereo fusion of the MVS maps, then Poisson meshing.",
+        "mvgnerf.mesh:BaselineConfig:run_baseline",
     ),
     "eval": Command(
         "Evaluate poses, meshes or images against ground truth.",
@@ -67,13 +70,11 @@ COMMANDS: dict[str, Command] = {
             ),
             "mesh": Command(
                 "A mesh against ground-truth points or a mesh (Chamfer, accuracy, completeness, F-score).",
-                None,
-                "The paper's squared Chamfer distance and the robust DTU / Tanks-and-Temples metrics.",
+                "mvgnerf.eval.geometry:EvalMeshConfig:run_eval_mesh",
             ),
             "images": Command(
                 "Rendered images against ground truth (PSNR, SSIM, LPIPS).",
-                None,
-                "PSNR, SSIM (Gaussian 11x11) and LPIPS (AlexNet) when its weights can be loaded.",
+                "mvgnerf.eval.images:EvalImagesConfig:run_eval_images",
             ),
         },
     ),

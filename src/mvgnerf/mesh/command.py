@@ -1,0 +1,205 @@
+"""``mvgnerf mesh``: marching cubes on a trained NeRF, written as a PLY in world units.
+
+The trained field comes from the nerf stage through one function,
+:func:`load_trained_field` (``mvgnerf.nerf.load_field``); this is the only place the
+mesh stage touches another stage. Outputs::
+
+    WS/mesh/RUN.ply       RUN: --run, else the run name load_field reports, else "nerf";
+                          world units, vertex colours
+    manifest.json         stages.mesh: settings, threshold used, counts
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import numpy as np
+import torch
+import tyro
+
+from mvgnerf.data.camera import pixel_centers, rays_from_pixels
+from mvgnerf.data.normalization import Normalization
+from mvgnerf.data.workspace import Workspace
+from mvgnerf.errors import MvgnerfError
+from mvgnerf.mesh.extract import (
+    DEFAULT_CHUNK,
+    extract_mesh,
+    vertex_colors,
+    vertex_normals,
+    write_mesh_ply,
+)
+from mvgnerf.mesh.threshold import auto_threshold
+
+
+@dataclass
+class MeshConfig:
+    """Marching cubes on the trained density field, written as PLY in world units."""
+
+    workspace: tyro.conf.Positional[Annotated[Path, tyro.conf.arg(metavar="WORKSPACE")]]
+    """Workspace holding a trained NeRF (written by `mvgnerf train`)."""
+    run: str | None = None
+    """Training run to mesh: a run name (WS/nerf/RUN) or a path (default: the workspace's latest run)."""
+    resolution: int = 256
+    """Grid samples along the longest side of the box (isotropic voxels); 512 takes about 8x as long."""
+    threshold: float | Literal["auto"] = 50.0
+    """Density level tau, in sigma per unit length of the NeRF frame (scene box mapped into [-1,1]^3), or 'auto': the median density where camera rays become half opaque."""
+    grid: Literal["scene", "cube"] = "scene"
+    """Where to march: the scene box of the workspace normalisation, or the whole NeRF cube [-1,1]^3."""
+    crop: bool = True
+    """Drop faces outside the scene box (only changes anything with --grid cube)."""
+    largest_component: bool = False
+    """Keep only the connected component with the most faces (drops floaters, and every other object)."""
+    color: bool = True
+    """Colour the vertices with the field's radiance seen head-on (needs field.forward(x, d))."""
+    device: str = "auto"
+    """Torch device for the field queries: 'auto' (CUDA if available, else CPU), 'cpu', 'cuda', 'cuda:1', 'mps'."""
+    chunk: int = DEFAULT_CHUNK
+    """Points per field query; lower it if the device runs out of memory."""
+    auto_rays: int = 8192
+    """Camera rays (random pixels of the training views) used by --threshold auto."""
+    output: Path | None = None
+    """Where to write the mesh (default: WORKSPACE/mesh/RUN.ply, RUN the run's name)."""
+
+
+def resolve_device(name: str) -> torch.device:
+    """'auto' -> CUDA when available, else CPU; any other torch device string as given."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        device = torch.device(name)
+    except RuntimeError as exc:
+        raise MvgnerfError(f"unknown device {name!r}", hint="use auto, cpu, cuda, cuda:N or mps") from exc
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise MvgnerfError(f"device {name!r} requested but CUDA is not available", hint="pass --device cpu")
+    return device
+
+
+def load_trained_field(path: Path, device: torch.device) -> tuple[Any, Normalization, dict]:
+    """``mvgnerf.nerf.load_field(path, device)``: the one hook into the nerf stage.
+
+    Returns ``(field, normalization, metadata)`` with ``field.density(x_nerf [N, 3]) ->
+    [N]`` and, optionally, ``field.forward(x, d) -> (sigma, rgb)``.
+    """
+    try:
+        from mvgnerf.nerf import load_field  # type: ignore[attr-defined]
+    except ImportError as exc:
+        # Only "the nerf stage has no loader yet" means "train first"; any other import
+        # failure inside the nerf stage is a bug to see in full.
+        missing = getattr(exc, "name", None) in ("mvgnerf.nerf", None) or "load_field" in str(exc)
+        if not missing:
+            raise
+        raise MvgnerfError(
+            "no trained NeRF can be loaded: this mvgnerf has no NeRF loader (mvgnerf.nerf.load_field)",
+            hint="train first with `mvgnerf train WORKSPACE`",
+        ) from exc
+    return load_field(path, device)
+
+
+def run_path(ws: Workspace, run: str | None) -> Path:
+    """The path handed to ``load_field``: the workspace (its latest run), or the run's folder.
+
+    ``run`` is a run name (``WS/nerf/RUN``, where `mvgnerf train` writes), a folder
+    relative to the workspace, or any path.
+    """
+    if run is None:
+        return ws.root
+    for candidate in (ws.root / "nerf" / run, ws.root / run, Path(run)):
+        if candidate.exists():
+            return candidate
+    raise MvgnerfError(f"training run {run!r} not found in {ws.root / 'nerf'} nor as a path", hint="check --run")
+
+
+def camera_rays(
+    ws: Workspace, norm: Normalization, count: int, seed: int, device: torch.device
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``count`` rays (NeRF frame, float32) through random pixel centres of the training views."""
+    views = ws.views()
+    try:
+        train = set(ws.split().train)
+        views = [v for v in views if v.name in train] or views
+    except MvgnerfError:
+        pass  # no split recorded: every view is a training view
+    if not views:
+        raise MvgnerfError(f"workspace {ws.root} has no posed views for --threshold auto")
+    rng = np.random.default_rng(seed)
+    per_view = np.bincount(rng.integers(0, len(views), size=count), minlength=len(views))
+    origins, directions = [], []
+    for view, n in zip(views, per_view):
+        if n == 0:
+            continue
+        cam = view.camera
+        uv = pixel_centers(cam.height, cam.width, dtype=torch.float64).reshape(-1, 2)
+        uv = uv[torch.as_tensor(rng.choice(len(uv), size=int(n), replace=len(uv) < n))]
+        K = torch.as_tensor(cam.K, dtype=torch.float64)
+        o, d = rays_from_pixels(uv, K, torch.as_tensor(norm.cam_from_nerf(view.cam_from_world)))
+        origins.append(o)
+        directions.append(d)
+    return torch.cat(origins).float().to(device), torch.cat(directions).float().to(device)
+
+
+def _grid_box(norm: Normalization, grid: str) -> tuple[np.ndarray, np.ndarray]:
+    if grid == "cube":
+        return -np.ones(3), np.ones(3)
+    return norm.nerf_from_world_points(norm.box_min), norm.nerf_from_world_points(norm.box_max)
+
+
+def run_mesh(config: MeshConfig) -> int:
+    """Load the field, (choose the threshold,) march, colour, write the PLY atomically."""
+    start = time.perf_counter()
+    ws = Workspace(config.workspace)
+    ws.read_manifest()  # a clear error when this is not a workspace
+    if config.threshold != "auto" and not float(config.threshold) > 0:
+        raise MvgnerfError(f"--threshold must be positive or 'auto', got {config.threshold}")
+    device = resolve_device(config.device)
+    field, norm, metadata = load_trained_field(run_path(ws, config.run), device)
+    box_min, box_max = _grid_box(norm, config.grid)
+
+    threshold_info: dict = {}
+    if config.threshold == "auto":
+        origins, directions = camera_rays(ws, norm, config.auto_rays, seed=0, device=device)
+        threshold_info = auto_threshold(field.density, origins, directions, box_min, box_max, chunk=config.chunk)
+        threshold = threshold_info["threshold"]
+        print(f"auto threshold: tau = {threshold:.4g} ({threshold_info['rays_crossing']} of {threshold_info['rays']} rays)")
+    else:
+        threshold = float(config.threshold)
+
+    crop = (norm.box_min, norm.box_max) if config.crop else None
+    vertices, faces = extract_mesh(
+        field.density, box_min, box_max, config.resolution, threshold, config.chunk, device,
+        normalization=norm, largest_component=config.largest_component, crop=crop,
+    )
+    if len(faces) == 0:
+        raise MvgnerfError(
+            f"the density never crosses tau = {threshold:.4g} inside the box: the mesh is empty",
+            hint="lower --threshold, or use --threshold auto",
+        )
+    colors = None
+    if config.color and callable(getattr(field, "forward", None)):
+        colors = vertex_colors(
+            lambda x, d: field.forward(x, d)[1],
+            norm.nerf_from_world_points(vertices), vertex_normals(vertices, faces), config.chunk, device,
+        )
+    run_name = metadata.get("run_name") if isinstance(metadata, dict) else None
+    name = Path(config.run).name if config.run else (run_name or "nerf")
+    out = config.output if config.output is not None else ws.root / "mesh" / f"{name}.ply"
+    write_mesh_ply(out, vertices, faces, colors)
+    seconds = time.perf_counter() - start
+    try:
+        output = str(out.resolve().relative_to(ws.root.resolve()))
+    except ValueError:
+        output = str(out)
+    ws.record_stage(
+        "mesh",
+        {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(config).items()},
+        outputs={"mesh": output},
+        seconds=seconds,
+        threshold=threshold,
+        threshold_auto=threshold_info or None,
+        counts={"vertices": len(vertices), "faces": len(faces)},
+        field_path=str(run_path(ws, config.run)),
+    )
+    print(f"wrote {out}: {len(vertices)} vertices, {len(faces)} faces (tau = {threshold:.4g}) in {seconds:.1f} s")
+    return 0
