@@ -7,7 +7,7 @@ import pytest
 
 from mvgnerf.cli import COMMANDS, main
 
-STAGES = ["scene", "sfm", "mvs", "confidence", "train", "mesh", "baseline", "eval", "run", "demo"]
+STAGES = ["scene", "sfm", "mvs", "confidence", "train", "render", "mesh", "baseline", "eval", "run", "demo"]
 
 
 def mvgnerf(*args, cwd=None):

@@ -34,8 +34,7 @@ COMMANDS: dict[str, Command] = {
     ),
     "sfm": Command(
         "Photos (or photos with known poses) to a calibrated, undistorted COLMAP workspace.",
-        None,
-        "Runs pycolmap's SIFT extraction, matching and mapping, then undistortion to PINHOLE.",
+        "mvgnerf.sfm:SfmConfig:run_sfm",
     ),
     "mvs": Command(
         "PatchMatch multi-view stereo: per-image depth and normal maps in stereo/.",
@@ -51,6 +50,11 @@ COMMANDS: dict[str, Command] = {
         None,
         "Trains the vanilla or fast radiance field with the MVG-NeRF loss.",
     ),
+    "render": Command(
+        "Render test views or a camera path from a trained NeRF: rgb, depth and normal.",
+        None,
+        "Writes PNGs of colour, depth and normals, and depth maps in COLMAP's array format.",
+    ),
     "mesh": Command(
         "Marching cubes on the trained density field, written as PLY in world units.",
         "mvgnerf.mesh:MeshConfig:run_mesh",
@@ -65,10 +69,14 @@ COMMANDS: dict[str, Command] = {
         subcommands={
             "poses": Command(
                 "Camera poses against a reference, after a Sim(3) alignment.",
-                None,
-                "Median and maximum rotation and camera-centre errors after Umeyama alignment.",
+                "mvgnerf.eval.poses:EvalPosesConfig:run_eval_poses",
             ),
-            "mesh": Command(
+            "render": Command(
+        "Render test views or a camera path from a trained NeRF: rgb, depth and normal.",
+        None,
+        "Writes PNGs of colour, depth and normals, and depth maps in COLMAP's array format.",
+    ),
+    "mesh": Command(
                 "A mesh against ground-truth points or a mesh (Chamfer, accuracy, completeness, F-score).",
                 "mvgnerf.eval.geometry:EvalMeshConfig:run_eval_mesh",
             ),

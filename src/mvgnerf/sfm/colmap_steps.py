@@ -1,0 +1,359 @@
+"""The pycolmap calls of the SfM stage, one small function per COLMAP step.
+
+Conventions: COLMAP's own (pixel (0, 0) is the top-left image corner, OpenCV axes,
+``cam_from_world``), which are mvgnerf's (:mod:`mvgnerf.data.camera`). Every
+function takes plain paths and the :class:`SfmConfig`; the database and the raw
+models live in a scratch folder chosen by the caller.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+import pycolmap
+from tqdm import tqdm
+
+from mvgnerf.data.camera import View
+from mvgnerf.errors import MvgnerfError
+from mvgnerf.sfm.config import AUTO_EXHAUSTIVE_MAX_IMAGES, SfmConfig
+
+
+def set_log_level(verbose: bool) -> None:
+    """Show COLMAP's INFO lines only when ``verbose``, else only its errors."""
+    pycolmap.logging.minloglevel = 0 if verbose else 2  # glog: 0 INFO, 1 WARNING, 2 ERROR
+
+
+@contextlib.contextmanager
+def colmap_logging(verbose: bool) -> Iterator[None]:
+    """:func:`set_log_level` for the duration of the block; restore the level afterwards."""
+    old = pycolmap.logging.minloglevel
+    set_log_level(verbose)
+    try:
+        yield
+    finally:
+        pycolmap.logging.minloglevel = old
+
+
+def seed_colmap(seed: int) -> None:
+    """Seed COLMAP's global random generator (RANSAC, mapper sampling)."""
+    pycolmap.set_random_seed(seed)
+
+
+def _colmap_error(step: str, exc: Exception, hint: str | None = None) -> MvgnerfError:
+    return MvgnerfError(f"COLMAP {step} failed: {exc}", hint=hint)
+
+
+# --------------------------------------------------------------------------- features
+
+
+def extract_features(
+    config: SfmConfig,
+    database: Path,
+    image_dir: Path,
+    names: list[str],
+    single_camera: bool,
+    camera_model: str | None = None,
+) -> None:
+    """SIFT keypoints and descriptors of ``names`` (relative to ``image_dir``) into ``database``."""
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = camera_model or config.camera_model
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.max_image_size = config.max_image_size
+    extraction.num_threads = config.num_threads
+    extraction.sift.max_num_features = config.max_num_features
+    mode = pycolmap.CameraMode.SINGLE if single_camera else pycolmap.CameraMode.PER_IMAGE
+    try:
+        pycolmap.extract_features(
+            database,
+            image_dir,
+            image_names=names,
+            camera_mode=mode,
+            reader_options=reader,
+            extraction_options=extraction,
+        )
+    except Exception as exc:  # pycolmap raises RuntimeError/ValueError with COLMAP's message
+        raise _colmap_error("feature extraction", exc) from exc
+
+
+# --------------------------------------------------------------------------- matching
+
+
+def resolve_matcher(config: SfmConfig, num_images: int) -> str:
+    """The matcher ``--matcher auto`` stands for (see :class:`SfmConfig`)."""
+    if config.matcher != "auto":
+        return config.matcher
+    if num_images <= AUTO_EXHAUSTIVE_MAX_IMAGES:
+        return "exhaustive"
+    if config.vocab_tree is not None:
+        return "vocabtree"
+    print(
+        f"warning: {num_images} photos: matching neighbours in file-name order (--matcher sequential); "
+        "for unordered photos pass --matcher vocabtree --vocab-tree FILE",
+        file=sys.stderr,
+    )
+    return "sequential"
+
+
+def _verification_options(config: SfmConfig) -> pycolmap.TwoViewGeometryOptions:
+    verification = pycolmap.TwoViewGeometryOptions()
+    verification.ransac.random_seed = config.seed
+    return verification
+
+
+def match_features(config: SfmConfig, database: Path, matcher: str) -> None:
+    """Match SIFT features between the pairs ``matcher`` proposes and verify them geometrically."""
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.num_threads = config.num_threads
+    verification = _verification_options(config)
+    try:
+        if matcher == "exhaustive":
+            pycolmap.match_exhaustive(database, matching_options=matching, verification_options=verification)
+        elif matcher == "sequential":
+            pairing = pycolmap.SequentialPairingOptions()
+            pairing.num_threads = config.num_threads
+            pycolmap.match_sequential(
+                database, matching_options=matching, pairing_options=pairing, verification_options=verification
+            )
+        elif matcher == "vocabtree":
+            pairing = pycolmap.VocabTreePairingOptions()
+            pairing.num_threads = config.num_threads
+            if config.vocab_tree is not None:
+                pairing.vocab_tree_path = str(config.vocab_tree)
+            pycolmap.match_vocabtree(
+                database, matching_options=matching, pairing_options=pairing, verification_options=verification
+            )
+        else:
+            raise MvgnerfError(f"unknown matcher {matcher!r}")
+    except MvgnerfError:
+        raise
+    except Exception as exc:
+        hint = "pass --vocab-tree FILE or use --matcher exhaustive/sequential" if matcher == "vocabtree" else None
+        raise _colmap_error(f"{matcher} matching", exc, hint) from exc
+
+
+# --------------------------------------------------------------------------- mapping
+
+
+def incremental_options(config: SfmConfig) -> pycolmap.IncrementalPipelineOptions:
+    options = pycolmap.IncrementalPipelineOptions()
+    options.num_threads = config.num_threads
+    options.random_seed = config.seed
+    options.ba_refine_focal_length = config.refine_focal_length
+    options.ba_refine_extra_params = config.refine_extra_params
+    options.ba_refine_principal_point = False  # refined once at the end, see refine_principal_point()
+    return options
+
+
+def _global_options(config: SfmConfig) -> pycolmap.GlobalPipelineOptions:
+    options = pycolmap.GlobalPipelineOptions()
+    options.num_threads = config.num_threads
+    options.random_seed = config.seed
+    ba = options.mapper.bundle_adjustment
+    ba.refine_focal_length = config.refine_focal_length
+    ba.refine_extra_params = config.refine_extra_params
+    ba.refine_principal_point = False
+    # This pycolmap may be built without CUDA; asking for the GPU only logs a warning.
+    options.mapper.global_positioning.use_gpu = False
+    ba.ceres.use_gpu = False
+    return options
+
+
+def run_mapper(config: SfmConfig, database: Path, image_dir: Path, output: Path, num_images: int) -> dict:
+    """Map the matched images into ``output/0``, ``output/1``, ...; ``{index: Reconstruction}``."""
+    output.mkdir(parents=True, exist_ok=True)
+    try:
+        if config.mapper == "global":
+            return dict(pycolmap.global_mapping(database, image_dir, output, _global_options(config)))
+        with tqdm(total=num_images, desc="registering", unit="image", disable=None, leave=False) as bar:
+
+            def registered(count: int) -> None:
+                bar.update(min(count, num_images - bar.n))  # later models restart the count: cap it
+
+            return dict(
+                pycolmap.incremental_mapping(
+                    database,
+                    image_dir,
+                    output,
+                    incremental_options(config),
+                    initial_image_pair_callback=lambda: registered(2),
+                    next_image_callback=lambda: registered(1),
+                )
+            )
+    except Exception as exc:
+        raise _colmap_error(f"{config.mapper} mapping", exc) from exc
+
+
+def largest_model(models: dict) -> tuple[int | None, object | None]:
+    """The reconstruction with most registered images (mapping may split into several)."""
+    if not models:
+        return None, None
+    index = max(models, key=lambda k: (models[k].num_reg_images(), models[k].num_points3D()))
+    return index, models[index]
+
+
+def min_num_matches(config: SfmConfig) -> int:
+    """Verified matches COLMAP's mapper needs between two photos to use the pair."""
+    return int(incremental_options(config).min_num_matches)
+
+
+MAX_PRINCIPAL_POINT_SHIFT = 0.1  # of the longest image side; a larger shift is taken as drift
+
+
+def refine_principal_point(config: SfmConfig, reconstruction):
+    """One global bundle adjustment that also refines the principal point.
+
+    Mapping keeps the principal point at the image centre (COLMAP's default, stable
+    while few images are registered); once the model is complete, a real lens's
+    off-centre principal point is well determined by all views of a shared camera
+    and freeing it removes a constant rotation bias (benchmarks/RESULTS.md). Only for
+    a shared camera. Returns ``(reconstruction, status)``: the input unchanged when the
+    refinement is off, fails, or moves the principal point implausibly far
+    (:data:`MAX_PRINCIPAL_POINT_SHIFT`), with a warning.
+    """
+    if not config.refine_principal_point:
+        return reconstruction, "off"
+    if reconstruction.num_cameras() != 1:
+        return reconstruction, "skipped (one camera per photo)"
+    refined = pycolmap.Reconstruction(reconstruction)  # a copy: keep the input to fall back on
+    options = pycolmap.BundleAdjustmentOptions()
+    options.refine_focal_length = config.refine_focal_length
+    options.refine_extra_params = config.refine_extra_params
+    options.refine_principal_point = True
+    options.print_summary = False
+    ba_config = pycolmap.BundleAdjustmentConfig()
+    for image_id in refined.reg_image_ids():
+        ba_config.add_image(image_id)
+    ba_config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)  # as COLMAP's global BA
+    try:
+        # The adjuster object, not pycolmap.bundle_adjustment(), which resets glog to INFO.
+        summary = pycolmap.create_default_bundle_adjuster(options, ba_config, refined).solve()
+        failed = summary.termination_type == pycolmap.BundleAdjustmentTerminationType.FAILURE
+    except Exception as exc:  # pycolmap raises RuntimeError/ValueError with COLMAP's message
+        failed = str(exc) or True
+    cam = next(iter(refined.cameras.values()))
+    shift = math.hypot(cam.principal_point_x - cam.width / 2, cam.principal_point_y - cam.height / 2)
+    if failed or shift > MAX_PRINCIPAL_POINT_SHIFT * max(cam.width, cam.height):
+        why = f"bundle adjustment failed ({failed})" if failed else f"it moved {shift:.0f} px from the image centre"
+        print(f"warning: kept the principal point at the image centre: {why}", file=sys.stderr)
+        return reconstruction, f"rejected: {why}"
+    return refined, f"refined: {shift:.1f} px from the image centre"
+
+
+# --------------------------------------------------------------------------- undistortion
+
+
+def undistort(config: SfmConfig, model_dir: Path, image_dir: Path, output: Path) -> None:
+    """``images/``, ``sparse/`` (PINHOLE) and ``stereo/`` (with patch-match.cfg and
+    fusion.cfg) of COLMAP's undistorter in ``output``; drops its helper scripts."""
+    options = pycolmap.UndistortCameraOptions()
+    options.max_image_size = config.max_image_size
+    try:
+        pycolmap.undistort_images(
+            output,
+            model_dir,
+            image_dir,
+            output_type="COLMAP",
+            undistort_options=options,
+            num_threads=config.num_threads,
+        )
+    except Exception as exc:
+        raise _colmap_error("undistortion", exc) from exc
+    for script in output.glob("run-colmap-*.sh"):
+        script.unlink()
+
+
+# --------------------------------------------------------------------------- known poses
+
+
+def _set_known_cameras(database: Path, by_name: dict[str, View]):
+    """Give every database image its known pinhole camera; returns a pose-only
+    ``Reconstruction`` whose ids are the database's (COLMAP's triangulator needs that)."""
+    reconstruction = pycolmap.Reconstruction()
+    db = pycolmap.Database.open(database)
+    try:
+        for image in db.read_all_images():
+            view = by_name[image.name]
+            camera = view.camera.to_pycolmap(camera_id=image.camera_id)
+            camera.has_prior_focal_length = True  # calibrated: verify pairs with E, not F
+            db.update_camera(camera)
+            reconstruction.add_camera_with_trivial_rig(camera)
+            posed = pycolmap.Image(name=image.name, camera_id=image.camera_id, image_id=image.image_id)
+            reconstruction.add_image_with_trivial_frame(posed, pycolmap.Rigid3d(view.cam_from_world))
+    finally:
+        db.close()
+    return reconstruction
+
+
+def triangulate_known(config: SfmConfig, views: list[View], image_dir: Path, scratch: Path, matcher: str):
+    """Sparse points for fixed, known pinhole ``views`` of the images in ``image_dir``.
+
+    Features are extracted with one camera per image, the database cameras are then
+    replaced by the known ones (so geometric verification is calibrated), and
+    ``pycolmap.triangulate_points`` triangulates with every pose held constant.
+    Returns the triangulated ``Reconstruction`` (ids are the database's).
+    """
+    database = scratch / "database.db"
+    names = [v.name for v in views]
+    extract_features(config, database, image_dir, names, single_camera=False, camera_model="PINHOLE")
+    reconstruction = _set_known_cameras(database, {v.name: v for v in views})
+    match_features(config, database, matcher)
+    options = incremental_options(config)
+    out = scratch / "triangulated"
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+        return pycolmap.triangulate_points(reconstruction, database, image_dir, out, options=options)
+    except Exception as exc:
+        raise _colmap_error("triangulation", exc) from exc
+
+
+# --------------------------------------------------------------------------- reports
+
+
+def database_stats(database: Path) -> dict[str, dict]:
+    """Per image name: keypoints, verified pairs and the best pair's inlier count."""
+    db = pycolmap.Database.open(database)
+    try:
+        images = {im.image_id: im.name for im in db.read_all_images()}
+        empty = {"verified_pairs": 0, "best_inliers": 0, "best_partner": ""}
+        stats = {name: {"keypoints": db.num_keypoints_for_image(iid), **empty} for iid, name in images.items()}
+        pair_ids, inliers = db.read_two_view_geometry_num_inliers()
+    finally:
+        db.close()
+    for pair_id, n in zip(pair_ids, inliers, strict=True):
+        a, b = pycolmap.pair_id_to_image_pair(pair_id)
+        if n <= 0 or a not in images or b not in images:
+            continue
+        for me, other in ((a, b), (b, a)):
+            s = stats[images[me]]
+            s["verified_pairs"] += 1
+            if n > s["best_inliers"]:
+                s["best_inliers"], s["best_partner"] = int(n), images[other]
+    return stats
+
+
+def unregistered_reason(name: str, stats: dict[str, dict], other_models: dict[str, int], min_inliers: int) -> str:
+    """Why COLMAP left ``name`` out, as far as the database tells."""
+    s = stats.get(name)
+    if s is None:
+        return "COLMAP could not read the image"
+    if s["keypoints"] == 0:
+        return "no SIFT features (blank, blurred or textureless image)"
+    if s["verified_pairs"] == 0:
+        return f"{s['keypoints']} features but no geometrically verified match with any other photo (no overlap?)"
+    if name in other_models:
+        return f"registered only in a separate model of {other_models[name]} photos, not connected to the largest"
+    if s["best_inliers"] < min_inliers:
+        return f"too few verified matches (best: {s['best_inliers']} with {s['best_partner']})"
+    return (
+        f"matched ({s['verified_pairs']} verified pairs, best {s['best_inliers']} inliers with {s['best_partner']}) "
+        "but its pose could not be estimated from the 3-D points"
+    )
+
+
+def required_registered(config: SfmConfig, num_images: int) -> int:
+    """The fewest registered photos accepted (both thresholds of :class:`SfmConfig`)."""
+    return max(config.min_registered, math.ceil(config.min_registered_fraction * num_images - 1e-9))

@@ -1,0 +1,310 @@
+"""``mvgnerf sfm``: photos (or photos with known poses) to an undistorted COLMAP workspace.
+
+Estimated poses: SIFT extraction -> matching -> mapping (pycolmap) -> optional
+principal-point refinement -> undistortion to PINHOLE with COLMAP's undistorter.
+Known poses: the pose readers of :mod:`mvgnerf.data.readers` -> undistortion by
+:func:`mvgnerf.data.undistort.undistort_to_workspace` -> optional triangulation of
+sparse points with the poses held fixed.
+
+Where things are written: the whole workspace is built in a temporary folder beside
+``--output`` (``.NAME.XXXX.tmp``, same file system) and swapped in only when complete
+(:func:`mvgnerf.data.atomic.atomic_directory`), so a failure or an interruption leaves
+no half-written workspace and the previous one, if any, untouched. COLMAP's database
+and raw (distorted) models are scratch inside that folder and are deleted, unless
+``--keep-database`` keeps them as ``WS/sfm/``. Written::
+
+    images/          undistorted PINHOLE images (registered photos only)
+    sparse/          COLMAP model (cameras, images, points3D, rigs, frames; .bin)
+    stereo/          patch-match.cfg, fusion.cfg, empty depth_maps/ normal_maps/ ...
+    manifest.json    split (seeded 90/10 over registered names), normalisation, and
+                     stages.sfm: settings, timings, registration and bounds reports
+    sfm/             only with --keep-database: database.db, distorted/N (the mapper's raw
+                     models), model/ (the one undistorted: largest, principal point refined)
+"""
+
+from __future__ import annotations
+
+import contextlib
+import shutil
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+
+from mvgnerf.data.atomic import atomic_directory
+from mvgnerf.data.colmap import SparsePoints, points_from_reconstruction, write_model
+from mvgnerf.data.readers import PosedImages, detect_formats, read_poses
+from mvgnerf.data.split import make_split
+from mvgnerf.data.undistort import undistort_to_workspace
+from mvgnerf.data.workspace import Workspace
+from mvgnerf.errors import MvgnerfError
+from mvgnerf.sfm import colmap_steps as steps
+from mvgnerf.sfm.bounds import SceneBounds, estimate_bounds
+from mvgnerf.sfm.config import SfmConfig
+from mvgnerf.sfm.inputs import PhotoSet, check_output, read_photo_set
+
+SCRATCH = ".sfm-scratch"  # inside the temporary workspace; renamed to sfm/ by --keep-database
+KEPT = "sfm"
+
+
+class Progress:
+    """Numbered step lines with their wall time (kept in ``timings``)."""
+
+    def __init__(self, total: int) -> None:
+        self.total, self.index = total, 0
+        self.timings: dict[str, float] = {}
+
+    @contextlib.contextmanager
+    def step(self, name: str, what: str) -> Iterator[None]:
+        self.index += 1
+        print(f"[sfm {self.index}/{self.total}] {name}: {what}", flush=True)
+        start = time.perf_counter()
+        yield
+        self.timings[name] = round(time.perf_counter() - start, 3)
+        print(f"    {name} done in {self.timings[name]:.1f} s", flush=True)
+
+
+def _size_text(config: SfmConfig) -> str:
+    return "full size" if config.max_image_size <= 0 else f"longest side <= {config.max_image_size} px"
+
+
+# --------------------------------------------------------------------------- shared
+
+
+def write_stereo_configs(stereo: Path, names: list[str], num_sources: int = 20) -> None:
+    """``patch-match.cfg`` and ``fusion.cfg`` as COLMAP's undistorter writes them.
+
+    ``__auto__, N``: PatchMatch picks the N images sharing most sparse points.
+    """
+    for sub in ("depth_maps", "normal_maps", "consistency_graphs"):
+        (stereo / sub).mkdir(parents=True, exist_ok=True)
+    (stereo / "patch-match.cfg").write_text("".join(f"{n}\n__auto__, {num_sources}\n" for n in names))
+    (stereo / "fusion.cfg").write_text("".join(f"{n}\n" for n in names))
+
+
+def _bounds_and_split(ws: Workspace, config: SfmConfig, hint: dict | None = None) -> tuple[SceneBounds, object, int]:
+    views, points = ws.model()
+    bounds = estimate_bounds(views, points.xyz, hint, seed=config.seed)
+    split = make_split([v.name for v in views], config.test_fraction, config.seed)
+    ws.update(split=split.to_dict(), normalization=bounds.normalization.to_dict())
+    return bounds, split, len(points.xyz)
+
+
+def _camera_report(cameras: dict) -> list[dict]:
+    return [
+        {"model": c.model.name, "width": int(c.width), "height": int(c.height), "params": [float(p) for p in c.params]}
+        for c in cameras.values()
+    ]
+
+
+def _finish(ws: Workspace, config: SfmConfig, start: float, progress: Progress, outputs: dict, **extra) -> None:
+    ws.record_stage("sfm", config.to_dict(), outputs, time.perf_counter() - start, timings=progress.timings, **extra)
+
+
+# --------------------------------------------------------------------------- estimate
+
+
+def _registration_report(photos: PhotoSet, models: dict, best: int | None, database: Path, config: SfmConfig) -> dict:
+    """Which photos registered, and why the others did not (from COLMAP's database)."""
+    rec = models[best] if best is not None else None
+    registered = sorted(im.name for im in rec.images.values() if im.has_pose) if rec is not None else []
+    elsewhere = {}
+    for k, other in models.items():
+        if k != best:
+            for im in other.images.values():
+                if im.has_pose:
+                    elsewhere[im.name] = other.num_reg_images()
+    stats = steps.database_stats(database)
+    min_inliers = steps.min_num_matches(config)
+    done = set(registered)
+    missing = [n for n in photos.names if n not in done]
+    return {
+        "photos": len(photos.names) + len(photos.skipped),
+        "readable": len(photos.names),
+        "skipped_unreadable": photos.skipped,
+        "registered": len(registered),
+        "required": steps.required_registered(config, len(photos.names)),
+        "unregistered": {n: steps.unregistered_reason(n, stats, elsewhere, min_inliers) for n in missing},
+        "models": sorted((m.num_reg_images() for m in models.values()), reverse=True),
+        "num_points3D": rec.num_points3D() if rec is not None else 0,
+        "mean_reprojection_error_px": float(rec.compute_mean_reprojection_error()) if rec is not None else None,
+        "mean_track_length": float(rec.compute_mean_track_length()) if rec is not None else None,
+        "median_keypoints": float(np.median([s["keypoints"] for s in stats.values()])) if stats else 0.0,
+    }
+
+
+def _check_registration(report: dict, folder: Path) -> None:
+    unregistered = report["unregistered"]
+    for name, why in list(unregistered.items())[:20]:
+        print(f"warning: {name} was not registered: {why}", file=sys.stderr)
+    if len(unregistered) > 20:
+        print(f"warning: ... and {len(unregistered) - 20} more photos were not registered", file=sys.stderr)
+    if report["registered"] >= report["required"]:
+        return
+    reasons = "; ".join(f"{n}: {w}" for n, w in list(unregistered.items())[:3])
+    raise MvgnerfError(
+        f"only {report['registered']} of {report['readable']} photos in {folder} could be registered "
+        f"(at least {report['required']} needed). {reasons}",
+        hint="the photos must overlap (each scene point in 3+ photos, ~60-80% overlap between neighbours) and "
+        "show textured, static surfaces; try a larger --max-image-size, --mapper global, or lower "
+        "--min-registered-fraction to accept a partial model",
+    )
+
+
+def build_estimated(config: SfmConfig) -> Workspace:
+    """Run SfM on the photos of ``config.images`` and write the workspace."""
+    start = time.perf_counter()
+    photos = read_photo_set(config.images)
+    check_output(config.output, config.overwrite, [photos.folder])
+    n = len(photos.names)
+    single = config.single_camera and photos.uniform_size
+    if config.single_camera and not single:
+        print("warning: the photos differ in size: estimating one camera per photo", file=sys.stderr)
+    matcher = steps.resolve_matcher(config, n)
+    progress = Progress(4)
+    with atomic_directory(config.output) as tmp:
+        scratch = tmp / SCRATCH
+        scratch.mkdir()
+        database = scratch / "database.db"
+        with progress.step("features", f"SIFT on {n} photos from {photos.folder} ({_size_text(config)})"):
+            steps.extract_features(config, database, photos.folder, photos.names, single)
+        with progress.step("matching", f"{matcher} matching"):
+            steps.match_features(config, database, matcher)
+        with progress.step("mapping", f"{config.mapper} mapping"):
+            models = steps.run_mapper(config, database, photos.folder, scratch / "distorted", n)
+            best, rec = steps.largest_model(models)
+            report = _registration_report(photos, models, best, database, config)
+            _check_registration(report, photos.folder)
+            rec, principal_point = steps.refine_principal_point(config, rec)
+            model_dir = scratch / "model"
+            model_dir.mkdir()
+            rec.write(str(model_dir))
+            report["principal_point"] = principal_point
+            report["cameras"] = _camera_report(rec.cameras)
+            report["mean_reprojection_error_px"] = float(rec.compute_mean_reprojection_error())  # after refinement
+            print(f"    registered {report['registered']}/{report['readable']} photos, {rec.num_points3D()} points, "
+                  f"mean reprojection error {report['mean_reprojection_error_px']:.2f} px", flush=True)
+        with progress.step("undistortion", f"to PINHOLE ({_size_text(config)})"):
+            steps.undistort(config, model_dir, photos.folder, tmp)
+        ws = Workspace(tmp)
+        bounds, split, num_points = _bounds_and_split(ws, config)
+        outputs = {"images": "images", "sparse": "sparse", "stereo": "stereo"}
+        if config.keep_database:
+            shutil.move(str(scratch), str(tmp / KEPT))
+            outputs |= {"database": f"{KEPT}/database.db", "raw_models": f"{KEPT}/distorted", "model": f"{KEPT}/model"}
+        else:
+            shutil.rmtree(scratch)
+        counts = {"views": report["registered"], "points": num_points}
+        _finish(ws, config, start, progress, outputs, poses="estimated", matcher=matcher,
+                registration=report, bounds=bounds.to_dict(), counts=counts)
+    _summary(Workspace(config.output), split, bounds)
+    return Workspace(config.output)
+
+
+# --------------------------------------------------------------------------- known poses
+
+
+def _undistort_known(posed: PosedImages, root: Path, config: SfmConfig) -> list:
+    return undistort_to_workspace(posed, root, None if config.max_image_size <= 0 else config.max_image_size)
+
+
+def _has_points(points: SparsePoints | None) -> bool:
+    return points is not None and len(points.xyz) > 0
+
+
+def build_known(config: SfmConfig) -> Workspace:
+    """Import the poses found in ``config.images`` and write the same workspace."""
+    start = time.perf_counter()
+    posed = read_poses(config.images)
+    check_output(config.output, config.overwrite, sorted({p.parent for p in posed.image_paths.values()}))
+    triangulate = config.triangulate and not _has_points(posed.points)
+    progress = Progress(2 if triangulate else 1)
+    with atomic_directory(config.output) as tmp:
+        ws = Workspace(tmp)
+        with progress.step("import", f"{len(posed.views)} posed photos ({posed.format}), undistorted to PINHOLE"):
+            views = _undistort_known(posed, tmp, config)
+        report: dict = {"photos": len(posed.views), "registered": len(views), "format": posed.format}
+        if triangulate:
+            with progress.step("triangulation", "SIFT + matching + triangulation with the poses held fixed"):
+                scratch = tmp / SCRATCH
+                scratch.mkdir()
+                matcher = steps.resolve_matcher(config, len(views))
+                rec = steps.triangulate_known(config, views, ws.images_dir, scratch, matcher)
+                points = points_from_reconstruction(rec, views)
+                write_model(ws.sparse_dir, views, points)
+                report["triangulated_points"] = len(points.xyz)
+                report["mean_reprojection_error_px"] = float(rec.compute_mean_reprojection_error())
+                print(f"    {len(points.xyz)} points", flush=True)
+                if config.keep_database:
+                    shutil.move(str(scratch), str(tmp / KEPT))
+                else:
+                    shutil.rmtree(scratch)
+        write_stereo_configs(ws.stereo_dir, [v.name for v in views])
+        bounds, split, num_points = _bounds_and_split(ws, config, posed.normalization)
+        if num_points == 0:
+            print("warning: the workspace has no sparse points; --triangulate adds them (view selection, bounds)",
+                  file=sys.stderr)
+        outputs = {"images": "images", "sparse": "sparse", "stereo": "stereo"}
+        if triangulate and config.keep_database:
+            outputs["database"] = f"{KEPT}/database.db"
+        _finish(ws, config, start, progress, outputs, poses=f"known ({posed.format})", source=str(config.images),
+                registration=report, bounds=bounds.to_dict(), counts={"views": len(views), "points": num_points})
+    _summary(Workspace(config.output), split, bounds)
+    return Workspace(config.output)
+
+
+# --------------------------------------------------------------------------- entry point
+
+
+def resolve_poses(config: SfmConfig) -> str:
+    """'known' or 'estimate' for ``--poses``."""
+    if config.poses != "auto":
+        return config.poses
+    folder = Path(config.images)
+    if folder.is_file():
+        return "known"
+    return "known" if folder.is_dir() and detect_formats(folder) else "estimate"
+
+
+def _summary(ws: Workspace, split, bounds: SceneBounds) -> None:
+    entry = ws.stage("sfm")
+    size = bounds.normalization.box_max - bounds.normalization.box_min
+    print(
+        f"wrote {ws.root}: {entry['counts']['views']} views ({len(split.train)} train / {len(split.test)} test), "
+        f"{entry['counts']['points']} sparse points, {bounds.capture}-centred box "
+        f"{' x '.join(f'{s:.3g}' for s in size)}, in {entry['seconds']:.1f} s"
+    )
+
+
+def check_settings(config: SfmConfig) -> None:
+    """Settings errors, raised before any work."""
+    if not 0.0 <= config.test_fraction < 1.0:
+        raise MvgnerfError(f"--test-fraction must be in [0, 1), got {config.test_fraction}")
+    if not 0.0 <= config.min_registered_fraction <= 1.0:
+        raise MvgnerfError(f"--min-registered-fraction must be in [0, 1], got {config.min_registered_fraction}")
+    tree = config.vocab_tree
+    if (config.matcher == "vocabtree" and tree is None) or (tree is not None and not Path(tree).is_file()):
+        # Without a file pycolmap downloads one, and aborts the whole process when it cannot.
+        missing = f" ({tree} does not exist)" if tree else ""
+        raise MvgnerfError(
+            f"--matcher vocabtree needs --vocab-tree FILE{missing}",
+            hint="get a COLMAP vocabulary tree (vocab_tree_faiss_flickr100K_words*.bin) or use --matcher exhaustive",
+        )
+    if config.min_registered < 1:
+        raise MvgnerfError(f"--min-registered must be at least 1, got {config.min_registered}")
+
+
+def run_sfm(config: SfmConfig) -> int:
+    """The ``mvgnerf sfm`` command; returns the exit status."""
+    check_settings(config)
+    mode = resolve_poses(config)
+    steps.seed_colmap(config.seed)
+    with steps.colmap_logging(config.verbose):
+        if mode == "known":
+            build_known(config)
+        else:
+            build_estimated(config)
+    return 0
+
