@@ -44,7 +44,7 @@ def test_every_subcommand_has_help(name, capsys):
 
 
 def test_unbuilt_stage_says_so_and_fails():
-    unbuilt = [n for n, c in COMMANDS.items() if c.target is None]
+    unbuilt = [n for n, c in COMMANDS.items() if c.target is None and not c.subcommands]
     if not unbuilt:
         pytest.skip("every stage is built")
     out = mvgnerf(unbuilt[0], "ws")

@@ -38,8 +38,7 @@ COMMANDS: dict[str, Command] = {
     ),
     "mvs": Command(
         "PatchMatch multi-view stereo: per-image depth and normal maps in stereo/.",
-        None,
-        "Computes COLMAP-format depth and normal maps for every training image.",
+        "mvgnerf.mvs:MvsConfig:run_mvs",
     ),
     "confidence": Command(
         "Per-pixel confidence of the MVS depth from forward-backward reprojection error.",
@@ -47,13 +46,11 @@ COMMANDS: dict[str, Command] = {
     ),
     "train": Command(
         "Train a NeRF (nerf, nerf-depth or mvg-nerf) on the training split.",
-        None,
-        "Trains the vanilla or fast radiance field with the MVG-NeRF loss.",
+        "mvgnerf.nerf:TrainConfig:run_train",
     ),
     "render": Command(
         "Render test views or a camera path from a trained NeRF: rgb, depth and normal.",
-        None,
-        "Writes PNGs of colour, depth and normals, and depth maps in COLMAP's array format.",
+        "mvgnerf.nerf:RenderConfig:run_render",
     ),
     "mesh": Command(
         "Marching cubes on the trained density field, written as PLY in world units.",
@@ -73,8 +70,7 @@ COMMANDS: dict[str, Command] = {
             ),
             "render": Command(
         "Render test views or a camera path from a trained NeRF: rgb, depth and normal.",
-        None,
-        "Writes PNGs of colour, depth and normals, and depth maps in COLMAP's array format.",
+        "mvgnerf.nerf:RenderConfig:run_render",
     ),
     "mesh": Command(
                 "A mesh against ground-truth points or a mesh (Chamfer, accuracy, completeness, F-score).",

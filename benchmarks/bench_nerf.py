@@ -1,0 +1,303 @@
+"""The NeRF stage: training throughput, time to quality, and whether geometry supervision works.
+
+Modes (``--mode``):
+
+* ``throughput``: rays/s and samples/s of full training steps (sampling, field forward
+  + backward, volume rendering, loss, Adam) for both fields, after a warm-up; peak
+  memory (max RSS of a child process per field).
+* ``quality``: mvg-nerf with the fast field for ``--minutes`` (30 for the reference)
+  and for ``--short-minutes`` (5); test PSNR of each at the end, on all test views.
+* ``geometry``: nerf, nerf-depth, mvg-nerf (and mvg-nerf without MVS-guided sampling)
+  for ``--minutes`` each; depth and normal error of the rendered test views against
+  the exact ground truth, and PSNR.
+
+Until the MVS stage exists, the priors are **the scene's exact ground-truth maps,
+corrupted by a synthetic error model** (:func:`write_corrupted_gt_priors`); every table
+says so. They are not MVS results.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import record, table  # noqa: E402
+
+CLOCK = "process"  # budgets in CPU time of the (single-threaded) training process: the machine is shared
+PRIOR_LABEL = (
+    "**Priors: the synthetic scene's exact GT depth/normal maps CORRUPTED by a synthetic error model "
+    "(holes on textureless/shiny/thin objects and at random, 1% depth noise, 8° normal noise, 4% outliers, "
+    "confidence from the simulated error with 10% confidently-wrong outliers) -- NOT MVS results.**"
+)
+
+
+# ------------------------------------------------------------------- priors
+
+
+def write_corrupted_gt_priors(ws_root: Path, seed: int = 0) -> dict:
+    """Write stereo/{depth,normal,confidence}_maps from gt/ with realistic MVS-like errors.
+
+    Per view: holes (75% of pixels of textureless, shiny and thin objects in random
+    blobs, 8% elsewhere), multiplicative depth noise N(0, 1%), normals rotated by
+    N(0, 8°), 4% outliers (depth x U(0.7, 1.3), random camera-facing normal).
+    Confidence ``c = exp(-(e / 0.02)^2) U(0.85, 1)`` from the relative depth error
+    ``e`` seen through estimator noise; 10% of outliers get c ~ U(0.5, 1).
+    """
+    from mvgnerf.data.arrays import read_array, write_array
+    from PIL import Image
+
+    rng = np.random.default_rng(seed)
+    manifest = json.loads((ws_root / "manifest.json").read_text())
+    objects = manifest.get("scene", {}).get("objects", {})
+    hard = [int(i) for i, o in objects.items() if {"textureless", "shiny", "thin"} & set(o["tags"])]
+    stats = {"pixels": 0, "kept": 0, "outliers": 0}
+    for path in sorted((ws_root / "gt" / "depth_maps").glob("*.bin")):
+        name = path.name[: -len(".bin")]
+        depth = read_array(path).astype(np.float64)
+        normal = read_array(ws_root / "gt" / "normal_maps" / path.name).astype(np.float64)
+        ids = np.asarray(Image.open(ws_root / "gt" / "object_ids" / f"{Path(name).stem}.png"))
+        h, w = depth.shape
+        valid = depth > 0
+        # blob-shaped holes: threshold a smoothed noise field
+        noise = rng.standard_normal((h // 8 + 2, w // 8 + 2))
+        blob = np.kron(noise, np.ones((8, 8)))[:h, :w]
+        hole_hard = np.isin(ids, hard) & (blob < 0.67)  # ~75%
+        hole_rand = rng.random((h, w)) < 0.08
+        keep = valid & ~hole_hard & ~hole_rand
+        rel = rng.normal(0.0, 0.01, (h, w))
+        outlier = keep & (rng.random((h, w)) < 0.04)
+        rel[outlier] = rng.uniform(-0.3, 0.3, outlier.sum())
+        d_out = np.where(keep, depth * (1.0 + rel), 0.0)
+        # normals: small random rotation (Rodrigues), outliers random facing the camera
+        axis = rng.standard_normal((h, w, 3))
+        axis /= np.linalg.norm(axis, axis=-1, keepdims=True)
+        ang = np.radians(rng.normal(0.0, 8.0, (h, w)))[..., None]
+        n = normal * np.cos(ang) + np.cross(axis, normal) * np.sin(ang) + axis * (axis * normal).sum(-1, keepdims=True) * (1 - np.cos(ang))
+        rnd = rng.standard_normal((h, w, 3))
+        rnd /= np.linalg.norm(rnd, axis=-1, keepdims=True)
+        rnd[..., 2] = -np.abs(rnd[..., 2])  # face the camera (z towards it)
+        n = np.where(outlier[..., None], rnd, n)
+        n = np.where(keep[..., None], n / np.linalg.norm(n, axis=-1, keepdims=True).clip(1e-9), 0.0)
+        e_seen = np.abs(rel) + np.abs(rng.normal(0.0, 0.005, (h, w)))
+        conf = np.exp(-((e_seen / 0.02) ** 2)) * rng.uniform(0.85, 1.0, (h, w))
+        fooled = outlier & (rng.random((h, w)) < 0.1)
+        conf[fooled] = rng.uniform(0.5, 1.0, fooled.sum())
+        conf = np.where(keep, conf, 0.0)
+        write_array(ws_root / "stereo" / "depth_maps" / f"{name}.geometric.bin", d_out)
+        write_array(ws_root / "stereo" / "normal_maps" / f"{name}.geometric.bin", n)
+        write_array(ws_root / "stereo" / "confidence_maps" / f"{name}.bin", conf)
+        stats["pixels"] += int(valid.sum())
+        stats["kept"] += int(keep.sum())
+        stats["outliers"] += int(outlier.sum())
+    return stats
+
+
+def ensure_scene(ws_root: Path, seed: int = 0) -> dict:
+    from mvgnerf.scenes.synthetic import SceneConfig, generate_scene
+
+    if not (ws_root / "manifest.json").exists():
+        generate_scene(SceneConfig(output=ws_root))
+    return write_corrupted_gt_priors(ws_root, seed)
+
+
+# ------------------------------------------------------------------ metrics
+
+
+def evaluate_run(ws_root: Path, run: str, downscale: int = 2) -> dict:
+    """PSNR, depth and normal errors of the rendered test views against ground truth
+    (on pixels where the GT has a surface), at 1/``downscale`` resolution: the image
+    box-filtered, depth and normals of the GT sampled at the low-res pixel centres."""
+    import torch
+
+    from mvgnerf.data.arrays import read_array
+    from mvgnerf.data.workspace import Workspace
+    from mvgnerf.nerf.checkpoint import load_model
+    from mvgnerf.nerf.data import view_rays
+    from mvgnerf.nerf.render import render_view
+
+    ws = Workspace(ws_root)
+    model, state = load_model(ws_root / "nerf" / run)
+    from mvgnerf.data.normalization import Normalization
+
+    norm = Normalization.from_dict(state["normalization"])
+    views = {v.name: v for v in ws.views()}
+    psnrs, d_abs, d_rel, n_ang = [], [], [], []
+    from mvgnerf.nerf.data import resize_view
+
+    for name in ws.split().test:
+        vr = resize_view(view_rays(views[name], norm, True, ws), downscale)
+        res = render_view(model, vr, torch.device("cpu"))
+        psnrs.append(-10 * np.log10(np.mean((res["rgb"] - vr.rgb.numpy()) ** 2)))
+        # the low-res pixel (i, j) has its centre at full-res ((i + 0.5) f - 0.5): for even f
+        # that falls between pixels, so take the nearest full-res pixel (f // 2 offset)
+        off = downscale // 2
+        gt_d = read_array(ws.gt_dir / "depth_maps" / f"{name}.bin")[off::downscale, off::downscale][: vr.height, : vr.width]
+        gt_n = read_array(ws.gt_dir / "normal_maps" / f"{name}.bin")[off::downscale, off::downscale][: vr.height, : vr.width]
+        m = gt_d > 0
+        depth_world = res["depth"] / norm.scale
+        d_abs.append(np.abs(depth_world[m] - gt_d[m]))
+        d_rel.append(np.abs(depth_world[m] - gt_d[m]) / gt_d[m])
+        cos = np.clip((res["normal"][m] * gt_n[m]).sum(-1), -1, 1)
+        n_ang.append(np.degrees(np.arccos(cos)))
+    d_abs, d_rel, n_ang = (np.concatenate(a) for a in (d_abs, d_rel, n_ang))
+    return {
+        "psnr": float(np.mean(psnrs)),
+        "depth_mae": float(d_abs.mean()),
+        "depth_rel_median": float(np.median(d_rel)),
+        "depth_within_1pct": float((d_rel < 0.01).mean()),
+        "normal_mean_deg": float(n_ang.mean()),
+        "normal_median_deg": float(np.median(n_ang)),
+        "normal_within_10deg": float((n_ang < 10).mean()),
+        "steps": int(state["step"]),
+        "train_minutes": float(state["elapsed"]) / 60,
+    }
+
+
+def train(ws_root: Path, run: str, minutes: float, threads: int, **kw) -> None:
+    from mvgnerf.nerf import TrainConfig, run_train
+
+    cfg = TrainConfig(ws_root, run_name=run, max_minutes=minutes, steps=10**7, eval_every=kw.pop("eval_every", 400),
+                      eval_downscale=4, overwrite=True, progress=False, threads=threads, clock=CLOCK, **kw)
+    run_train(cfg)
+
+
+# ------------------------------------------------------------------- modes
+
+
+def throughput_child(ws_root: Path, field: str, method: str, warmup: int, steps: int, threads_list: list[int]) -> list[dict]:
+    """Warm up once (1 thread), then time ``steps`` steps per thread count: wall time
+    and process CPU time (the machine is shared: CPU time is what this process got)."""
+    import torch
+
+    from mvgnerf.nerf.train import TrainConfig, _Run
+
+    cfg = TrainConfig(ws_root, method=method, field=field, run_name=f"bench-{field}", overwrite=True, progress=False,
+                      threads=1, batch_rays=256 if field == "vanilla" else 4096)
+    run = _Run(cfg)
+    run.prepare()
+    for _ in range(warmup):
+        run.train_step()
+        run.step += 1
+    out = []
+    for threads in threads_list:
+        torch.set_num_threads(threads)
+        run.train_step()  # settle the thread pool
+        run.step += 1
+        rays = samples = 0
+        t0, c0 = time.perf_counter(), time.process_time()
+        for _ in range(steps):
+            r = run.train_step()
+            run.step += 1
+            rays += r["rays"]
+            samples += r["samples"]
+        dt, dc = time.perf_counter() - t0, time.process_time() - c0
+        out.append({"field": field, "method": method, "threads": threads, "rays_per_s": rays / dt,
+                    "samples_per_s": samples / dt, "rays_per_cpu_s": rays / dc, "samples_per_cpu_s": samples / dc,
+                    "cpu_share": dc / dt, "samples_per_ray": samples / max(rays, 1), "step_s": dt / steps,
+                    "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+                    "load": os.getloadavg()[0], "after_steps": run.step})
+    return out
+
+
+def mode_throughput(args) -> None:
+    rows = []
+    for field, warmup, steps in (("fast", args.warmup, args.steps), ("vanilla", 1, 2)):
+        cmd = [sys.executable, __file__, "--mode", "_child", "--ws", str(args.ws), "--field", field,
+               "--warmup", str(warmup), "--steps", str(steps), "--threads-list", *map(str, args.threads_list)]
+        out = subprocess.run(cmd, capture_output=True, text=True)
+        if out.returncode != 0:
+            print(out.stderr[-3000:], file=sys.stderr)
+            continue
+        for r in json.loads(out.stdout.strip().splitlines()[-1]):
+            rows.append([field, r["threads"], round(r["rays_per_s"]), round(r["samples_per_s"]),
+                         round(r["rays_per_cpu_s"]), round(r["samples_per_cpu_s"]), round(r["cpu_share"], 2),
+                         round(r["samples_per_ray"], 1), round(r["step_s"], 3), round(r["peak_rss_mib"]),
+                         round(r["load"], 1), r["after_steps"]])
+    body = (
+        table(["field", "threads", "rays/s (wall)", "samples/s (wall)", "rays per CPU-s", "samples per CPU-s",
+               "CPU share", "samples/ray", "s/step (wall)", "peak RSS MiB", "load", "step"], rows)
+        + f"\n\nFull mvg-nerf training steps (ray batch, occupancy-filtered sampling with early stop, MVS-guided "
+        f"samples, field forward + backward, volume rendering, loss with finite-difference normals, Adam) on the "
+        f"object scene 320x240 after {args.warmup} warm-up steps (fast; vanilla: 1, 256 rays/step). samples/s counts "
+        f"field samples evaluated with gradients (not the density-only early-stop pass nor the normal offsets). "
+        f"'CPU share' = process CPU time / wall time: below the thread count, other jobs held the cores. {PRIOR_LABEL}"
+    )
+    record("NeRF training throughput", body)
+
+
+def mode_quality(args) -> None:
+    """One long run; its periodic test PSNR (2 test views at 1/4 resolution) against
+    training time, and the full evaluation at the end."""
+    run = f"ttq-{args.minutes:g}min"
+    train(args.ws, run, args.minutes, args.threads, eval_every=args.eval_every)
+    final = evaluate_run(args.ws, run)
+    log = [json.loads(line) for line in (args.ws / "nerf" / run / "log.jsonl").read_text().splitlines()]
+    evals = [e for e in log if "test_psnr" in e]
+    best_end = evals[-1]["test_psnr"]
+    rows = [[e["step"], round(e["time"] / 60, 2), round(e["test_psnr"], 2), round(best_end - e["test_psnr"], 2)] for e in evals]
+    within = [e for e in evals if best_end - e["test_psnr"] <= 1.0]
+    first = f"{within[0]['time'] / 60:.2f} min (step {within[0]['step']})" if within else "never"
+    body = (table(["step", "train min", "test PSNR (2 views, 1/4 res)", "gap to end (dB)"], rows)
+            + f"\n\nmvg-nerf, fast field, object scene 320x240, {args.threads} thread(s), budget {args.minutes:g} min of "
+            f"{CLOCK} time (lr schedule over the budget). Within 1 dB of the end-of-run PSNR first at {first}. "
+            f"Final evaluation on all test views at full resolution: PSNR {final['psnr']:.2f} dB, depth MAE "
+            f"{final['depth_mae']:.4f}, normal error {final['normal_mean_deg']:.1f} deg, {final['steps']} steps. {PRIOR_LABEL}")
+    record("NeRF time to quality", body)
+
+
+def mode_geometry(args) -> None:
+    runs = [("nerf", {}), ("nerf-depth", {}), ("mvg-nerf", {}), ("mvg-nerf-noguided", {"guided_sampling": False})]
+    runs = [r for r in runs if r[0] in args.methods]
+    rows, results = [], {}
+    for name, extra in runs:
+        method = "mvg-nerf" if name.startswith("mvg-nerf") else name
+        train(args.ws, f"geom-{name}", args.minutes, args.threads, method=method, **extra)
+        r = evaluate_run(args.ws, f"geom-{name}")
+        results[name] = r
+        rows.append([name, r["steps"], round(r["psnr"], 2), round(r["depth_mae"], 4), round(r["depth_rel_median"], 4),
+                     round(r["depth_within_1pct"], 3), round(r["normal_mean_deg"], 1), round(r["normal_median_deg"], 1),
+                     round(r["normal_within_10deg"], 3)])
+    body = (table(["method", "steps", "test PSNR", "depth MAE (world)", "depth rel. median", "depth <1%",
+                   "normal mean deg", "normal median deg", "normal <10deg"], rows)
+            + f"\n\nFast field, {args.minutes:g} min ({CLOCK} time) of training each, {args.threads} thread(s), object scene 320x240 "
+            f"(27 train / 3 test views); errors on the test views' GT surface pixels, rendered at 1/2 resolution "
+            f"(160x120; GT depth/normals at the nearest full-res pixel, half a full-res pixel off the low-res centre; "
+            f"depth normalised by opacity). "
+            f"{PRIOR_LABEL}")
+    record("NeRF geometry supervision (corrupted GT priors, not MVS)", body)
+    (args.ws / "geometry_results.json").write_text(json.dumps(results, indent=2))
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--mode", choices=["throughput", "quality", "geometry", "_child"], required=True)
+    p.add_argument("--ws", type=Path, default=Path("/tmp/nerf_bench_ws"), help="workspace (created if missing)")
+    p.add_argument("--minutes", type=float, default=30.0)
+    p.add_argument("--short-minutes", type=float, default=5.0)
+    p.add_argument("--threads", type=int, default=0)
+    p.add_argument("--threads-list", type=int, nargs="+", default=[1, 2])
+    p.add_argument("--methods", nargs="+", default=["nerf", "nerf-depth", "mvg-nerf", "mvg-nerf-noguided"])
+    p.add_argument("--field", default="fast")
+    p.add_argument("--warmup", type=int, default=150)
+    p.add_argument("--steps", type=int, default=15)
+    p.add_argument("--eval-every", type=int, default=150)
+    args = p.parse_args()
+    if args.mode == "_child":
+        print(json.dumps(throughput_child(args.ws, args.field, "mvg-nerf", args.warmup, args.steps, args.threads_list)))
+        return
+    stats = ensure_scene(args.ws)
+    print(f"priors: kept {stats['kept']} of {stats['pixels']} surface pixels, {stats['outliers']} outliers", flush=True)
+    {"throughput": mode_throughput, "quality": mode_quality, "geometry": mode_geometry}[args.mode](args)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,103 @@
+"""Loading one reference image and its sources from a workspace onto a torch device.
+
+Map files follow COLMAP: ``stereo/depth_maps/NAME.KIND.bin`` and
+``stereo/normal_maps/NAME.KIND.bin`` with ``NAME`` the image file name including its
+extension and ``KIND`` ``photometric`` or ``geometric``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from mvgnerf.data.arrays import read_array
+from mvgnerf.data.camera import View
+from mvgnerf.data.images import read_image
+from mvgnerf.data.workspace import Workspace
+from mvgnerf.errors import MvgnerfError
+from mvgnerf.mvs.cost import pad_sources
+from mvgnerf.mvs.geometry import src_from_ref
+from mvgnerf.mvs.patchmatch import ViewSet
+
+KINDS = ("photometric", "geometric")
+
+
+def resolve_device(name: str) -> torch.device:
+    """``auto``: CUDA when available, else CPU; otherwise the named torch device."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        device = torch.device(name)
+    except RuntimeError as exc:
+        raise MvgnerfError(f"unknown torch device '{name}'", hint="use auto, cpu, cuda or cuda:N") from exc
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise MvgnerfError("--device cuda was asked for but torch sees no CUDA device", hint="use --device cpu")
+    return device
+
+
+def depth_path(ws: Workspace, name: str, kind: str) -> Path:
+    return ws.stereo_dir / "depth_maps" / f"{name}.{kind}.bin"
+
+
+def normal_path(ws: Workspace, name: str, kind: str) -> Path:
+    return ws.stereo_dir / "normal_maps" / f"{name}.{kind}.bin"
+
+
+def gray(rgb: np.ndarray) -> np.ndarray:
+    """Rec. 601 luma ``[H, W]`` of an RGB image ``[H, W, 3]`` in ``[0, 1]``."""
+    return (rgb[..., 0] * 0.299 + rgb[..., 1] * 0.587 + rgb[..., 2] * 0.114).astype(np.float32)
+
+
+def load_gray(ws: Workspace, view: View) -> np.ndarray:
+    """The view's image as grey ``[H, W]``, checked against its camera size."""
+    img = read_image(ws.images_dir / view.name)
+    if img.shape[:2] != (view.camera.height, view.camera.width):
+        raise MvgnerfError(
+            f"images/{view.name} is {img.shape[1]}x{img.shape[0]} but its camera is "
+            f"{view.camera.width}x{view.camera.height}",
+            hint="the images and sparse/ do not belong together; re-run `mvgnerf sfm`",
+        )
+    return gray(img)
+
+
+def check_pinhole(view: View) -> None:
+    if not view.camera.is_pinhole:
+        raise MvgnerfError(
+            f"camera of {view.name} has distortion or skew; MVS needs undistorted PINHOLE images",
+            hint="run `mvgnerf sfm`, which undistorts the images into the workspace",
+        )
+
+
+def load_viewset(
+    ws: Workspace,
+    ref: View,
+    sources: list[View],
+    depth_range: tuple[float, float],
+    device: torch.device,
+    source_depth_kind: str | None = None,
+) -> ViewSet:
+    """Grey images, intrinsics and relative poses (plus the sources' depth maps of
+    ``source_depth_kind`` for the geometric pass; a missing map counts as empty)."""
+    for v in (ref, *sources):
+        check_pinhole(v)
+    f32 = torch.float32
+    ref_gray = torch.from_numpy(load_gray(ws, ref)).to(device)
+    src, sizes = pad_sources([torch.from_numpy(load_gray(ws, s)).to(device) for s in sources])
+    K_src = torch.tensor(np.stack([s.camera.K for s in sources]), dtype=f32, device=device)
+    T = torch.tensor(np.stack([src_from_ref(ref, s) for s in sources]), dtype=f32, device=device)
+    src_depth = None
+    if source_depth_kind is not None:
+        maps = []
+        for s in sources:
+            p = depth_path(ws, s.name, source_depth_kind)
+            d = read_array(p) if p.exists() else np.zeros((s.camera.height, s.camera.width), np.float32)
+            if d.shape != (s.camera.height, s.camera.width):
+                raise MvgnerfError(f"{p} is {d.shape[1]}x{d.shape[0]}, its image {s.camera.width}x{s.camera.height}")
+            maps.append(torch.from_numpy(np.ascontiguousarray(d)).to(device))
+        src_depth, _ = pad_sources(maps)
+    return ViewSet(
+        ref_gray, torch.tensor(ref.camera.K, dtype=f32, device=device), src, sizes.to(device), K_src, T,
+        (float(depth_range[0]), float(depth_range[1])), src_depth,
+    )

@@ -1,0 +1,379 @@
+"""``mvgnerf mvs``: depth and normal maps for every training image, in COLMAP's layout.
+
+Written (``NAME`` is the image file name with its extension, as COLMAP names maps)::
+
+    stereo/patch-match.cfg                      reference, then its sources (comma-separated)
+    stereo/fusion.cfg                           the training images, one per line
+    stereo/depth_maps/NAME.photometric.bin      z-depth (COLMAP array), 0 = no estimate
+    stereo/normal_maps/NAME.photometric.bin     camera-frame unit normals facing the camera
+    stereo/depth_maps/NAME.geometric.bin        the same after the geometric pass (filtered)
+    stereo/normal_maps/NAME.geometric.bin
+    stereo/previews/NAME.png                    with --previews: image | depth | normal
+    stereo/fused.ply                            with --fuse (or :func:`fuse`)
+    manifest.json  stages.mvs                   settings, timings, per-image statistics
+
+Both kinds of map are filtered (pixels without enough support have depth 0 and normal
+0); the geometric pass starts from the photometric maps (new random planes where they
+are empty) and checks against the sources' photometric maps. Keeping the photometric
+maps filtered in every mode means a map's meaning never depends on which mode wrote
+it, so a resumed run can mix modes safely. Test images never take part. Images are processed one at a time (memory does not grow with their
+number) and each map is written atomically, so an interrupted run resumes where it
+stopped: images whose maps exist are skipped unless ``--overwrite``.
+
+Pixel convention. mvgnerf's maps follow :mod:`mvgnerf.data.camera`: map pixel
+``(row, col)`` holds the depth along the ray through ``(col + 0.5, row + 0.5)``.
+COLMAP's dense code (PatchMatch and fusion) instead puts map pixel ``(row, col)`` at
+image point ``(col, row)``. So that COLMAP computes in our convention, pycolmap runs on
+:func:`colmap_dense_view`, a temporary view of the workspace whose cameras have the
+principal point moved by ``-0.5`` px: ``K' [col, row, 1] = K [col + 0.5, row + 0.5, 1]``.
+Maps that stock COLMAP computed on its own (``--backend existing``) keep COLMAP's
+convention, half a pixel off ours; the manifest says so.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import os
+import shutil
+import tempfile
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from mvgnerf.data.arrays import read_array, write_array
+from mvgnerf.data.atomic import atomic_path
+from mvgnerf.data.camera import Camera, View
+from mvgnerf.data.colmap import SparsePoints, write_model
+from mvgnerf.data.images import read_image
+from mvgnerf.data.workspace import Workspace
+from mvgnerf.errors import MvgnerfError
+from mvgnerf.mvs.config import MvsConfig
+from mvgnerf.mvs.inputs import KINDS, depth_path, load_viewset, normal_path, resolve_device
+from mvgnerf.mvs.patchmatch import PatchMatchOptions, patch_match, resolve_kernel
+from mvgnerf.mvs.previews import write_preview
+from mvgnerf.mvs.views import SourceChoice, depth_range, observed_points, select_sources, write_stereo_configs
+
+SFM_HINT = "run `mvgnerf sfm PHOTOS -o WS` (or `mvgnerf scene -o WS`) first"
+
+
+# --------------------------------------------------------------------------- workspace
+
+
+def open_workspace(path: Path) -> tuple[Workspace, list[View], SparsePoints, list[str]]:
+    """The workspace, its views and sparse points, and the training image names; clear errors otherwise."""
+    path = Path(path)
+    if not path.is_dir():
+        raise MvgnerfError(f"workspace {path} does not exist or is not a folder", hint=SFM_HINT)
+    ws = Workspace(path)
+    ws.read_manifest()  # raises "not an mvgnerf workspace (no manifest.json)"
+    if not ws.sparse_dir.is_dir():
+        raise MvgnerfError(f"workspace {path} has no sparse/ model: structure from motion has not run", hint=SFM_HINT)
+    views, points = ws.model()
+    if not views:
+        raise MvgnerfError(f"the model in {ws.sparse_dir} has no registered image", hint=SFM_HINT)
+    train = list(ws.split().train)
+    if len(points.xyz) == 0:
+        raise MvgnerfError(
+            f"the model in {ws.sparse_dir} has no 3-D points; MVS chooses source views and depth ranges from them",
+            hint="re-run `mvgnerf sfm` with triangulation (the default)",
+        )
+    return ws, views, points, train
+
+
+def choose_sources(ws: Workspace, views: list[View], points: SparsePoints, train: list[str],
+                   max_src: int) -> dict[str, SourceChoice]:
+    """Select the sources and write ``patch-match.cfg`` and ``fusion.cfg``."""
+    choices = select_sources(views, points, train, max_src)
+    write_stereo_configs(ws.stereo_dir, choices)
+    return choices
+
+
+def depth_ranges(views: list[View], points: SparsePoints, ws: Workspace, names: list[str],
+                 depth_min: float | None, depth_max: float | None) -> dict[str, tuple[float, float, str]]:
+    """Per image ``(near, far, how)``; ``depth_min`` / ``depth_max`` override either end."""
+    index = {v.name: i for i, v in enumerate(views)}
+    observed = observed_points(points, len(views))
+    try:
+        norm = ws.normalization()
+    except MvgnerfError:
+        norm = None
+    out = {}
+    for name in names:
+        i = index[name]
+        if depth_min is not None and depth_max is not None:
+            lo, hi, how = float(depth_min), float(depth_max), "--depth-min/--depth-max"
+        else:
+            lo, hi, how = depth_range(views[i], points.xyz[observed[i]], points.xyz, norm)
+            lo = float(depth_min) if depth_min is not None else lo
+            hi = float(depth_max) if depth_max is not None else hi
+        if not 0 < lo < hi:
+            raise MvgnerfError(f"depth range of {name} is empty or not positive: [{lo}, {hi}]",
+                               hint="check --depth-min / --depth-max")
+        out[name] = (lo, hi, how)
+    return out
+
+
+def maps_exist(ws: Workspace, name: str, kind: str) -> bool:
+    return depth_path(ws, name, kind).exists() and normal_path(ws, name, kind).exists()
+
+
+def write_maps(ws: Workspace, name: str, kind: str, depth: np.ndarray, normal: np.ndarray) -> None:
+    # Normal first: a map pair counts as present only once the depth (checked too) is written.
+    write_array(normal_path(ws, name, kind), normal)
+    write_array(depth_path(ws, name, kind), depth)
+
+
+def map_stats(depth: np.ndarray) -> dict:
+    valid = depth > 0
+    stats = {"valid_fraction": round(float(valid.mean()), 4)}
+    if valid.any():
+        stats["depth_p5_p95"] = [round(float(x), 4) for x in np.percentile(depth[valid], [5.0, 95.0])]
+    return stats
+
+
+def image_seed(seed: int, name: str, kind: str) -> int:
+    return int.from_bytes(hashlib.sha256(f"{seed}|{name}|{kind}".encode()).digest()[:8], "little") & (2**63 - 1)
+
+
+# --------------------------------------------------------------------------- builtin
+
+
+def run_builtin(ws: Workspace, views: list[View], choices: dict[str, SourceChoice],
+                ranges: dict[str, tuple[float, float, str]], config: MvsConfig) -> dict:
+    """Photometric (and geometric) PatchMatch over the training images; returns the manifest report."""
+    device = resolve_device(config.device)
+    options = config.patch_match_options()
+    kernel = resolve_kernel(options.kernel, device)
+    by_name = {v.name: v for v in views}
+    names = sorted(choices)
+    per_image: dict[str, dict] = {
+        n: {"sources": list(choices[n].sources), "depth_range": [round(ranges[n][0], 5), round(ranges[n][1], 5)],
+            "depth_range_from": ranges[n][2]}
+        for n in names
+    }
+    timings: dict[str, float] = {}
+    passes = ["photometric", "geometric"] if config.geometric else ["photometric"]
+    for kind in passes:
+        start = time.perf_counter()
+        geometric = kind == "geometric"
+        # a reference whose photometric map is new gets a new geometric map too
+        fresh = {n for n in names if "seconds" in per_image[n].get("photometric", {})}
+        todo = [n for n in names if config.overwrite or not maps_exist(ws, n, kind) or (geometric and n in fresh)]
+        if len(todo) < len(names):
+            print(f"mvs {kind}: {len(names) - len(todo)} of {len(names)} images already have maps, "
+                  "skipping them (--overwrite recomputes)", flush=True)
+        for name in names:
+            if name not in todo:
+                per_image[name][kind] = {"resumed": True, **map_stats(read_array(depth_path(ws, name, kind)))}
+        for name in tqdm(todo, desc=f"mvs {kind}", unit="image"):
+            t0, c0 = time.perf_counter(), time.process_time()
+            ref, srcs = by_name[name], [by_name[s] for s in choices[name].sources]
+            vs = load_viewset(ws, ref, srcs, ranges[name][:2], device, "photometric" if geometric else None)
+            init = None
+            if geometric:
+                init = tuple(torch.from_numpy(read_array(p(ws, name, "photometric"))).to(device)
+                             for p in (depth_path, normal_path))
+            gen = torch.Generator(device=device).manual_seed(image_seed(config.seed, name, kind))
+            res = patch_match(vs, options, gen, init=init, geometric=geometric)
+            depth, normal = res.depth.cpu().numpy(), res.normal.cpu().numpy()
+            write_maps(ws, name, kind, depth, normal)
+            per_image[name][kind] = {"seconds": round(time.perf_counter() - t0, 3),
+                                     "cpu_seconds": round(time.process_time() - c0, 3), **map_stats(depth)}
+            del vs, res, init
+        timings[kind] = round(time.perf_counter() - start, 3)
+    final = passes[-1]
+    if config.previews:
+        start = time.perf_counter()
+        for name in names:
+            depth = read_array(depth_path(ws, name, final))
+            normal = read_array(normal_path(ws, name, final))
+            write_preview(ws.stereo_dir / "previews" / f"{name}.png", read_image(ws.images_dir / name), depth, normal)
+        timings["previews"] = round(time.perf_counter() - start, 3)
+    return {
+        "backend": "builtin",
+        "kind": final,
+        "device": str(device),
+        "cost_implementation": "cpp" if kernel is not None else "torch",
+        "timings": timings,
+        "per_image": per_image,
+    }
+
+
+# --------------------------------------------------------------------------- COLMAP
+
+
+def run_colmap(ws: Workspace, config: MvsConfig, names: list[str]) -> dict:
+    """``pycolmap.patch_match_stereo`` on the workspace (CUDA builds of pycolmap only)."""
+    import pycolmap
+
+    if not getattr(pycolmap, "has_cuda", False):
+        raise MvgnerfError(
+            f"--backend colmap needs pycolmap built with CUDA; this pycolmap {pycolmap.__version__} has no CUDA "
+            "(COLMAP's PatchMatch runs on NVIDIA GPUs only)",
+            hint="use --backend builtin (CPU, or GPU through PyTorch), or run COLMAP's patch_match_stereo on "
+            "a CUDA machine and register its maps with `mvgnerf mvs WS --backend existing`",
+        )
+    opts = pycolmap.PatchMatchOptions()
+    opts.window_radius = config.window_radius
+    opts.window_step = config.window_step
+    opts.sigma_color = config.sigma_color
+    opts.num_iterations = config.num_iterations
+    opts.geom_consistency = config.geometric
+    opts.geom_consistency_regularizer = config.geom_weight
+    opts.filter = True
+    opts.filter_min_num_consistent = config.filter_min_consistent
+    opts.filter_geom_consistency_max_cost = config.filter_geom_max_error
+    if config.depth_min is not None:
+        opts.depth_min = config.depth_min
+    if config.depth_max is not None:
+        opts.depth_max = config.depth_max
+    for sub in ("depth_maps", "normal_maps", "consistency_graphs"):
+        (ws.stereo_dir / sub).mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    with colmap_dense_view(ws) as dense:  # writes into ws/stereo through the link
+        pycolmap.patch_match_stereo(str(dense), workspace_format="COLMAP", pmvs_option_name="option-all",
+                                    options=opts, config_path="")
+    report = register_existing(ws, names, "geometric" if config.geometric else "photometric")
+    report["backend"] = "colmap"
+    report["pixel_convention"] = "mvgnerf (pixel centres at +0.5)"
+    report["timings"] = {"patch_match_stereo": round(time.perf_counter() - start, 3)}
+    return report
+
+
+def register_existing(ws: Workspace, names: list[str], prefer: str = "geometric") -> dict:
+    """Check that every training image has a depth and normal map of one kind (``prefer`` first)
+    whose size matches its camera; returns the manifest report."""
+    views = {v.name: v for v in ws.views()}
+    kinds = [prefer] + [k for k in KINDS if k != prefer]
+    for kind in kinds:
+        missing = [n for n in names if not maps_exist(ws, n, kind)]
+        if not missing:
+            break
+    else:
+        missing = [n for n in names if not maps_exist(ws, n, prefer)]
+        raise MvgnerfError(
+            f"stereo/ lacks depth or normal maps for {len(missing)} of {len(names)} training images "
+            f"(e.g. depth_maps/{missing[0]}.{prefer}.bin)",
+            hint="compute them with COLMAP's patch_match_stereo on this workspace, or use --backend builtin",
+        )
+    per_image = {}
+    for name in names:
+        cam = views[name].camera
+        depth = read_array(depth_path(ws, name, kind))
+        normal = read_array(normal_path(ws, name, kind))
+        if depth.shape != (cam.height, cam.width) or normal.shape != (cam.height, cam.width, 3):
+            raise MvgnerfError(
+                f"maps of {name} are {depth.shape[1]}x{depth.shape[0]} (normal {normal.shape}), its image is "
+                f"{cam.width}x{cam.height}",
+                hint="run patch_match_stereo with max_image_size=-1 so that maps have the images' size",
+            )
+        if not (np.isfinite(depth).all() and np.isfinite(normal).all()) or (depth < 0).any():
+            raise MvgnerfError(f"depth_maps/{name}.{kind}.bin holds negative or non-finite values")
+        per_image[name] = {kind: map_stats(depth)}
+    return {"backend": "existing", "kind": kind, "per_image": per_image, "timings": {},
+            "pixel_convention": "COLMAP dense (map pixel (row, col) at image point (col, row)): half a pixel "
+                                "off mvgnerf's unless computed through mvgnerf.mvs.pipeline.colmap_dense_view"}
+
+
+# --------------------------------------------------------------------------- COLMAP's pixel convention
+
+
+@contextlib.contextmanager
+def colmap_dense_view(ws: Workspace) -> Iterator[Path]:
+    """A temporary COLMAP dense workspace on ``ws`` in which COLMAP's integer pixel centres
+    are ours (see the module docstring): ``images/`` and ``stereo/`` are links to the
+    workspace's, ``sparse/`` has every principal point moved by ``-0.5`` px."""
+    views, points = ws.model()
+    shifted = []
+    for v in views:
+        c = v.camera
+        shifted.append(View(v.name, Camera.pinhole(c.width, c.height, c.fx, c.fy, c.cx - 0.5, c.cy - 0.5),
+                            v.cam_from_world))
+    ws.stereo_dir.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=".colmap-dense.", dir=ws.stereo_dir))
+    try:
+        for name, target in (("images", ws.images_dir), ("stereo", ws.stereo_dir)):
+            os.symlink(target.resolve(), tmp / name, target_is_directory=True)
+        write_model(tmp / "sparse", shifted, points)
+        yield tmp
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+# --------------------------------------------------------------------------- fusion
+
+
+def fuse(ws: Workspace | Path, kind: str | None = None, min_num_pixels: int = 3, max_reproj_error: float = 2.0,
+         max_depth_error: float = 0.01, max_normal_error: float = 10.0) -> Path:
+    """Fuse the maps into ``stereo/fused.ply`` with ``pycolmap.stereo_fusion``; returns its path.
+
+    ``kind`` is ``geometric`` or ``photometric`` (default: geometric when every image
+    in ``fusion.cfg`` has geometric maps). Fusion links images through the sparse
+    points they share, so the model in ``sparse/`` must hold points. It runs on
+    :func:`colmap_dense_view`, so our maps are lifted through the right pixel centres.
+    """
+    import pycolmap
+
+    ws = ws if isinstance(ws, Workspace) else Workspace(ws)
+    cfg = ws.stereo_dir / "fusion.cfg"
+    if not cfg.exists():
+        raise MvgnerfError(f"{cfg} does not exist", hint="run `mvgnerf mvs` first")
+    names = [ln.strip() for ln in cfg.read_text().splitlines() if ln.strip()]
+    if kind is None:
+        kind = "geometric" if all(maps_exist(ws, n, "geometric") for n in names) else "photometric"
+    missing = [n for n in names if not maps_exist(ws, n, kind)]
+    if missing:
+        raise MvgnerfError(f"no {kind} maps for {len(missing)} image(s) in fusion.cfg, e.g. {missing[0]}",
+                           hint="run `mvgnerf mvs` first")
+    opts = pycolmap.StereoFusionOptions()
+    opts.min_num_pixels = min_num_pixels
+    opts.max_reproj_error = max_reproj_error
+    opts.max_depth_error = max_depth_error
+    opts.max_normal_error = max_normal_error
+    out = ws.stereo_dir / "fused.ply"
+    with atomic_path(out) as tmp, colmap_dense_view(ws) as dense:
+        pycolmap.stereo_fusion(str(tmp), str(dense), workspace_format="COLMAP", pmvs_option_name="option-all",
+                               input_type=kind, options=opts, output_type="PLY")
+    return out
+
+
+# --------------------------------------------------------------------------- entry point
+
+
+def run_mvs(config: MvsConfig) -> int:
+    """``mvgnerf mvs``: see the module docstring."""
+    start = time.perf_counter()
+    ws, views, points, train = open_workspace(config.workspace)
+    choices = choose_sources(ws, views, points, train, config.max_src)
+    names = sorted(choices)
+    if config.backend == "builtin":
+        ranges = depth_ranges(views, points, ws, names, config.depth_min, config.depth_max)
+        report = run_builtin(ws, views, choices, ranges, config)
+    elif config.backend == "colmap":
+        report = run_colmap(ws, config, names)
+    else:
+        report = register_existing(ws, names, "geometric" if config.geometric else "photometric")
+    outputs = {
+        "depth_maps": "stereo/depth_maps",
+        "normal_maps": "stereo/normal_maps",
+        "patch_match_cfg": "stereo/patch-match.cfg",
+        "fusion_cfg": "stereo/fusion.cfg",
+    }
+    if config.previews and config.backend == "builtin":
+        outputs["previews"] = "stereo/previews"
+    if config.fuse:
+        t0 = time.perf_counter()
+        fuse(ws, report["kind"])
+        report["timings"]["fusion"] = round(time.perf_counter() - t0, 3)
+        outputs["fused"] = "stereo/fused.ply"
+    seconds = time.perf_counter() - start
+    valid = [s[report["kind"]]["valid_fraction"] for s in report["per_image"].values()]
+    ws.record_stage("mvs", config.to_dict(), outputs, seconds, **report)
+    print(f"mvs ({report['backend']}, {report['kind']} maps): {len(names)} images, "
+          f"{np.mean(valid):.0%} of pixels with a depth on average, in {seconds:.1f} s")
+    return 0

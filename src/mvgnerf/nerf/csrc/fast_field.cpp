@@ -1,0 +1,675 @@
+// Fused CPU kernel of the `fast` field: multiresolution hash encoding + density MLP +
+// colour MLP, forward and backward, in blocks of samples that stay in cache.
+//
+// Mirrors mvgnerf/nerf/fields.py (the pure-torch reference it is tested against):
+//   enc  = hash_encode(x01)                         [N, L*F]
+//   g    = Wd_k(... relu(Wd_0 enc + b) ...)         [N, G]   density MLP, raw outputs
+//   sigma= exp(min(g[:,0], 15))                     [N]      trunc_exp
+//   ci   = [g, sh]                                  [N, G + 16]
+//   rgb  = sigmoid(Wc_k(... relu(Wc_0 ci + b) ...)) [N, 3]
+// Hash: instant-ngp's (x * 1) ^ (y * 2654435761) ^ (z * 805459861) mod T for levels
+// whose dense grid (res + 1)^3 exceeds T, dense indexing otherwise.
+// The table gradient is scattered level by level (one thread owns a level), so the
+// backward is deterministic and needs no atomics.
+#include <ATen/Parallel.h>
+#include <ATen/core/Tensor.h>
+#include <ATen/ops/empty.h>
+#include <ATen/ops/zeros.h>
+#include <torch/library.h>
+
+#include <algorithm>
+#include <chrono>
+#include <cstdio>
+#include <cstdlib>
+#include <cmath>
+#include <cstdint>
+#include <vector>
+
+#if defined(__AVX2__) && defined(__FMA__)
+#include <immintrin.h>
+#define MVG_AVX2 1
+#endif
+
+namespace {
+
+constexpr uint32_t kP1 = 2654435761u;
+constexpr uint32_t kP2 = 805459861u;
+constexpr int kBlock = 128;
+constexpr float kMaxLogSigma = 15.0f;
+
+#ifdef MVG_AVX2
+struct LevelGroup {  // constants of 8 consecutive levels, one per AVX2 lane
+  __m256 res_f, resm1_f;
+  __m256i side, dense, offset;
+};
+#endif
+
+struct Grid {
+  const float* table;  // [L * T, F]
+  const int64_t* res;  // [L]
+  int64_t L, T, F;
+#ifdef MVG_AVX2
+  std::vector<LevelGroup> groups;  // filled by make_grid when the vector path applies
+#endif
+};
+
+// Corner indices and trilinear weights of x in a level; returns the cell's key.
+inline int64_t corners(const float* x, int64_t res, int64_t T, int64_t* idx, float* w) {
+  int64_t i0[3];
+  float f[3];
+  for (int k = 0; k < 3; ++k) {
+    const float p = x[k] * static_cast<float>(res);
+    float fl = std::floor(p);
+    fl = std::min(std::max(fl, 0.0f), static_cast<float>(res - 1));
+    i0[k] = static_cast<int64_t>(fl);
+    f[k] = p - fl;
+  }
+  const int64_t side = res + 1;
+  const bool dense = side * side * side <= T;
+  for (int c = 0; c < 8; ++c) {
+    const int64_t cx = i0[0] + (c & 1), cy = i0[1] + ((c >> 1) & 1), cz = i0[2] + ((c >> 2) & 1);
+    w[c] = ((c & 1) ? f[0] : 1.0f - f[0]) * (((c >> 1) & 1) ? f[1] : 1.0f - f[1]) *
+           (((c >> 2) & 1) ? f[2] : 1.0f - f[2]);
+    if (dense) {
+      idx[c] = cx + side * (cy + side * cz);
+    } else {
+      const uint32_t h = static_cast<uint32_t>(cx) ^ (static_cast<uint32_t>(cy) * kP1) ^
+                         (static_cast<uint32_t>(cz) * kP2);
+      idx[c] = static_cast<int64_t>(h) & (T - 1);
+    }
+  }
+  return i0[0] + res * (i0[1] + res * i0[2]);
+}
+
+inline void encode_level_scalar(const Grid& g, int64_t l, const float* x, float* out) {
+  int64_t idx[8];
+  float w[8];
+  corners(x, g.res[l], g.T, idx, w);
+  const float* tab = g.table + l * g.T * g.F;
+  for (int64_t f = 0; f < g.F; ++f) {
+    float acc = 0.0f;
+    for (int c = 0; c < 8; ++c) acc += w[c] * tab[idx[c] * g.F + f];
+    out[l * g.F + f] = acc;
+  }
+}
+
+#ifdef MVG_AVX2
+// Eight levels at once (one per AVX2 lane): corner indices (global table rows) and
+// trilinear weights, idx[c] and w[c] for the 8 corners. Same arithmetic as corners().
+inline LevelGroup level_group(const Grid& g, int64_t l0) {
+  alignas(32) float rf[8], rm[8];
+  alignas(32) int32_t sd[8], dn[8], of[8];
+  for (int k = 0; k < 8; ++k) {
+    const int64_t r = g.res[l0 + k];
+    rf[k] = static_cast<float>(r);
+    rm[k] = static_cast<float>(r - 1);
+    sd[k] = static_cast<int32_t>(r + 1);
+    dn[k] = (r + 1) * (r + 1) * (r + 1) <= g.T ? -1 : 0;
+    of[k] = static_cast<int32_t>((l0 + k) * g.T);
+  }
+  return {_mm256_load_ps(rf), _mm256_load_ps(rm), _mm256_load_si256(reinterpret_cast<const __m256i*>(sd)),
+          _mm256_load_si256(reinterpret_cast<const __m256i*>(dn)), _mm256_load_si256(reinterpret_cast<const __m256i*>(of))};
+}
+
+inline void corners8(const LevelGroup& lg, const float* x, int64_t T, __m256i* idx, __m256* w, __m256i* key) {
+  __m256i i0[3];
+  __m256 f[3];
+  const __m256 zero = _mm256_setzero_ps();
+  for (int k = 0; k < 3; ++k) {
+    const __m256 p = _mm256_mul_ps(_mm256_set1_ps(x[k]), lg.res_f);
+    const __m256 fl = _mm256_min_ps(_mm256_max_ps(_mm256_floor_ps(p), zero), lg.resm1_f);
+    i0[k] = _mm256_cvttps_epi32(fl);
+    f[k] = _mm256_sub_ps(p, fl);
+  }
+  const __m256 one = _mm256_set1_ps(1.0f);
+  const __m256 g[3] = {_mm256_sub_ps(one, f[0]), _mm256_sub_ps(one, f[1]), _mm256_sub_ps(one, f[2])};
+  const __m256i mask = _mm256_set1_epi32(static_cast<int32_t>(T - 1));
+  const __m256i p1 = _mm256_set1_epi32(static_cast<int32_t>(kP1)), p2 = _mm256_set1_epi32(static_cast<int32_t>(kP2));
+  const __m256i ione = _mm256_set1_epi32(1);
+  const __m256i res_i = _mm256_sub_epi32(lg.side, ione);
+  *key = _mm256_add_epi32(i0[0], _mm256_mullo_epi32(res_i, _mm256_add_epi32(i0[1], _mm256_mullo_epi32(res_i, i0[2]))));
+  for (int c = 0; c < 8; ++c) {
+    const __m256i cx = (c & 1) ? _mm256_add_epi32(i0[0], ione) : i0[0];
+    const __m256i cy = ((c >> 1) & 1) ? _mm256_add_epi32(i0[1], ione) : i0[1];
+    const __m256i cz = ((c >> 2) & 1) ? _mm256_add_epi32(i0[2], ione) : i0[2];
+    w[c] = _mm256_mul_ps(_mm256_mul_ps((c & 1) ? f[0] : g[0], ((c >> 1) & 1) ? f[1] : g[1]),
+                         ((c >> 2) & 1) ? f[2] : g[2]);
+    const __m256i dense = _mm256_add_epi32(cx, _mm256_mullo_epi32(lg.side, _mm256_add_epi32(cy, _mm256_mullo_epi32(lg.side, cz))));
+    const __m256i hashed = _mm256_and_si256(
+        _mm256_xor_si256(_mm256_xor_si256(cx, _mm256_mullo_epi32(cy, p1)), _mm256_mullo_epi32(cz, p2)), mask);
+    idx[c] = _mm256_add_epi32(_mm256_blendv_epi8(hashed, dense, lg.dense), lg.offset);
+  }
+}
+#endif
+
+inline bool vector_levels(const Grid& g) {
+#ifdef MVG_AVX2
+  return g.F == 2 && g.L >= 8 && g.L * g.T * 2 < (int64_t{1} << 31);
+#else
+  (void)g;
+  return false;
+#endif
+}
+
+Grid make_grid(const at::Tensor& table, const at::Tensor& res, int64_t T) {
+  Grid g{table.data_ptr<float>(), res.data_ptr<int64_t>(), res.numel(), T, table.size(1)};
+#ifdef MVG_AVX2
+  if (vector_levels(g))
+    for (int64_t l = 0; l + 8 <= g.L; l += 8) g.groups.push_back(level_group(g, l));
+#endif
+  return g;
+}
+
+inline void encode_one(const Grid& g, const float* x, float* out) {
+  int64_t l = 0;
+#ifdef MVG_AVX2
+  if (vector_levels(g)) {
+    for (; l + 8 <= g.L; l += 8) {
+      const LevelGroup& lg = g.groups[l / 8];
+      __m256i idx[8], key;
+      __m256 w[8];
+      corners8(lg, x, g.T, idx, w, &key);
+      __m256 a0 = _mm256_setzero_ps(), a1 = _mm256_setzero_ps();
+      for (int c = 0; c < 8; ++c) {
+        const __m256i i2 = _mm256_add_epi32(idx[c], idx[c]);
+        a0 = _mm256_fmadd_ps(w[c], _mm256_i32gather_ps(g.table, i2, 4), a0);
+        a1 = _mm256_fmadd_ps(w[c], _mm256_i32gather_ps(g.table + 1, i2, 4), a1);
+      }
+      const __m256 lo = _mm256_unpacklo_ps(a0, a1), hi = _mm256_unpackhi_ps(a0, a1);
+      _mm256_storeu_ps(out + l * 2, _mm256_permute2f128_ps(lo, hi, 0x20));
+      _mm256_storeu_ps(out + l * 2 + 8, _mm256_permute2f128_ps(lo, hi, 0x31));
+    }
+  }
+#endif
+  for (; l < g.L; ++l) encode_level_scalar(g, l, x, out);
+}
+
+// Small GEMMs on a block of samples, the MLPs' inner loops. With AVX2+FMA a register-
+// blocked micro-kernel (4 rows x 16 columns of accumulators); otherwise plain loops
+// that the compiler vectorises.
+// Y[B, N] = X[B, K] @ Bm[K, N] (+ bias[N]) (+ relu); Bm row-major. If accumulate, Y += ...
+inline void gemm_rows(const float* __restrict X, int B, int K, const float* __restrict Bm, int N,
+                      const float* __restrict bias, float* __restrict Y, bool relu) {
+  int r = 0;
+#ifdef MVG_AVX2
+  if (N % 8 == 0) {
+    for (; r + 4 <= B; r += 4) {
+      const float* x0 = X + (r + 0) * K;
+      const float* x1 = X + (r + 1) * K;
+      const float* x2 = X + (r + 2) * K;
+      const float* x3 = X + (r + 3) * K;
+      int c = 0;
+      for (; c + 16 <= N; c += 16) {
+        __m256 a00, a01, a10, a11, a20, a21, a30, a31;
+        if (bias != nullptr) {
+          a00 = a10 = a20 = a30 = _mm256_loadu_ps(bias + c);
+          a01 = a11 = a21 = a31 = _mm256_loadu_ps(bias + c + 8);
+        } else {
+          a00 = a10 = a20 = a30 = a01 = a11 = a21 = a31 = _mm256_setzero_ps();
+        }
+        for (int k = 0; k < K; ++k) {
+          const __m256 b0 = _mm256_loadu_ps(Bm + k * N + c);
+          const __m256 b1 = _mm256_loadu_ps(Bm + k * N + c + 8);
+          __m256 v = _mm256_broadcast_ss(x0 + k);
+          a00 = _mm256_fmadd_ps(v, b0, a00); a01 = _mm256_fmadd_ps(v, b1, a01);
+          v = _mm256_broadcast_ss(x1 + k);
+          a10 = _mm256_fmadd_ps(v, b0, a10); a11 = _mm256_fmadd_ps(v, b1, a11);
+          v = _mm256_broadcast_ss(x2 + k);
+          a20 = _mm256_fmadd_ps(v, b0, a20); a21 = _mm256_fmadd_ps(v, b1, a21);
+          v = _mm256_broadcast_ss(x3 + k);
+          a30 = _mm256_fmadd_ps(v, b0, a30); a31 = _mm256_fmadd_ps(v, b1, a31);
+        }
+        if (relu) {
+          const __m256 z = _mm256_setzero_ps();
+          a00 = _mm256_max_ps(a00, z); a01 = _mm256_max_ps(a01, z); a10 = _mm256_max_ps(a10, z);
+          a11 = _mm256_max_ps(a11, z); a20 = _mm256_max_ps(a20, z); a21 = _mm256_max_ps(a21, z);
+          a30 = _mm256_max_ps(a30, z); a31 = _mm256_max_ps(a31, z);
+        }
+        _mm256_storeu_ps(Y + (r + 0) * N + c, a00); _mm256_storeu_ps(Y + (r + 0) * N + c + 8, a01);
+        _mm256_storeu_ps(Y + (r + 1) * N + c, a10); _mm256_storeu_ps(Y + (r + 1) * N + c + 8, a11);
+        _mm256_storeu_ps(Y + (r + 2) * N + c, a20); _mm256_storeu_ps(Y + (r + 2) * N + c + 8, a21);
+        _mm256_storeu_ps(Y + (r + 3) * N + c, a30); _mm256_storeu_ps(Y + (r + 3) * N + c + 8, a31);
+      }
+      for (; c < N; c += 8) {
+        __m256 a0, a1, a2, a3;
+        a0 = a1 = a2 = a3 = bias != nullptr ? _mm256_loadu_ps(bias + c) : _mm256_setzero_ps();
+        for (int k = 0; k < K; ++k) {
+          const __m256 b0 = _mm256_loadu_ps(Bm + k * N + c);
+          a0 = _mm256_fmadd_ps(_mm256_broadcast_ss(x0 + k), b0, a0);
+          a1 = _mm256_fmadd_ps(_mm256_broadcast_ss(x1 + k), b0, a1);
+          a2 = _mm256_fmadd_ps(_mm256_broadcast_ss(x2 + k), b0, a2);
+          a3 = _mm256_fmadd_ps(_mm256_broadcast_ss(x3 + k), b0, a3);
+        }
+        if (relu) {
+          const __m256 z = _mm256_setzero_ps();
+          a0 = _mm256_max_ps(a0, z); a1 = _mm256_max_ps(a1, z); a2 = _mm256_max_ps(a2, z); a3 = _mm256_max_ps(a3, z);
+        }
+        _mm256_storeu_ps(Y + (r + 0) * N + c, a0); _mm256_storeu_ps(Y + (r + 1) * N + c, a1);
+        _mm256_storeu_ps(Y + (r + 2) * N + c, a2); _mm256_storeu_ps(Y + (r + 3) * N + c, a3);
+      }
+    }
+  }
+#endif
+  for (; r < B; ++r) {
+    const float* x = X + r * K;
+    float* y = Y + r * N;
+    for (int c = 0; c < N; ++c) y[c] = bias != nullptr ? bias[c] : 0.0f;
+    for (int k = 0; k < K; ++k) {
+      const float xk = x[k];
+      const float* b = Bm + k * N;
+      for (int c = 0; c < N; ++c) y[c] += xk * b[c];
+    }
+    if (relu)
+      for (int c = 0; c < N; ++c) y[c] = y[c] > 0.0f ? y[c] : 0.0f;
+  }
+}
+
+// dW[N, K] += dY[B, N]^T @ X[B, K]  and  db[N] += sum_b dY[b, :]
+inline void gemm_tn_acc(const float* __restrict dY, const float* __restrict X, int B, int N, int K,
+                        float* __restrict dW, float* __restrict db) {
+  for (int b = 0; b < B; ++b)
+    for (int n = 0; n < N; ++n) db[n] += dY[b * N + n];
+  int n = 0;
+#ifdef MVG_AVX2
+  if (K % 8 == 0) {
+    for (; n + 4 <= N; n += 4) {
+      int k = 0;
+      for (; k + 16 <= K; k += 16) {
+        __m256 a00 = _mm256_loadu_ps(dW + (n + 0) * K + k), a01 = _mm256_loadu_ps(dW + (n + 0) * K + k + 8);
+        __m256 a10 = _mm256_loadu_ps(dW + (n + 1) * K + k), a11 = _mm256_loadu_ps(dW + (n + 1) * K + k + 8);
+        __m256 a20 = _mm256_loadu_ps(dW + (n + 2) * K + k), a21 = _mm256_loadu_ps(dW + (n + 2) * K + k + 8);
+        __m256 a30 = _mm256_loadu_ps(dW + (n + 3) * K + k), a31 = _mm256_loadu_ps(dW + (n + 3) * K + k + 8);
+        for (int b = 0; b < B; ++b) {
+          const __m256 x0 = _mm256_loadu_ps(X + b * K + k), x1 = _mm256_loadu_ps(X + b * K + k + 8);
+          const float* dy = dY + b * N + n;
+          __m256 v = _mm256_broadcast_ss(dy + 0);
+          a00 = _mm256_fmadd_ps(v, x0, a00); a01 = _mm256_fmadd_ps(v, x1, a01);
+          v = _mm256_broadcast_ss(dy + 1);
+          a10 = _mm256_fmadd_ps(v, x0, a10); a11 = _mm256_fmadd_ps(v, x1, a11);
+          v = _mm256_broadcast_ss(dy + 2);
+          a20 = _mm256_fmadd_ps(v, x0, a20); a21 = _mm256_fmadd_ps(v, x1, a21);
+          v = _mm256_broadcast_ss(dy + 3);
+          a30 = _mm256_fmadd_ps(v, x0, a30); a31 = _mm256_fmadd_ps(v, x1, a31);
+        }
+        _mm256_storeu_ps(dW + (n + 0) * K + k, a00); _mm256_storeu_ps(dW + (n + 0) * K + k + 8, a01);
+        _mm256_storeu_ps(dW + (n + 1) * K + k, a10); _mm256_storeu_ps(dW + (n + 1) * K + k + 8, a11);
+        _mm256_storeu_ps(dW + (n + 2) * K + k, a20); _mm256_storeu_ps(dW + (n + 2) * K + k + 8, a21);
+        _mm256_storeu_ps(dW + (n + 3) * K + k, a30); _mm256_storeu_ps(dW + (n + 3) * K + k + 8, a31);
+      }
+      for (; k < K; k += 8) {
+        __m256 a0 = _mm256_loadu_ps(dW + (n + 0) * K + k), a1 = _mm256_loadu_ps(dW + (n + 1) * K + k);
+        __m256 a2 = _mm256_loadu_ps(dW + (n + 2) * K + k), a3 = _mm256_loadu_ps(dW + (n + 3) * K + k);
+        for (int b = 0; b < B; ++b) {
+          const __m256 x0 = _mm256_loadu_ps(X + b * K + k);
+          const float* dy = dY + b * N + n;
+          a0 = _mm256_fmadd_ps(_mm256_broadcast_ss(dy + 0), x0, a0);
+          a1 = _mm256_fmadd_ps(_mm256_broadcast_ss(dy + 1), x0, a1);
+          a2 = _mm256_fmadd_ps(_mm256_broadcast_ss(dy + 2), x0, a2);
+          a3 = _mm256_fmadd_ps(_mm256_broadcast_ss(dy + 3), x0, a3);
+        }
+        _mm256_storeu_ps(dW + (n + 0) * K + k, a0); _mm256_storeu_ps(dW + (n + 1) * K + k, a1);
+        _mm256_storeu_ps(dW + (n + 2) * K + k, a2); _mm256_storeu_ps(dW + (n + 3) * K + k, a3);
+      }
+    }
+  }
+#endif
+  for (; n < N; ++n) {
+    float* dw = dW + n * K;
+    for (int b = 0; b < B; ++b) {
+      const float g = dY[b * N + n];
+      const float* x = X + b * K;
+      for (int k = 0; k < K; ++k) dw[k] += g * x[k];
+    }
+  }
+}
+
+// One linear layer (torch layout W [out, in], WT its transpose) on a block.
+inline void linear_fwd(const float* X, int B, int in, int out, const float* WT, const float* b, float* Y,
+                       bool relu) {
+  gemm_rows(X, B, in, WT, out, b, Y, relu);
+}
+
+// Backward of one layer, dY already multiplied by the activation's derivative:
+// dW += dY^T X, db += sum dY, dX = dY W (if dX is not null).
+inline void linear_bwd(const float* X, const float* dY, int B, int in, int out, const float* W, float* dW,
+                       float* db, float* dX) {
+  gemm_tn_acc(dY, X, B, out, in, dW, db);
+  if (dX != nullptr) gemm_rows(dY, B, out, W, in, nullptr, dX, false);
+}
+
+struct MLP {
+  std::vector<const float*> W, b;  // W: [out, in] (torch layout)
+  std::vector<at::Tensor> WT_t;    // transposed copies, kept alive
+  std::vector<const float*> WT;
+  std::vector<int> in, out;
+  int64_t n_params = 0;  // sum of out*in + out
+
+  MLP(const std::vector<at::Tensor>& weights, const std::vector<at::Tensor>& biases) {
+    TORCH_CHECK(weights.size() == biases.size() && !weights.empty(), "MLP needs matching weights and biases");
+    for (size_t l = 0; l < weights.size(); ++l) {
+      const auto& w = weights[l];
+      TORCH_CHECK(w.dim() == 2 && w.is_contiguous() && w.scalar_type() == at::kFloat, "weights must be contiguous float32 [out, in]");
+      TORCH_CHECK(biases[l].is_contiguous() && biases[l].numel() == w.size(0), "bias size mismatch");
+      if (l > 0) TORCH_CHECK(w.size(1) == out.back(), "layer sizes do not chain");
+      W.push_back(w.data_ptr<float>());
+      b.push_back(biases[l].data_ptr<float>());
+      WT_t.push_back(w.t().contiguous());
+      WT.push_back(WT_t.back().data_ptr<float>());
+      in.push_back(static_cast<int>(w.size(1)));
+      out.push_back(static_cast<int>(w.size(0)));
+      n_params += w.numel() + w.size(0);
+    }
+  }
+  size_t layers() const { return W.size(); }
+};
+
+// Forward through an MLP on a block. inputs[l] is where layer l's input lives
+// (inputs[0] holds the block input; later ones receive hidden activations).
+inline void mlp_fwd(const MLP& m, int B, std::vector<float*>& inputs, float* out) {
+  for (size_t l = 0; l < m.layers(); ++l) {
+    const bool last = l + 1 == m.layers();
+    float* y = last ? out : inputs[l + 1];
+    linear_fwd(inputs[l], B, m.in[l], m.out[l], m.WT[l], m.b[l], y, !last);
+  }
+}
+
+// Backward through an MLP on a block: dout [B, out_last] (w.r.t. the raw output),
+// grads accumulated into g (laid out layer by layer: W then b); d_in receives the
+// gradient w.r.t. the MLP input (if not null). scratch holds 2 * B * max_width floats.
+inline void mlp_bwd(const MLP& m, int B, const std::vector<const float*>& inputs, const float* dout, float* g,
+                    float* d_in, float* scratch, int max_width) {
+  std::vector<int64_t> offset(m.layers());
+  int64_t off = 0;
+  for (size_t l = 0; l < m.layers(); ++l) {
+    offset[l] = off;
+    off += static_cast<int64_t>(m.out[l]) * m.in[l] + m.out[l];
+  }
+  const float* dy = dout;
+  float* bufs[2] = {scratch, scratch + static_cast<int64_t>(B) * max_width};
+  for (int l = static_cast<int>(m.layers()) - 1; l >= 0; --l) {
+    float* dW = g + offset[l];
+    float* db = dW + static_cast<int64_t>(m.out[l]) * m.in[l];
+    float* dx = l == 0 ? d_in : bufs[l & 1];
+    linear_bwd(inputs[l], dy, B, m.in[l], m.out[l], m.W[l], dW, db, dx);
+    if (l > 0) {
+      // through the ReLU that produced inputs[l]
+      const float* act = inputs[l];
+      const int64_t n = static_cast<int64_t>(B) * m.in[l];
+      for (int64_t k = 0; k < n; ++k)
+        if (act[k] <= 0.0f) dx[k] = 0.0f;
+    }
+    dy = dx;
+  }
+}
+
+std::vector<at::Tensor> check_list(const c10::List<at::Tensor>& list) {
+  std::vector<at::Tensor> v;
+  for (const at::Tensor& t : list) v.push_back(t);
+  return v;
+}
+
+void check_grid(const at::Tensor& x01, const at::Tensor& table, const at::Tensor& res, int64_t T) {
+  TORCH_CHECK(x01.device().is_cpu() && table.device().is_cpu(), "the fused field kernel runs on the CPU");
+  TORCH_CHECK(x01.dim() == 2 && x01.size(1) == 3 && x01.is_contiguous() && x01.scalar_type() == at::kFloat, "x01 must be contiguous float32 [N, 3]");
+  TORCH_CHECK(table.dim() == 2 && table.is_contiguous() && table.scalar_type() == at::kFloat, "table must be contiguous float32 [L*T, F]");
+  TORCH_CHECK(res.scalar_type() == at::kLong && res.is_contiguous(), "res must be int64");
+  TORCH_CHECK((T & (T - 1)) == 0, "hash table size must be a power of two");
+  TORCH_CHECK(table.size(0) == res.numel() * T, "table rows must be L * T");
+}
+
+int max_width(const MLP& a, const MLP* b) {
+  int w = 0;
+  for (int v : a.in) w = std::max(w, v);
+  for (int v : a.out) w = std::max(w, v);
+  if (b != nullptr) {
+    for (int v : b->in) w = std::max(w, v);
+    for (int v : b->out) w = std::max(w, v);
+  }
+  return w;
+}
+
+// Returns [sigma [N], rgb [N, 3] (or empty), saved activations...]. With save=false
+// nothing is saved (inference). Saved: the input of every density layer, the density
+// output g, then the input of every colour layer (the first is [g, sh]) and rgb.
+std::vector<at::Tensor> field_forward(const at::Tensor& x01, const at::Tensor& sh, const at::Tensor& table,
+                                      const at::Tensor& res, int64_t T, const c10::List<at::Tensor>& dens_w,
+                                      const c10::List<at::Tensor>& dens_b, const c10::List<at::Tensor>& col_w,
+                                      const c10::List<at::Tensor>& col_b, bool color, bool save) {
+  check_grid(x01, table, res, T);
+  const int64_t N = x01.size(0);
+  const Grid grid = make_grid(table, res, T);
+  const int64_t LF = grid.L * grid.F;
+  MLP dens(check_list(dens_w), check_list(dens_b));
+  TORCH_CHECK(dens.in[0] == LF, "density MLP input must be L*F");
+  const int G = dens.out.back();
+  std::unique_ptr<MLP> col;
+  if (color) {
+    col = std::make_unique<MLP>(check_list(col_w), check_list(col_b));
+    TORCH_CHECK(sh.dim() == 2 && sh.size(0) == N && sh.is_contiguous() && sh.scalar_type() == at::kFloat, "sh must be float32 [N, D]");
+    TORCH_CHECK(col->in[0] == G + sh.size(1), "colour MLP input must be G + sh dims");
+    TORCH_CHECK(col->out.back() == 3, "colour MLP must output 3 channels");
+  }
+  const int64_t SH = color ? sh.size(1) : 0;
+  const auto opts = x01.options();
+  at::Tensor sigma = at::empty({N}, opts);
+  at::Tensor rgb = color ? at::empty({N, 3}, opts) : at::empty({0}, opts);
+  std::vector<at::Tensor> saved;
+  if (save) {
+    for (size_t l = 0; l < dens.layers(); ++l) saved.push_back(at::empty({N, dens.in[l]}, opts));
+    saved.push_back(at::empty({N, G}, opts));
+    if (color)
+      for (size_t l = 0; l < col->layers(); ++l) saved.push_back(at::empty({N, col->in[l]}, opts));
+  }
+  const int W = max_width(dens, col.get());
+  const int64_t n_blocks = (N + kBlock - 1) / kBlock;
+  const float* xp = x01.data_ptr<float>();
+  const float* shp = color ? sh.data_ptr<float>() : nullptr;
+  float* sp = sigma.data_ptr<float>();
+  float* rp = color ? rgb.data_ptr<float>() : nullptr;
+
+  at::parallel_for(0, n_blocks, 1, [&](int64_t begin, int64_t end) {
+    const size_t nd = dens.layers(), nc = color ? col->layers() : 0;
+    std::vector<float> scratch(static_cast<size_t>(kBlock) * W * (nd + nc + 2));
+    for (int64_t blk = begin; blk < end; ++blk) {
+      const int64_t n0 = blk * kBlock;
+      const int B = static_cast<int>(std::min<int64_t>(kBlock, N - n0));
+      std::vector<float*> din(nd), cin(nc);
+      float* gbuf;
+      float* s = scratch.data();
+      for (size_t l = 0; l < nd; ++l) {
+        din[l] = save ? saved[l].data_ptr<float>() + n0 * dens.in[l] : s;
+        s += static_cast<int64_t>(kBlock) * W;
+      }
+      gbuf = save ? saved[nd].data_ptr<float>() + n0 * G : s;
+      s += static_cast<int64_t>(kBlock) * W;
+      for (size_t l = 0; l < nc; ++l) {
+        cin[l] = save ? saved[nd + 1 + l].data_ptr<float>() + n0 * col->in[l] : s;
+        s += static_cast<int64_t>(kBlock) * W;
+      }
+      float* rawc = s;
+      for (int b = 0; b < B; ++b) encode_one(grid, xp + (n0 + b) * 3, din[0] + static_cast<int64_t>(b) * LF);
+      mlp_fwd(dens, B, din, gbuf);
+      for (int b = 0; b < B; ++b) sp[n0 + b] = std::exp(std::min(gbuf[b * G], kMaxLogSigma));
+      if (color) {
+        const int CI = col->in[0];
+        for (int b = 0; b < B; ++b) {
+          float* ci = cin[0] + static_cast<int64_t>(b) * CI;
+          for (int k = 0; k < G; ++k) ci[k] = gbuf[b * G + k];
+          for (int k = 0; k < SH; ++k) ci[G + k] = shp[(n0 + b) * SH + k];
+        }
+        mlp_fwd(*col, B, cin, rawc);
+        for (int b = 0; b < B; ++b)
+          for (int k = 0; k < 3; ++k) rp[(n0 + b) * 3 + k] = 1.0f / (1.0f + std::exp(-rawc[b * 3 + k]));
+      }
+    }
+  });
+  std::vector<at::Tensor> result{sigma, rgb};
+  for (auto& t : saved) result.push_back(t);
+  return result;
+}
+
+// Returns [grad_table [L*T, F], grads of density layers (W, b)..., grads of colour layers (W, b)...].
+std::vector<at::Tensor> field_backward(const at::Tensor& x01, const at::Tensor& grad_sigma, const at::Tensor& grad_rgb,
+                                       const at::Tensor& sigma, const at::Tensor& rgb,
+                                       const c10::List<at::Tensor>& saved_list, const at::Tensor& table,
+                                       const at::Tensor& res, int64_t T, const c10::List<at::Tensor>& dens_w,
+                                       const c10::List<at::Tensor>& dens_b, const c10::List<at::Tensor>& col_w,
+                                       const c10::List<at::Tensor>& col_b, bool color) {
+  const auto t_start = std::chrono::steady_clock::now();
+  check_grid(x01, table, res, T);
+  const int64_t N = x01.size(0);
+  const Grid grid = make_grid(table, res, T);
+  const int64_t LF = grid.L * grid.F;
+  MLP dens(check_list(dens_w), check_list(dens_b));
+  std::unique_ptr<MLP> col;
+  if (color) col = std::make_unique<MLP>(check_list(col_w), check_list(col_b));
+  const int G = dens.out.back();
+  std::vector<at::Tensor> saved = check_list(saved_list);
+  const size_t nd = dens.layers(), nc = color ? col->layers() : 0;
+  TORCH_CHECK(saved.size() == nd + 1 + nc, "saved activations do not match the MLPs");
+  TORCH_CHECK(grad_sigma.is_contiguous() && grad_sigma.numel() == N, "grad_sigma must be [N]");
+  if (color) TORCH_CHECK(grad_rgb.is_contiguous() && grad_rgb.numel() == 3 * N, "grad_rgb must be [N, 3]");
+  const int W = max_width(dens, col.get());
+  const int64_t n_dens = dens.n_params, n_col = color ? col->n_params : 0;
+  const int n_threads = at::get_num_threads();
+  std::vector<std::vector<float>> acc(n_threads, std::vector<float>(n_dens + n_col, 0.0f));
+  at::Tensor d_enc = at::empty({N, LF}, x01.options());
+  const int64_t n_blocks = (N + kBlock - 1) / kBlock;
+  const float* gs = grad_sigma.data_ptr<float>();
+  const float* gr = color ? grad_rgb.data_ptr<float>() : nullptr;
+  const float* sp = sigma.data_ptr<float>();
+  const float* rp = color ? rgb.data_ptr<float>() : nullptr;
+  float* dep = d_enc.data_ptr<float>();
+
+  at::parallel_for(0, n_blocks, 1, [&](int64_t begin, int64_t end) {
+    const int tid = at::get_thread_num();
+    float* g = acc[tid].data();
+    std::vector<float> scratch(static_cast<size_t>(kBlock) * W * 5);
+    float* mlp_scratch = scratch.data();                            // 2 * B * W
+    float* d_g = scratch.data() + static_cast<int64_t>(2) * kBlock * W;  // B * W
+    float* d_ci = d_g + static_cast<int64_t>(kBlock) * W;             // B * W
+    float* d_raw = d_ci + static_cast<int64_t>(kBlock) * W;           // B * W
+    for (int64_t blk = begin; blk < end; ++blk) {
+      const int64_t n0 = blk * kBlock;
+      const int B = static_cast<int>(std::min<int64_t>(kBlock, N - n0));
+      std::vector<const float*> din(nd), cin(nc);
+      for (size_t l = 0; l < nd; ++l) din[l] = saved[l].data_ptr<float>() + n0 * dens.in[l];
+      const float* gbuf = saved[nd].data_ptr<float>() + n0 * G;
+      for (size_t l = 0; l < nc; ++l) cin[l] = saved[nd + 1 + l].data_ptr<float>() + n0 * col->in[l];
+      for (int64_t k = 0; k < static_cast<int64_t>(B) * G; ++k) d_g[k] = 0.0f;
+      if (color) {
+        for (int b = 0; b < B; ++b)
+          for (int k = 0; k < 3; ++k) {
+            const float c = rp[(n0 + b) * 3 + k];
+            d_raw[b * 3 + k] = gr[(n0 + b) * 3 + k] * c * (1.0f - c);
+          }
+        mlp_bwd(*col, B, cin, d_raw, g + n_dens, d_ci, mlp_scratch, W);
+        const int CI = col->in[0];
+        for (int b = 0; b < B; ++b)
+          for (int k = 0; k < G; ++k) d_g[b * G + k] = d_ci[b * CI + k];
+      }
+      for (int b = 0; b < B; ++b) {
+        // trunc_exp: the gradient is exp(min(g0, 15)) = sigma
+        d_g[b * G] += gs[n0 + b] * sp[n0 + b];
+      }
+      mlp_bwd(dens, B, din, d_g, g, dep + n0 * LF, mlp_scratch, W);
+    }
+  });
+
+  const auto t_mid = std::chrono::steady_clock::now();
+  // scatter d_enc into the table, one level per thread: deterministic, no atomics
+  at::Tensor grad_table = at::zeros(table.sizes(), table.options());
+  float* gt = grad_table.data_ptr<float>();
+  const float* xp = x01.data_ptr<float>();
+  // Consecutive samples along a ray often fall in the same cell of a coarse level:
+  // their corner gradients are summed locally and written once per run of samples.
+  at::parallel_for(0, grid.L, 1, [&](int64_t l0, int64_t l1) {
+    int64_t idx[8], cur[8];
+    float w[8];
+    constexpr int kMaxF = 8;
+    float acc[8 * kMaxF];
+    const int64_t F = grid.F;
+    TORCH_CHECK(F <= kMaxF, "at most 8 features per level");
+    for (int64_t l = l0; l < l1; ++l) {
+      float* tab = gt + l * grid.T * F;
+      int64_t cur_key = -1;
+      auto flush = [&]() {
+        if (cur_key < 0) return;
+        for (int c = 0; c < 8; ++c)
+          for (int64_t f = 0; f < F; ++f) tab[cur[c] * F + f] += acc[c * F + f];
+      };
+      for (int64_t n = 0; n < N; ++n) {
+        const float* d = dep + n * LF + l * F;
+        bool any = false;
+        for (int64_t f = 0; f < F; ++f) any |= d[f] != 0.0f;
+        if (!any) continue;
+        const int64_t key = corners(xp + n * 3, grid.res[l], grid.T, idx, w);
+        if (key != cur_key) {
+          flush();
+          cur_key = key;
+          for (int c = 0; c < 8; ++c) cur[c] = idx[c];
+          for (int k = 0; k < 8 * F; ++k) acc[k] = 0.0f;
+        }
+        for (int c = 0; c < 8; ++c)
+          for (int64_t f = 0; f < F; ++f) acc[c * F + f] += w[c] * d[f];
+      }
+      flush();
+    }
+  });
+
+  if (std::getenv("MVGNERF_PROFILE") != nullptr) {
+    const auto t_end = std::chrono::steady_clock::now();
+    std::fprintf(stderr, "field_backward: mlp %.1f ms, scatter %.1f ms\n",
+                 std::chrono::duration<double, std::milli>(t_mid - t_start).count(),
+                 std::chrono::duration<double, std::milli>(t_end - t_mid).count());
+  }
+  // reduce per-thread weight gradients in thread order (deterministic)
+  std::vector<float> total(n_dens + n_col, 0.0f);
+  for (int t = 0; t < n_threads; ++t)
+    for (int64_t k = 0; k < n_dens + n_col; ++k) total[k] += acc[t][k];
+  std::vector<at::Tensor> result{grad_table};
+  int64_t off = 0;
+  auto emit = [&](const MLP& m) {
+    for (size_t l = 0; l < m.layers(); ++l) {
+      const int64_t nw = static_cast<int64_t>(m.out[l]) * m.in[l];
+      at::Tensor gw = at::empty({m.out[l], m.in[l]}, x01.options());
+      std::copy(total.begin() + off, total.begin() + off + nw, gw.data_ptr<float>());
+      off += nw;
+      at::Tensor gb = at::empty({m.out[l]}, x01.options());
+      std::copy(total.begin() + off, total.begin() + off + m.out[l], gb.data_ptr<float>());
+      off += m.out[l];
+      result.push_back(gw);
+      result.push_back(gb);
+    }
+  };
+  emit(dens);
+  if (color) emit(*col);
+  return result;
+}
+
+at::Tensor hash_encode(const at::Tensor& x01, const at::Tensor& table, const at::Tensor& res, int64_t T) {
+  check_grid(x01, table, res, T);
+  const int64_t N = x01.size(0);
+  const Grid grid = make_grid(table, res, T);
+  at::Tensor out = at::empty({N, grid.L * grid.F}, x01.options());
+  const float* xp = x01.data_ptr<float>();
+  float* op = out.data_ptr<float>();
+  at::parallel_for(0, N, 1024, [&](int64_t b, int64_t e) {
+    for (int64_t n = b; n < e; ++n) encode_one(grid, xp + n * 3, op + n * grid.L * grid.F);
+  });
+  return out;
+}
+
+}  // namespace
+
+TORCH_LIBRARY(mvgnerf_nerf, m) {
+  m.def("field_forward(Tensor x01, Tensor sh, Tensor table, Tensor res, int T, Tensor[] dens_w, Tensor[] dens_b, Tensor[] col_w, Tensor[] col_b, bool color, bool save) -> Tensor[]");
+  m.def("field_backward(Tensor x01, Tensor grad_sigma, Tensor grad_rgb, Tensor sigma, Tensor rgb, Tensor[] saved, Tensor table, Tensor res, int T, Tensor[] dens_w, Tensor[] dens_b, Tensor[] col_w, Tensor[] col_b, bool color) -> Tensor[]");
+  m.def("hash_encode(Tensor x01, Tensor table, Tensor res, int T) -> Tensor");
+}
+
+TORCH_LIBRARY_IMPL(mvgnerf_nerf, CPU, m) {
+  m.impl("field_forward", &field_forward);
+  m.impl("field_backward", &field_backward);
+  m.impl("hash_encode", &hash_encode);
+}

@@ -1,0 +1,406 @@
+"""Radiance fields behind one interface, and the pieces they are made of.
+
+A :class:`Field` maps NeRF-frame points to density and colour::
+
+    field.density(x)   x [N, 3] -> sigma [N]            (>= 0, per NeRF unit of length)
+    field(x, d)        x [N, 3], d [N, 3] -> sigma [N], rgb [N, 3] in [0, 1]
+
+``d`` need not be normalised. Points outside ``field.aabb`` have zero density.
+
+* :class:`VanillaField`: the paper's model (NeRF): positional encoding with 10
+  frequencies for the position and 4 for the direction, 8 x 256 ReLU MLP with a skip
+  connection into layer 5, density from layer 8, colour through one 128 layer.
+* :class:`FastField`: a multiresolution hash grid (instant-ngp) with tiny MLPs. On the
+  CPU a fused C++ kernel (:mod:`mvgnerf.nerf._ext`) runs the encoding and both MLPs
+  forward and backward; elsewhere (CUDA) or without a compiler the pure-torch path
+  computes the same function. Density ``σ = trunc_exp(g_0)``: ``exp(min(g_0, 15))``
+  whose gradient is ``exp(min(g_0, 15))``, so it never vanishes.
+* :class:`OccupancyGrid`: a binary grid of cells that may hold density (EMA of the
+  field's density, as in instant-ngp / nerfacc), used to skip empty space.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from mvgnerf.nerf import _ext
+
+HASH_PRIMES = (1, 2654435761, 805459861)
+MAX_LOG_SIGMA = 15.0
+
+
+# ------------------------------------------------------------------- encodings
+
+
+def positional_encoding(x: torch.Tensor, num_freqs: int) -> torch.Tensor:
+    """``[x, sin(2^k x), cos(2^k x)]_{k<L}`` (NeRF's γ, without π): ``[N, D (1 + 2L)]``."""
+    freqs = 2.0 ** torch.arange(num_freqs, device=x.device, dtype=x.dtype)  # [L]
+    xb = (x[..., None, :] * freqs[:, None]).flatten(-2)  # [N, L*D]
+    return torch.cat([x, torch.sin(xb), torch.cos(xb)], dim=-1)
+
+
+def spherical_harmonics(d: torch.Tensor) -> torch.Tensor:
+    """Real spherical harmonics up to degree 3 (16 values) of unit directions ``[N, 3]``."""
+    d = d / d.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    x, y, z = d.unbind(-1)
+    xx, yy, zz = x * x, y * y, z * z
+    return torch.stack(
+        [
+            torch.full_like(x, 0.28209479177387814),
+            -0.48860251190291987 * y,
+            0.48860251190291987 * z,
+            -0.48860251190291987 * x,
+            1.0925484305920792 * x * y,
+            -1.0925484305920792 * y * z,
+            0.94617469575755997 * zz - 0.31539156525251999,
+            -1.0925484305920792 * x * z,
+            0.54627421529603959 * (xx - yy),
+            0.59004358992664352 * y * (-3.0 * xx + yy),
+            2.8906114426405538 * x * y * z,
+            0.45704579946446572 * y * (1.0 - 5.0 * zz),
+            0.3731763325901154 * z * (5.0 * zz - 3.0),
+            0.45704579946446572 * x * (1.0 - 5.0 * zz),
+            1.4453057213202769 * z * (xx - yy),
+            0.59004358992664352 * x * (-xx + 3.0 * yy),
+        ],
+        dim=-1,
+    )
+
+
+def hash_grid_resolutions(levels: int, base: int, finest: int) -> list[int]:
+    """Per-level grid resolutions growing geometrically from ``base`` to ``finest``."""
+    if levels == 1:
+        return [base]
+    b = math.exp((math.log(finest) - math.log(base)) / (levels - 1))
+    return [int(math.floor(base * b**level)) for level in range(levels)]
+
+
+def hash_encode_torch(
+    x01: torch.Tensor,  # [N, 3] in [0, 1]
+    table: torch.Tensor,  # [L * T, F]
+    resolutions: list[int],
+    table_size: int,
+) -> torch.Tensor:
+    """Trilinear interpolation in every level of a multiresolution hash grid: ``[N, L F]``.
+
+    Level ``l`` has ``res_l + 1`` vertices per axis at ``x01 * res_l``; levels whose
+    ``(res_l + 1)^3`` vertices fit the table are indexed densely, the others with
+    instant-ngp's spatial hash ``(i * 1) ^ (j * 2654435761) ^ (k * 805459861) mod T``.
+    The reference implementation of the C++ kernel; twice differentiable in ``x01``.
+    """
+    corners = torch.tensor(
+        [[(c >> 0) & 1, (c >> 1) & 1, (c >> 2) & 1] for c in range(8)], device=x01.device
+    )  # [8, 3]
+    feats = []
+    for level, res in enumerate(resolutions):
+        p = x01 * res  # [N, 3]
+        p0 = torch.floor(p.detach()).clamp(0, res - 1)
+        f = p - p0  # [N, 3]
+        ijk = p0.long()[:, None, :] + corners  # [N, 8, 3]
+        side = res + 1
+        if side**3 <= table_size:
+            idx = ijk[..., 0] + side * (ijk[..., 1] + side * ijk[..., 2])
+        else:
+            idx = (ijk[..., 0] * HASH_PRIMES[0]) ^ (ijk[..., 1] * HASH_PRIMES[1]) ^ (ijk[..., 2] * HASH_PRIMES[2])
+            idx = idx & (table_size - 1)
+        w = torch.where(corners.bool(), f[:, None, :], 1.0 - f[:, None, :]).prod(dim=-1)  # [N, 8]
+        vals = table[level * table_size + idx]  # [N, 8, F]
+        feats.append((w[..., None] * vals).sum(dim=1))  # [N, F]
+    return torch.cat(feats, dim=-1)
+
+
+class _TruncExp(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x):
+        ctx.save_for_backward(x)
+        return torch.exp(x.clamp(max=MAX_LOG_SIGMA))
+
+    @staticmethod
+    def backward(ctx, grad):
+        (x,) = ctx.saved_tensors
+        return grad * torch.exp(x.clamp(max=MAX_LOG_SIGMA))
+
+
+def trunc_exp(x: torch.Tensor) -> torch.Tensor:
+    return _TruncExp.apply(x)
+
+
+# ---------------------------------------------------------------------- fields
+
+
+class Field(nn.Module):
+    """Interface of the radiance fields (see the module docstring)."""
+
+    aabb: torch.Tensor  # [2, 3]
+
+    def density(self, x: torch.Tensor) -> torch.Tensor:  # [N, 3] -> [N]
+        raise NotImplementedError
+
+    def forward(self, x: torch.Tensor, d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        raise NotImplementedError
+
+    def inside(self, x: torch.Tensor) -> torch.Tensor:  # [N, 3] -> [N] bool
+        return ((x >= self.aabb[0]) & (x <= self.aabb[1])).all(dim=-1)
+
+
+class VanillaField(Field):
+    """NeRF's MLP (Mildenhall et al. 2020), as used by MVG-NeRF."""
+
+    def __init__(self, bound: float, pos_freqs: int = 10, dir_freqs: int = 4, width: int = 256,
+                 depth: int = 8, skip: int = 4) -> None:
+        super().__init__()
+        self.register_buffer("aabb", torch.tensor([[-bound] * 3, [bound] * 3]))
+        self.pos_freqs, self.dir_freqs, self.skip = pos_freqs, dir_freqs, skip
+        d_pos, d_dir = 3 * (1 + 2 * pos_freqs), 3 * (1 + 2 * dir_freqs)
+        layers = []
+        for i in range(depth):
+            d_in = d_pos if i == 0 else width + (d_pos if i == skip + 1 else 0)
+            layers.append(nn.Linear(d_in, width))
+        self.layers = nn.ModuleList(layers)
+        self.sigma_head = nn.Linear(width, 1)
+        self.feature = nn.Linear(width, width)
+        self.color_hidden = nn.Linear(width + d_dir, width // 2)
+        self.color_head = nn.Linear(width // 2, 3)
+
+    def _trunk(self, x: torch.Tensor) -> torch.Tensor:
+        pe = positional_encoding(x, self.pos_freqs)
+        h = pe
+        for i, layer in enumerate(self.layers):
+            if i == self.skip + 1:
+                h = torch.cat([h, pe], dim=-1)
+            h = torch.relu(layer(h))
+        return h
+
+    def density(self, x: torch.Tensor) -> torch.Tensor:
+        sigma = torch.relu(self.sigma_head(self._trunk(x))[:, 0])
+        return sigma * self.inside(x)
+
+    def forward(self, x: torch.Tensor, d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        h = self._trunk(x)
+        sigma = torch.relu(self.sigma_head(h)[:, 0]) * self.inside(x)
+        d = d / d.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        c = torch.relu(self.color_hidden(torch.cat([self.feature(h), positional_encoding(d, self.dir_freqs)], -1)))
+        return sigma, torch.sigmoid(self.color_head(c))
+
+
+class _FusedField(torch.autograd.Function):
+    """The C++ kernel as an autograd function (first derivatives only)."""
+
+    @staticmethod
+    def forward(ctx, x01, sh, res, table_size, n_dens, n_col, color, table, *params):
+        ops = _ext.load_kernel()
+        dens_w, dens_b = list(params[0 : 2 * n_dens : 2]), list(params[1 : 2 * n_dens : 2])
+        col_w = list(params[2 * n_dens :: 2]) if color else []
+        col_b = list(params[2 * n_dens + 1 :: 2]) if color else []
+        save = torch.is_grad_enabled() or any(ctx.needs_input_grad)
+        out = ops.field_forward(x01, sh, table, res, table_size, dens_w, dens_b, col_w, col_b, color, save)
+        sigma, rgb, saved = out[0], out[1], out[2:]
+        ctx.meta = (table_size, n_dens, n_col, color)
+        ctx.save_for_backward(x01, sigma, rgb, res, table, *params, *saved)
+        ctx.n_params = len(params)
+        return sigma, rgb
+
+    @staticmethod
+    def backward(ctx, g_sigma, g_rgb):
+        table_size, n_dens, n_col, color = ctx.meta
+        saved = ctx.saved_tensors
+        x01, sigma, rgb, res, table = saved[:5]
+        params = saved[5 : 5 + ctx.n_params]
+        acts = list(saved[5 + ctx.n_params :])
+        dens_w, dens_b = list(params[0 : 2 * n_dens : 2]), list(params[1 : 2 * n_dens : 2])
+        col_w = list(params[2 * n_dens :: 2]) if color else []
+        col_b = list(params[2 * n_dens + 1 :: 2]) if color else []
+        g_sigma = torch.zeros_like(sigma) if g_sigma is None else g_sigma.contiguous()
+        if color:
+            g_rgb = torch.zeros_like(rgb) if g_rgb is None else g_rgb.contiguous()
+        else:
+            g_rgb = torch.empty(0)
+        grads = _ext.load_kernel().field_backward(
+            x01, g_sigma, g_rgb, sigma, rgb, acts, table, res, table_size, dens_w, dens_b, col_w, col_b, color
+        )
+        return (None, None, None, None, None, None, None, *grads)
+
+
+class FastField(Field):
+    """Hash grid + tiny MLPs (instant-ngp style), with a fused CPU kernel."""
+
+    def __init__(
+        self,
+        bound: float,
+        levels: int = 16,
+        features: int = 2,
+        log2_table: int = 17,
+        base_resolution: int = 16,
+        finest_resolution: int = 1024,
+        hidden: int = 64,
+        geo_features: int = 16,
+        color_layers: int = 1,
+        density_bias: float = -1.0,
+        use_kernel: bool | None = None,
+    ) -> None:
+        super().__init__()
+        self.register_buffer("aabb", torch.tensor([[-bound] * 3, [bound] * 3]))
+        self.table_size = 2**log2_table
+        self.resolutions = hash_grid_resolutions(levels, base_resolution, finest_resolution)
+        self.register_buffer("res", torch.tensor(self.resolutions, dtype=torch.long), persistent=False)
+        self.table = nn.Parameter(torch.empty(levels * self.table_size, features).uniform_(-1e-4, 1e-4))
+        self.density_mlp = nn.Sequential(
+            nn.Linear(levels * features, hidden), nn.ReLU(), nn.Linear(hidden, geo_features)
+        )
+        col: list[nn.Module] = [nn.Linear(geo_features + 16, hidden), nn.ReLU()]
+        for _ in range(color_layers - 1):
+            col += [nn.Linear(hidden, hidden), nn.ReLU()]
+        col.append(nn.Linear(hidden, 3))
+        self.color_mlp = nn.Sequential(*col)
+        with torch.no_grad():
+            # start at σ ≈ exp(-1) (nerfacto's shift): below the occupancy grid's
+            # threshold, so its mean-clamped test prunes relatively from the first update
+            self.density_mlp[-1].bias[0] = density_bias
+        self.use_kernel = use_kernel  # None: the kernel on CPU when it builds
+
+    def _linears(self, mlp: nn.Sequential) -> list[nn.Linear]:
+        return [m for m in mlp if isinstance(m, nn.Linear)]
+
+    def kernel_active(self, x: torch.Tensor) -> bool:
+        if self.use_kernel is False or x.device.type != "cpu" or x.dtype != torch.float32:
+            return False
+        if x.requires_grad:  # autograd normals need second derivatives: torch path
+            return False
+        ops = _ext.load_kernel()
+        if ops is None and self.use_kernel:
+            raise RuntimeError("FastField(use_kernel=True) but the C++ kernel is unavailable")
+        return ops is not None
+
+    def _x01(self, x: torch.Tensor) -> torch.Tensor:
+        return ((x - self.aabb[0]) / (self.aabb[1] - self.aabb[0])).clamp(0.0, 1.0)
+
+    def _fused(self, x: torch.Tensor, sh: torch.Tensor | None, color: bool):
+        dens, cols = self._linears(self.density_mlp), self._linears(self.color_mlp)
+        params = [p for m in dens for p in (m.weight, m.bias)]
+        if color:
+            params += [p for m in cols for p in (m.weight, m.bias)]
+        sh = sh.contiguous() if sh is not None else torch.empty(0)
+        return _FusedField.apply(
+            self._x01(x).contiguous(), sh, self.res, self.table_size, len(dens), len(cols), color, self.table, *params
+        )
+
+    def _torch(self, x: torch.Tensor, sh: torch.Tensor | None, color: bool):
+        enc = hash_encode_torch(self._x01(x), self.table, self.resolutions, self.table_size)
+        g = self.density_mlp(enc)
+        sigma = trunc_exp(g[:, 0])
+        rgb = torch.sigmoid(self.color_mlp(torch.cat([g, sh], dim=-1))) if color else None
+        return sigma, rgb
+
+    def density(self, x: torch.Tensor) -> torch.Tensor:
+        if x.shape[0] == 0:
+            return x.new_zeros(0)
+        fn = self._fused if self.kernel_active(x) else self._torch
+        sigma, _ = fn(x, None, False)
+        return sigma * self.inside(x)
+
+    def forward(self, x: torch.Tensor, d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        if x.shape[0] == 0:
+            return x.new_zeros(0), x.new_zeros(0, 3)
+        sh = spherical_harmonics(d)
+        fn = self._fused if self.kernel_active(x) else self._torch
+        sigma, rgb = fn(x, sh, True)
+        return sigma * self.inside(x), rgb
+
+
+class Background(nn.Module):
+    """Colour of rays that leave the field: a learned function of direction, or fixed."""
+
+    def __init__(self, kind: str = "learned", hidden: int = 32) -> None:
+        super().__init__()
+        self.kind = kind
+        if kind == "learned":
+            self.mlp = nn.Sequential(nn.Linear(16, hidden), nn.ReLU(), nn.Linear(hidden, 3))
+        elif kind not in ("white", "black"):
+            raise ValueError(f"unknown background {kind!r}")
+
+    def forward(self, d: torch.Tensor) -> torch.Tensor:  # [R, 3] -> [R, 3]
+        if self.kind == "learned":
+            return torch.sigmoid(self.mlp(spherical_harmonics(d)))
+        value = 1.0 if self.kind == "white" else 0.0
+        return torch.full_like(d, value)
+
+
+class OccupancyGrid(nn.Module):
+    """Cells of the field's box that may hold density (nerfacc's ``OccGridEstimator``).
+
+    ``occs`` keeps an exponential moving maximum of the density sampled in each cell;
+    a cell is occupied when it exceeds ``min(mean, threshold)``. Cells seen by no
+    training camera are fixed at -1 (never occupied) so nothing grows there.
+    """
+
+    def __init__(self, aabb: torch.Tensor, resolution: int = 128) -> None:
+        super().__init__()
+        self.resolution = resolution
+        self.register_buffer("aabb", aabb.clone())
+        self.register_buffer("occs", torch.zeros(resolution**3))
+        self.register_buffer("binary", torch.ones(resolution**3, dtype=torch.bool))
+
+    def cell_centers(self, idx: torch.Tensor, jitter: torch.Tensor | None = None) -> torch.Tensor:
+        r = self.resolution
+        ijk = torch.stack([idx // (r * r), (idx // r) % r, idx % r], dim=-1).to(self.aabb.dtype)  # [N, 3]
+        off = 0.5 if jitter is None else jitter
+        return self.aabb[0] + (ijk + off) / r * (self.aabb[1] - self.aabb[0])
+
+    def cell_index(self, x: torch.Tensor) -> torch.Tensor:
+        r = self.resolution
+        ijk = ((x - self.aabb[0]) / (self.aabb[1] - self.aabb[0]) * r).long().clamp(0, r - 1)
+        return (ijk[..., 0] * r + ijk[..., 1]) * r + ijk[..., 2]
+
+    def query(self, x: torch.Tensor) -> torch.Tensor:  # [..., 3] -> [...] bool
+        inside = ((x >= self.aabb[0]) & (x <= self.aabb[1])).all(dim=-1)
+        return self.binary[self.cell_index(x)] & inside
+
+    @torch.no_grad()
+    def mark_unseen(self, K: torch.Tensor, cams_from_nerf: torch.Tensor, sizes: torch.Tensor,
+                    chunk: int = 1 << 18) -> None:
+        """Fix cells whose centre no camera sees at -1 (never occupied).
+
+        ``K [V, 3, 3]``, ``cams_from_nerf [V, 3, 4]``, ``sizes [V, 2]`` (width, height).
+        """
+        n = self.resolution**3
+        for start in range(0, n, chunk):
+            idx = torch.arange(start, min(start + chunk, n), device=self.occs.device)
+            x = self.cell_centers(idx)  # [C, 3]
+            seen = torch.zeros(len(idx), dtype=torch.bool, device=x.device)
+            for v in range(cams_from_nerf.shape[0]):
+                xc = x @ cams_from_nerf[v, :, :3].T + cams_from_nerf[v, :, 3]
+                uvw = xc @ K[v].T
+                z = uvw[:, 2]
+                u, w = uvw[:, 0] / z.clamp_min(1e-9), uvw[:, 1] / z.clamp_min(1e-9)
+                seen |= (z > 0) & (u >= 0) & (u < sizes[v, 0]) & (w >= 0) & (w < sizes[v, 1])
+            self.occs[idx[~seen]] = -1.0
+        self.binary &= self.occs >= 0
+
+    @torch.no_grad()
+    def update(self, density_fn, threshold: float, decay: float = 0.95, warmup: bool = False,
+               generator: torch.Generator | None = None, chunk: int = 1 << 18) -> None:
+        """One EMA update: all cells during warm-up (grids up to 64^3), else a quarter of
+        the cells at random plus as many occupied ones (each at a random point inside
+        the cell)."""
+        n = self.resolution**3
+        dev = self.occs.device
+        if warmup and n <= 1 << 18:
+            idx = torch.arange(n, device=dev)
+        else:
+            uniform = torch.randint(0, n, (n // 4,), device=dev, generator=generator)
+            occupied = torch.nonzero(self.binary).flatten()
+            if len(occupied) > n // 4:
+                pick = torch.randint(0, len(occupied), (n // 4,), device=dev, generator=generator)
+                occupied = occupied[pick]
+            idx = torch.unique(torch.cat([uniform, occupied]))
+        idx = idx[self.occs[idx] >= 0]
+        jitter = torch.rand(len(idx), 3, device=dev, generator=generator)
+        new = torch.cat([density_fn(self.cell_centers(idx[s : s + chunk], jitter[s : s + chunk]))
+                         for s in range(0, len(idx), chunk)]) if len(idx) else self.occs.new_zeros(0)
+        self.occs[idx] = torch.maximum(self.occs[idx] * decay, new)
+        valid = self.occs >= 0
+        mean = self.occs[valid].mean() if valid.any() else self.occs.new_tensor(0.0)
+        self.binary = (self.occs > torch.clamp(mean, max=threshold)) & valid

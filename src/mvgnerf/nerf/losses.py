@@ -1,0 +1,128 @@
+"""The MVG-NeRF loss, term by term, and the training methods that choose its terms.
+
+``L = L_rgb + λ_geom (L_depth + L_norm)`` (Orsingher et al. 2022, λ_geom = 0.1):
+
+* ``L_rgb = mean_r |C(r) - Ĉ(r)|² / 3``: squared colour error averaged over rays and
+  channels, in (colour units, [0, 1])², so ``PSNR = -10 log10(L_rgb)``. The vanilla
+  field adds the same term for its coarse network (``rgb_coarse``), as NeRF does.
+* ``L_depth = mean_r c(r) Huber_δd(D(r) - D̂(r))``: z-depth error in NeRF units (the
+  MVS depth times the normalisation ``scale``), ``δd`` in NeRF units.
+* ``L_norm = mean_r c(r) Σ_k Huber_δn(N_k(r) - N̂_k(r))``: per-component error of the
+  camera-frame normal (unitless), ``N`` the MVS normal, ``N̂ = R Σ w n``.
+* ``Huber_δ(x) = x²/2`` for ``|x| ≤ δ``, ``δ(|x| - δ/2)`` beyond (torch's convention).
+
+The paper writes sums over the rays of a batch; the means here differ only by the
+constant batch size, which keeps λ_geom independent of it. Rays without an MVS
+estimate (depth 0, or a non-finite value) get ``c = 0``; so do rays without a normal
+estimate (a zero vector in the normal map) in ``L_norm``.
+
+Methods (``--method``):
+
+========================  ===========  =============  ===================================
+method                    depth term   normal term    confidence c
+========================  ===========  =============  ===================================
+``nerf``                  no           no             —
+``nerf-depth``            yes          no             MVS confidence map
+``mvg-nerf``              yes          yes            MVS confidence map
+``mvg-nerf-noconf``       yes          yes            1 wherever a depth prior exists
+``mvg-nerf-binary``       yes          yes            the confidence map, expected binary
+========================  ===========  =============  ===================================
+
+``mvg-nerf-binary`` reads the same ``stereo/confidence_maps/NAME.bin`` and expects it
+to hold 0/1 values, as written by ``mvgnerf confidence --mode binary``; it uses the
+values as they are (a warning says when they are not binary).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+
+@dataclass(frozen=True)
+class Method:
+    name: str
+    depth: bool  # use L_depth
+    normal: bool  # use L_norm
+    confidence: str  # "map", "ones" or "binary"; unused without geometric terms
+
+    @property
+    def geometric(self) -> bool:
+        return self.depth or self.normal
+
+
+METHODS: dict[str, Method] = {
+    m.name: m
+    for m in (
+        Method("nerf", False, False, "map"),
+        Method("nerf-depth", True, False, "map"),
+        Method("mvg-nerf", True, True, "map"),
+        Method("mvg-nerf-noconf", True, True, "ones"),
+        Method("mvg-nerf-binary", True, True, "binary"),
+    )
+}
+
+
+def huber(x: torch.Tensor, delta: float) -> torch.Tensor:
+    """Elementwise Huber: ``x²/2`` inside ``[-δ, δ]``, ``δ(|x| - δ/2)`` outside."""
+    a = x.abs()
+    return torch.where(a <= delta, 0.5 * x * x, delta * (a - 0.5 * delta))
+
+
+def ray_confidence(
+    method: Method,
+    prior_depth: torch.Tensor,  # [R] NeRF units, 0 = none
+    confidence: torch.Tensor | None,  # [R] in [0, 1] or None
+) -> torch.Tensor:
+    """The per-ray weight ``c [R]`` of the geometric terms for ``method``."""
+    has = torch.isfinite(prior_depth) & (prior_depth > 0)
+    if method.confidence == "ones" or confidence is None:
+        c = torch.ones_like(prior_depth)
+    else:
+        c = torch.nan_to_num(confidence, nan=0.0).clamp(0.0, 1.0)
+    return torch.where(has, c, torch.zeros_like(c))
+
+
+def mvg_losses(
+    pred: dict[str, torch.Tensor],
+    batch: dict[str, torch.Tensor],
+    method: Method,
+    lambda_geom: float = 0.1,
+    delta_depth: float = 0.05,
+    delta_normal: float = 0.1,
+) -> dict[str, torch.Tensor]:
+    """The named loss terms and their weighted ``total`` (see the module docstring).
+
+    ``pred``: ``rgb [R, 3]``, optionally ``rgb_coarse [R, 3]``, ``depth [R]``,
+    ``normal [R, 3]`` (camera frame). ``batch``: ``rgb [R, 3]`` and, for geometric
+    methods, ``depth [R]`` (NeRF units), ``normal [R, 3]``, ``confidence [R]``.
+    """
+    losses: dict[str, torch.Tensor] = {"rgb": ((pred["rgb"] - batch["rgb"]) ** 2).mean()}
+    total = losses["rgb"]
+    if "rgb_coarse" in pred:
+        losses["rgb_coarse"] = ((pred["rgb_coarse"] - batch["rgb"]) ** 2).mean()
+        total = total + losses["rgb_coarse"]
+    if method.geometric:
+        prior_depth = batch["depth"]
+        c = ray_confidence(method, prior_depth, batch.get("confidence"))
+        geom = torch.zeros((), device=total.device, dtype=total.dtype)
+        if method.depth:
+            err = torch.where(c > 0, prior_depth - pred["depth"], torch.zeros_like(c))
+            losses["depth"] = (c * huber(err, delta_depth)).mean()
+            geom = geom + losses["depth"]
+        if method.normal:
+            # rays whose normal map has no estimate (a zero vector) get c = 0 for this term
+            cn = c * (batch["normal"].norm(dim=-1) > 0.5)
+            err = torch.where((cn > 0)[:, None], batch["normal"] - pred["normal"], torch.zeros_like(pred["normal"]))
+            losses["normal"] = (cn * huber(err, delta_normal).sum(dim=-1)).mean()
+            geom = geom + losses["normal"]
+        total = total + lambda_geom * geom
+    losses["total"] = total
+    return losses
+
+
+def psnr(mse: torch.Tensor | float) -> float:
+    """``-10 log10(mse)`` for colours in [0, 1]."""
+    mse = float(mse)
+    return float("inf") if mse <= 0 else -10.0 * torch.log10(torch.tensor(mse)).item()

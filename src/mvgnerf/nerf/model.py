@@ -1,0 +1,251 @@
+"""A radiance model: field(s), background, sampler, and ``render_rays``.
+
+``render_rays`` takes NeRF-frame rays whose directions have camera-frame z = 1 (see
+:mod:`mvgnerf.nerf.rendering`) and returns ``rgb [R, 3]``, ``depth [R]`` (z-depth,
+NeRF units), ``opacity [R]``, optionally ``normal [R, 3]`` (camera frame) and, for the
+vanilla field, ``rgb_coarse``.
+
+Samplers:
+
+* ``vanilla``: 64 stratified samples through the coarse network, then 128 samples by
+  inverse-CDF of the coarse weights; the fine network renders the sorted union (192).
+* ``fast``: ``samples`` stratified candidates in the field's box, of which only those
+  in occupied cells of the :class:`~mvgnerf.nerf.fields.OccupancyGrid` are evaluated.
+  A density-only pass without gradients first drops samples where the transmittance
+  is below ``early_stop`` (the ray is already opaque). During training, rays with an MVS depth ``D`` of confidence ``c`` add ``guided``
+  samples spread uniformly over ``D (1 ± s)`` with ``s = s_min + (1 - c)(s_max - s_min)``
+  (NerfingMVS-style), evaluated whatever the grid says; the union renders as one
+  sorted sample set.
+
+Normals ``n = -∇σ/|∇σ|`` are computed only at each ray's ``normal_samples`` samples of
+largest (detached) weight above ``normal_weight_min``: once the density concentrates
+at surfaces they carry nearly all the weight; the sum ``Σ w n`` runs over them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from mvgnerf.nerf.fields import Background, FastField, OccupancyGrid, VanillaField
+from mvgnerf.nerf.rendering import (
+    composite_rgb,
+    density_gradient_autograd,
+    density_gradient_fd,
+    normals_from_gradient,
+    ray_aabb,
+    render_depth,
+    render_weights,
+    rotate_to_camera,
+    sample_intervals,
+    sample_pdf,
+    stratified_samples,
+)
+
+
+@dataclass
+class ModelConfig:
+    """Architecture and sampler settings stored in every checkpoint."""
+
+    field: str = "fast"
+    bound: float = 2.0
+    background: str = "learned"
+    near_min: float = 0.05
+    # vanilla
+    coarse_samples: int = 64
+    fine_samples: int = 128
+    # fast
+    levels: int = 16
+    log2_table: int = 15
+    finest_resolution: int = 1024
+    hidden: int = 64
+    color_layers: int = 1
+    samples: int = 256
+    occ_resolution: int = 128
+    occ_threshold: float = 0.01
+    guided_samples: int = 24
+    early_stop: float = 1e-4
+    guided_spread_min: float = 0.02
+    guided_spread_max: float = 0.2
+    # normals
+    normals: str = "finite-difference"
+    normal_step: float = 0.01
+    normal_weight_min: float = 1e-3
+    normal_samples: int = 8
+
+
+class RadianceModel(nn.Module):
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        if cfg.field == "vanilla":
+            self.coarse = VanillaField(cfg.bound)
+            self.field = VanillaField(cfg.bound)
+            self.occupancy = None
+        elif cfg.field == "fast":
+            self.coarse = None
+            self.field = FastField(
+                cfg.bound, levels=cfg.levels, log2_table=cfg.log2_table, finest_resolution=cfg.finest_resolution,
+                hidden=cfg.hidden, color_layers=cfg.color_layers,
+            )
+            self.occupancy = OccupancyGrid(self.field.aabb, cfg.occ_resolution)
+        else:
+            raise ValueError(f"unknown field {cfg.field!r}")
+        self.background = Background(cfg.background)
+
+    @property
+    def aabb(self) -> torch.Tensor:
+        return self.field.aabb
+
+    @property
+    def render_step(self) -> float:
+        """Nominal Euclidean sample spacing of the fast sampler (box diagonal / samples)."""
+        return 2.0 * self.cfg.bound * 3**0.5 / self.cfg.samples
+
+    def occupancy_threshold(self) -> float:
+        """Density above which a cell counts as occupied: ``σ δ > occ_threshold``."""
+        return self.cfg.occ_threshold / self.render_step
+
+    # ------------------------------------------------------------ samplers
+    def _guided(self, near, far, prior_depth, prior_conf, gen) -> tuple[torch.Tensor, torch.Tensor]:
+        """Guided samples ``t [R, G]`` and their validity ``[R, G]`` (see module doc)."""
+        cfg = self.cfg
+        R, G = near.shape[0], cfg.guided_samples
+        has = (prior_depth > 0) & (prior_conf > 0)
+        s = cfg.guided_spread_min + (1.0 - prior_conf.clamp(0, 1)) * (cfg.guided_spread_max - cfg.guided_spread_min)
+        u = torch.rand(R, G, device=near.device, generator=gen)
+        k = torch.arange(G, device=near.device, dtype=near.dtype)
+        offs = 2.0 * (k + u) / G - 1.0  # stratified in [-1, 1]
+        t = prior_depth[:, None] * (1.0 + s[:, None] * offs)
+        valid = has[:, None] & (t > near[:, None]) & (t < far[:, None])
+        t = torch.where(valid, t, far[:, None].expand(R, G))
+        return t, valid
+
+    def _eval_dense(self, field, o, d, t, mask):
+        """Evaluate ``field`` at the masked samples of ``t [R, S]``; zeros elsewhere."""
+        R, S = t.shape
+        x = o[:, None, :] + t[..., None] * d[:, None, :]  # [R, S, 3]
+        sigma = torch.zeros(R, S, device=t.device, dtype=t.dtype)
+        rgb = torch.zeros(R, S, 3, device=t.device, dtype=t.dtype)
+        if mask is None:
+            s, c = field(x.reshape(-1, 3), d[:, None, :].expand(R, S, 3).reshape(-1, 3))
+            return s.reshape(R, S), c.reshape(R, S, 3), x
+        idx = torch.nonzero(mask.reshape(-1)).flatten()
+        ray = idx // S
+        s, c = field(x.reshape(-1, 3)[idx], d[ray])
+        sigma = sigma.reshape(-1).index_put((idx,), s).reshape(R, S)
+        rgb = rgb.reshape(-1, 3).index_put((idx,), c).reshape(R, S, 3)
+        return sigma, rgb, x
+
+    @torch.no_grad()
+    def _early_stop(self, o, d, t, near, far, dnorm, mask):
+        """Drop samples behind which the ray is already opaque: a density-only pass
+        without gradients gives the transmittance ``T_i``; samples with
+        ``T_i < early_stop`` can change neither the colour nor any gradient by more
+        than that fraction (nerfacc's ``early_stop_eps``)."""
+        R, S = t.shape
+        idx = torch.nonzero(mask.reshape(-1)).flatten()
+        x = (o[:, None, :] + t[..., None] * d[:, None, :]).reshape(-1, 3)[idx]
+        sigma = torch.zeros(R * S, device=t.device, dtype=t.dtype).index_put((idx,), self.field.density(x)).reshape(R, S)
+        starts, ends = sample_intervals(t, near, far)
+        _, trans = render_weights(sigma, (ends - starts) * dnorm)
+        return mask & (trans > self.cfg.early_stop)
+
+    def _normals(self, field, x, weights, mask, normal_rays, R_cam):
+        """``N̂ = R Σ w n`` ``[R, 3]`` over each ray's ``normal_samples`` largest weights
+        above ``normal_weight_min`` (bounded cost: at most 6 x that many density
+        evaluations per ray for the central differences)."""
+        cfg = self.cfg
+        R, S = weights.shape
+        w_sel = weights.detach()
+        if mask is not None:
+            w_sel = torch.where(mask, w_sel, torch.zeros_like(w_sel))
+        k = min(cfg.normal_samples, S)
+        top_w, top_i = torch.topk(w_sel, k, dim=-1)  # [R, k]
+        sel = top_w > cfg.normal_weight_min
+        if normal_rays is not None:
+            sel &= normal_rays[:, None]
+        ray = torch.arange(R, device=x.device)[:, None].expand(R, k)[sel]  # [M]
+        flat = ray * S + top_i[sel]  # [M] indices into [R * S]
+        pts = x.reshape(-1, 3)[flat]
+        if cfg.normals == "autograd":
+            grad = density_gradient_autograd(field.density, pts, create_graph=torch.is_grad_enabled())
+        else:
+            grad = density_gradient_fd(field.density, pts, cfg.normal_step)
+        n = normals_from_gradient(grad)  # [M, 3]
+        w = weights.reshape(-1)[flat]
+        normal = torch.zeros(R, 3, device=x.device, dtype=x.dtype).index_add(0, ray, w[:, None] * n)
+        return rotate_to_camera(normal, R_cam) if R_cam is not None else normal
+
+    # ------------------------------------------------------------ rendering
+    def render_rays(
+        self,
+        origins: torch.Tensor,  # [R, 3]
+        directions: torch.Tensor,  # [R, 3] camera-frame z = 1
+        *,
+        train: bool = False,
+        generator: torch.Generator | None = None,
+        prior_depth: torch.Tensor | None = None,  # [R] NeRF units, 0 = none (guided sampling)
+        prior_conf: torch.Tensor | None = None,  # [R]
+        normals: bool = False,
+        normal_rays: torch.Tensor | None = None,  # [R] bool: rays that need normals
+        R_cam: torch.Tensor | None = None,  # [R, 3, 3] or [3, 3] cam_from_nerf rotations
+    ) -> dict[str, torch.Tensor]:
+        cfg = self.cfg
+        o, d = origins, directions
+        R = o.shape[0]
+        near, far, _ = ray_aabb(o, d, self.aabb, cfg.near_min)
+        dnorm = d.norm(dim=-1, keepdim=True)  # [R, 1]: t to Euclidean length
+        out: dict[str, torch.Tensor] = {}
+
+        def jitter(n):
+            return torch.rand(R, n, device=o.device, generator=generator) if train else None
+
+        if cfg.field == "vanilla":
+            t_c = stratified_samples(near, far, cfg.coarse_samples, jitter(cfg.coarse_samples))
+            starts, ends = sample_intervals(t_c, near, far)
+            sig_c, rgb_c, _ = self._eval_dense(self.coarse, o, d, t_c, None)
+            w_c, _ = render_weights(sig_c, (ends - starts) * dnorm)
+            bg = self.background(d)
+            out["rgb_coarse"] = composite_rgb(w_c, rgb_c, bg)
+            bins = torch.cat([starts, ends[:, -1:]], dim=-1)  # [R, S+1]
+            u = torch.sort(torch.rand(R, cfg.fine_samples, device=o.device, generator=generator), -1)[0] if train else None
+            t_f = sample_pdf(bins, w_c, cfg.fine_samples, u)
+            t, _ = torch.sort(torch.cat([t_c, t_f], dim=-1), dim=-1)
+            mask, field = None, self.field
+        else:
+            t = stratified_samples(near, far, cfg.samples, jitter(cfg.samples))  # [R, S]
+            x = o[:, None, :] + t[..., None] * d[:, None, :]
+            mask = self.occupancy.query(x) & (far > near)[:, None]
+            if train and prior_depth is not None and cfg.guided_samples > 0:
+                conf = prior_conf if prior_conf is not None else torch.ones_like(prior_depth)
+                t_g, valid = self._guided(near, far, prior_depth, conf, generator)
+                t, order = torch.sort(torch.cat([t, t_g], dim=-1), dim=-1)
+                mask = torch.cat([mask, valid], dim=-1).gather(-1, order)
+            field = self.field
+            bg = self.background(d)
+            if cfg.early_stop > 0:
+                mask = self._early_stop(o, d, t, near, far, dnorm, mask)
+        starts, ends = sample_intervals(t, near, far)
+        sigma, rgb, x = self._eval_dense(field, o, d, t, mask)
+        weights, _ = render_weights(sigma, (ends - starts) * dnorm)
+        out["rgb"] = composite_rgb(weights, rgb, bg)
+        out["depth"] = render_depth(weights, t)
+        out["opacity"] = weights.sum(dim=-1)
+        out["num_samples"] = torch.tensor(int(mask.sum()) if mask is not None else t.numel())
+        if normals:
+            out["normal"] = self._normals(field, x, weights, mask, normal_rays, R_cam)
+        return out
+
+    @torch.no_grad()
+    def render_chunked(self, origins, directions, chunk: int = 8192, normals: bool = True, R_cam=None):
+        """Render many rays without gradients, ``chunk`` at a time; tensors on the CPU."""
+        parts: dict[str, list[torch.Tensor]] = {}
+        for s in range(0, origins.shape[0], chunk):
+            res = self.render_rays(origins[s : s + chunk], directions[s : s + chunk], normals=normals, R_cam=R_cam)
+            for k, v in res.items():
+                if v.dim() > 0:
+                    parts.setdefault(k, []).append(v.cpu())
+        return {k: torch.cat(v) for k, v in parts.items()}

@@ -1,0 +1,97 @@
+"""Geometry priors written by the MVS and confidence stages, read tolerantly.
+
+For an image ``NAME`` (file name with extension, e.g. ``view_000.png``)::
+
+    stereo/depth_maps/NAME.geometric.bin    z-depth, world units, 0 = no estimate
+                     /NAME.photometric.bin  (used when there is no geometric map)
+    stereo/normal_maps/NAME.geometric.bin   camera-frame unit normals facing the camera
+                      /NAME.photometric.bin
+    stereo/confidence_maps/NAME.bin         confidence in [0, 1]
+
+Any of them may be missing; non-finite values become "no estimate" (0).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from mvgnerf.data.arrays import read_array
+from mvgnerf.data.workspace import Workspace
+from mvgnerf.errors import MvgnerfError
+
+
+@dataclass
+class Priors:
+    depth: np.ndarray | None  # [H, W] world z-depth, 0 = none
+    normal: np.ndarray | None  # [H, W, 3] camera frame, facing the camera
+    confidence: np.ndarray | None  # [H, W] in [0, 1]
+    sources: dict[str, str] = field(default_factory=dict)  # kind -> file (relative to WS)
+
+
+def _first(paths: list[Path]) -> Path | None:
+    return next((p for p in paths if p.exists()), None)
+
+
+def prior_paths(ws: Workspace, name: str) -> dict[str, Path | None]:
+    stereo = ws.stereo_dir
+    return {
+        "depth": _first([stereo / "depth_maps" / f"{name}.{k}.bin" for k in ("geometric", "photometric")]),
+        "normal": _first([stereo / "normal_maps" / f"{name}.{k}.bin" for k in ("geometric", "photometric")]),
+        "confidence": _first([stereo / "confidence_maps" / f"{name}.bin"]),
+    }
+
+
+def load_priors(ws: Workspace, name: str, size: tuple[int, int] | None = None) -> Priors:
+    """The priors of image ``name`` that exist; ``size = (H, W)`` checks their shape."""
+    out = Priors(None, None, None)
+    for kind, path in prior_paths(ws, name).items():
+        if path is None:
+            continue
+        a = read_array(path).astype(np.float32)
+        expect = 3 if kind == "normal" else 1
+        channels = a.shape[2] if a.ndim == 3 else 1
+        if channels != expect:
+            raise MvgnerfError(f"{path}: expected {expect} channel(s), found {channels}")
+        if size is not None and a.shape[:2] != tuple(size):
+            raise MvgnerfError(
+                f"{path} is {a.shape[1]}x{a.shape[0]} but the image is {size[1]}x{size[0]}",
+                hint="re-run `mvgnerf mvs` on this workspace",
+            )
+        if kind == "normal":
+            bad = ~np.isfinite(a).all(axis=-1)
+            a[bad] = 0.0
+        else:
+            a[~np.isfinite(a)] = 0.0
+        if kind == "depth":
+            a[a < 0] = 0.0
+        setattr(out, kind, a)
+        out.sources[kind] = str(path.relative_to(ws.root))
+    return out
+
+
+def check_priors(ws: Workspace, names: list[str], method_name: str, need_normal: bool, need_conf: bool) -> None:
+    """Raise a clear error when a geometric method finds no MVS maps for ``names``."""
+    found = {"depth": 0, "normal": 0, "confidence": 0}
+    for name in names:
+        for kind, path in prior_paths(ws, name).items():
+            found[kind] += path is not None
+    hint_mvs = "run `mvgnerf mvs` (and `mvgnerf confidence`) first, or train with --method nerf"
+    if found["depth"] == 0:
+        raise MvgnerfError(
+            f"--method {method_name} needs MVS depth maps, but {ws.stereo_dir / 'depth_maps'} has none "
+            f"for the {len(names)} training images",
+            hint=hint_mvs,
+        )
+    if need_normal and found["normal"] == 0:
+        raise MvgnerfError(
+            f"--method {method_name} needs MVS normal maps, but {ws.stereo_dir / 'normal_maps'} has none",
+            hint=hint_mvs,
+        )
+    if need_conf and found["confidence"] == 0:
+        raise MvgnerfError(
+            f"--method {method_name} needs confidence maps, but {ws.stereo_dir / 'confidence_maps'} has none",
+            hint="run `mvgnerf confidence` first, or use --method mvg-nerf-noconf",
+        )

@@ -1,0 +1,223 @@
+"""Volume rendering as small pure functions (in the style of nerfacc's ``volrend.py``).
+
+Conventions (see :mod:`mvgnerf.data.camera`)
+--------------------------------------------
+* Rays live in the NeRF frame: ``x(t) = o + t d`` where ``d`` has camera-frame
+  z = 1 (``rays_from_pixels`` with ``cam_from_nerf``), so the ray parameter ``t``
+  *is* the camera z-depth in NeRF units (``scale`` times the world z-depth).
+* Samples along a ray are ``t [R, S]`` sorted ascending. Each sample owns the interval
+  between the midpoints to its neighbours (the first starts at ``near``, the last
+  ends at ``far``): the intervals partition ``[near, far]`` for any sample set, a
+  stratified one, a coarse+fine union or an occupancy-filtered one.
+* Density ``σ`` is per unit *Euclidean* length, so the optical thickness of an
+  interval is ``σ_i δ_i`` with ``δ_i = (end_i - start_i) |d|``.
+* Weights: ``α_i = 1 - exp(-σ_i δ_i)``, ``T_i = exp(-Σ_{j<i} σ_j δ_j)``,
+  ``w_i = T_i α_i``; ``Σ_i w_i = 1 - T_{S} ≤ 1`` is the accumulated opacity.
+* Depth ``D̂ = Σ_i w_i t_i`` is therefore a camera z-depth (NeRF units), directly
+  comparable with COLMAP's z-depth maps times ``scale``; no cosine correction.
+* Normals: ``n = -∇σ / |∇σ|`` (outward, NeRF frame); the composited
+  ``N̂ = Σ_i w_i n_i`` is rotated into the camera frame with the camera's ``R``.
+  An outward normal of a surface seen from outside already faces the camera
+  (``n · x_cam < 0``), the orientation of MVS normal maps, so nothing is flipped:
+  a flip would hide wrongly oriented geometry from the normal loss.
+
+Shapes are in comments: ``R`` rays, ``S`` samples per ray, ``N`` points.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+
+DensityFn = Callable[[torch.Tensor], torch.Tensor]  # x [N, 3] -> sigma [N]
+
+
+def ray_aabb(
+    origins: torch.Tensor,  # [R, 3]
+    directions: torch.Tensor,  # [R, 3]
+    aabb: torch.Tensor,  # [2, 3] min, max
+    near_min: float = 0.0,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Slab intersection of rays with a box: ``t_near [R]``, ``t_far [R]``, ``hit [R]``.
+
+    ``t_near`` is at least ``near_min`` (cameras inside the box start there); rays that
+    miss get ``t_near = t_far`` (an empty interval) and ``hit = False``.
+    """
+    inv = 1.0 / torch.where(directions.abs() < 1e-12, torch.full_like(directions, 1e-12), directions)
+    t0 = (aabb[0] - origins) * inv  # [R, 3]
+    t1 = (aabb[1] - origins) * inv
+    t_near = torch.minimum(t0, t1).amax(dim=-1).clamp_min(near_min)  # [R]
+    t_far = torch.maximum(t0, t1).amin(dim=-1)  # [R]
+    hit = t_far > t_near
+    t_far = torch.where(hit, t_far, t_near)
+    return t_near, t_far, hit
+
+
+def stratified_samples(
+    near: torch.Tensor,  # [R]
+    far: torch.Tensor,  # [R]
+    num: int,
+    u: torch.Tensor | None = None,  # [R, num] in [0, 1); None = bin centres
+) -> torch.Tensor:
+    """One sample in each of ``num`` equal bins of ``[near, far]``: ``t [R, num]``.
+
+    ``t_k = near + (k + u_k) (far - near) / num``; ``u = 0.5`` gives the bin centres
+    (deterministic rendering), ``u ~ U[0, 1)`` the stratified training samples.
+    """
+    k = torch.arange(num, device=near.device, dtype=near.dtype)  # [S]
+    if u is None:
+        u = torch.full((near.shape[0], num), 0.5, device=near.device, dtype=near.dtype)
+    return near[:, None] + (k + u) * ((far - near) / num)[:, None]  # [R, S]
+
+
+def sample_intervals(
+    t: torch.Tensor,  # [R, S] sorted
+    near: torch.Tensor,  # [R]
+    far: torch.Tensor,  # [R]
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``starts, ends [R, S]``: the midpoints between neighbouring samples, clamped to
+    ``[near, far]``; the intervals partition ``[near, far]``."""
+    mid = 0.5 * (t[:, 1:] + t[:, :-1])  # [R, S-1]
+    starts = torch.cat([near[:, None], mid], dim=-1)
+    ends = torch.cat([mid, far[:, None]], dim=-1)
+    starts = torch.minimum(torch.maximum(starts, near[:, None]), far[:, None])
+    ends = torch.minimum(torch.maximum(ends, near[:, None]), far[:, None])
+    return starts, ends
+
+
+def render_weights(
+    sigma: torch.Tensor,  # [R, S] >= 0
+    deltas: torch.Tensor,  # [R, S] Euclidean interval lengths
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``w_i = T_i (1 - exp(-σ_i δ_i))`` and the transmittance ``T_i`` before each sample.
+
+    ``T_i = exp(-Σ_{j<i} σ_j δ_j)`` uses an exclusive cumulative sum of optical
+    thickness rather than a product of ``1 - α``, which is exact and stable.
+    Returns ``weights [R, S]``, ``transmittance [R, S]``.
+    """
+    tau = sigma * deltas  # [R, S]
+    tau_excl = torch.cumsum(tau, dim=-1) - tau  # [R, S]  Σ_{j<i}
+    trans = torch.exp(-tau_excl)
+    alpha = 1.0 - torch.exp(-tau)
+    return trans * alpha, trans
+
+
+def accumulate(
+    weights: torch.Tensor,  # [R, S]
+    values: torch.Tensor | None = None,  # [R, S, C] or [R, S]; None = opacity
+) -> torch.Tensor:
+    """``Σ_i w_i v_i`` along each ray: ``[R, C]`` (``[R]`` for scalar values or opacity)."""
+    if values is None:
+        return weights.sum(dim=-1)
+    if values.dim() == weights.dim():
+        return (weights * values).sum(dim=-1)
+    return (weights[..., None] * values).sum(dim=-2)
+
+
+def composite_rgb(
+    weights: torch.Tensor,  # [R, S]
+    rgb: torch.Tensor,  # [R, S, 3]
+    background: torch.Tensor | None = None,  # [R, 3] or [3]
+) -> torch.Tensor:
+    """``Ĉ = Σ w_i c_i + (1 - Σ w_i) c_bg``: ``[R, 3]``."""
+    color = accumulate(weights, rgb)
+    if background is not None:
+        color = color + (1.0 - weights.sum(dim=-1, keepdim=True)) * background
+    return color
+
+
+def render_depth(
+    weights: torch.Tensor,  # [R, S]
+    t: torch.Tensor,  # [R, S] sample parameters
+    normalize: bool = False,
+) -> torch.Tensor:
+    """``D̂ = Σ w_i t_i``: camera z-depth in NeRF units, ``[R]`` (see module doc).
+
+    The losses use the unnormalised sum, as the paper; ``normalize=True`` divides by
+    the opacity (for depth maps of partly transparent rays).
+    """
+    depth = accumulate(weights, t)
+    if normalize:
+        depth = depth / weights.sum(dim=-1).clamp_min(1e-6)
+    return depth
+
+
+def sample_pdf(
+    bins: torch.Tensor,  # [R, B+1] sorted bin edges
+    weights: torch.Tensor,  # [R, B] >= 0
+    num: int,
+    u: torch.Tensor | None = None,  # [R, num] sorted in [0, 1); None = evenly spaced
+    eps: float = 1e-5,
+) -> torch.Tensor:
+    """Hierarchical sampling: ``num`` samples ``[R, num]`` from the piecewise-constant
+    PDF ``p ∝ weights`` on ``bins``, by inverting its piecewise-linear CDF.
+
+    ``eps`` is added to every weight so empty rays sample uniformly. With sorted ``u``
+    the samples come out sorted. No gradient flows into the samples.
+    """
+    weights = weights.detach() + eps
+    pdf = weights / weights.sum(dim=-1, keepdim=True)  # [R, B]
+    cdf = torch.cat([torch.zeros_like(pdf[:, :1]), torch.cumsum(pdf, dim=-1)], dim=-1)  # [R, B+1]
+    cdf[:, -1] = 1.0
+    if u is None:
+        u = torch.linspace(0.5 / num, 1.0 - 0.5 / num, num, device=bins.device, dtype=bins.dtype)
+        u = u.expand(bins.shape[0], num)
+    u = u.contiguous()
+    idx = torch.searchsorted(cdf.contiguous(), u, right=True)  # [R, num] in [1, B+1]
+    below = (idx - 1).clamp(0, cdf.shape[-1] - 1)
+    above = idx.clamp(0, cdf.shape[-1] - 1)
+    cdf_lo, cdf_hi = cdf.gather(-1, below), cdf.gather(-1, above)
+    bin_lo, bin_hi = bins.detach().gather(-1, below), bins.detach().gather(-1, above)
+    denom = torch.where(cdf_hi - cdf_lo < 1e-12, torch.ones_like(cdf_lo), cdf_hi - cdf_lo)
+    frac = ((u - cdf_lo) / denom).clamp(0.0, 1.0)
+    return bin_lo + frac * (bin_hi - bin_lo)
+
+
+def density_gradient_fd(
+    density_fn: DensityFn,
+    x: torch.Tensor,  # [N, 3]
+    h: float,
+) -> torch.Tensor:
+    """``∇σ(x) [N, 3]`` by central differences ``(σ(x + h e_k) - σ(x - h e_k)) / 2h``.
+
+    ``h`` is in NeRF units; the six offsets are evaluated in one batch of ``6N``
+    points. Gradients flow into the field's parameters through all six.
+    """
+    eye = torch.eye(3, device=x.device, dtype=x.dtype) * h  # [3, 3]
+    offsets = torch.cat([eye, -eye], dim=0)  # [6, 3]
+    pts = (x[None, :, :] + offsets[:, None, :]).reshape(-1, 3)  # [6N, 3]
+    sig = density_fn(pts).reshape(6, -1)  # [6, N]
+    return ((sig[:3] - sig[3:]) / (2.0 * h)).T  # [N, 3]
+
+
+def density_gradient_autograd(
+    density_fn: DensityFn,
+    x: torch.Tensor,  # [N, 3]
+    create_graph: bool = True,
+) -> torch.Tensor:
+    """``∇σ(x) [N, 3]`` by autograd (needs a field whose density is twice differentiable
+    when ``create_graph`` is used for training)."""
+    with torch.enable_grad():
+        x = x.detach().requires_grad_(True)
+        sigma = density_fn(x)
+        (grad,) = torch.autograd.grad(sigma.sum(), x, create_graph=create_graph)
+    return grad
+
+
+def normals_from_gradient(
+    grad: torch.Tensor,  # [N, 3]
+    eps: float = 1e-8,
+) -> torch.Tensor:
+    """Outward unit normals ``n = -∇σ / |∇σ|``, ``[N, 3]`` (zero where ``∇σ = 0``)."""
+    return -grad / torch.sqrt((grad * grad).sum(dim=-1, keepdim=True) + eps)
+
+
+def rotate_to_camera(
+    vectors: torch.Tensor,  # [R, 3] NeRF frame
+    R: torch.Tensor,  # [R, 3, 3] or [3, 3] camera rotations (cam_from_nerf)
+) -> torch.Tensor:
+    """``R v``: NeRF-frame vectors into each ray's camera frame, ``[R, 3]``."""
+    if R.dim() == 2:
+        return vectors @ R.T
+    return torch.einsum("rij,rj->ri", R, vectors)

@@ -1,0 +1,425 @@
+"""``mvgnerf train``: fit a NeRF to the training split, with the MVG-NeRF loss.
+
+Reads ``images/``, ``sparse/`` (poses), the manifest's split and normalisation and,
+for geometric methods, ``stereo/`` (see :mod:`mvgnerf.nerf.priors`). Test views are
+never used for fitting; a few of them are rendered for the periodic evaluation.
+Writes ``WS/nerf/<run-name>/`` (see :mod:`mvgnerf.nerf.checkpoint`) and records the
+``train`` stage in the manifest.
+
+Optimiser: Adam; the learning rate decays exponentially from ``lr`` to
+``lr * lr_final`` over the run (``progress = step / steps``, or the elapsed fraction
+of ``--max-minutes`` when that is larger). Seeded: the same config, seed and thread
+count give the same run on the CPU (the fused kernel reduces in a fixed order).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Literal
+
+import torch
+import tyro
+from tqdm import tqdm
+
+from mvgnerf.data.workspace import Workspace
+from mvgnerf.errors import MvgnerfError
+from mvgnerf.nerf import _ext
+from mvgnerf.nerf.checkpoint import (
+    CHECKPOINT_NAME,
+    model_config_dict,
+    model_config_from,
+    read_checkpoint,
+    save_checkpoint,
+)
+from mvgnerf.nerf.data import RayBank, build_ray_bank, resize_view, view_rays
+from mvgnerf.nerf.losses import METHODS, mvg_losses, psnr, ray_confidence
+from mvgnerf.nerf.model import ModelConfig, RadianceModel
+from mvgnerf.nerf.priors import check_priors
+
+MethodName = Literal["nerf", "nerf-depth", "mvg-nerf", "mvg-nerf-noconf", "mvg-nerf-binary"]
+
+
+@dataclass
+class TrainConfig:
+    """Train a NeRF (nerf, nerf-depth or mvg-nerf) on the training split."""
+
+    workspace: tyro.conf.Positional[Path]
+    """Workspace with images, poses, split and (for geometric methods) MVS maps in stereo/."""
+    method: MethodName = "mvg-nerf"
+    """nerf: colour only; nerf-depth: + confidence-weighted depth; mvg-nerf: + depth and normals; -noconf: c = 1; -binary: 0/1 confidence maps."""
+    field: Literal["fast", "vanilla"] = "fast"
+    """fast: hash grid + tiny MLPs + occupancy grid (CPU default); vanilla: the paper's 8x256 NeRF MLP (for GPUs)."""
+    run_name: str | None = None
+    """Name of the run folder WS/nerf/RUN_NAME (default: METHOD-FIELD)."""
+    steps: int = 5000
+    """Number of optimisation steps (the run also stops at --max-minutes)."""
+    max_minutes: float = 0.0
+    """Stop after this many minutes of training (0: no limit); the learning-rate schedule follows it."""
+    clock: Literal["wall", "process"] = "wall"
+    """Clock of --max-minutes and the logged times: wall time, or this process's CPU time (fairer on a shared machine)."""
+    batch_rays: int = 4096
+    """Rays per step (the fast field adapts it to keep --target-samples samples per step)."""
+    target_samples: int = 131072
+    """Fast field: field samples per step that the adaptive batch size aims at."""
+    max_batch_rays: int = 16384
+    """Fast field: upper bound of the adaptive batch size."""
+    lr: float = 0.0
+    """Initial learning rate (0: 1e-2 for fast, 5e-4 for vanilla)."""
+    lr_final: float = 0.1
+    """Learning rate at the end of the run, as a fraction of --lr (exponential decay)."""
+    lambda_geom: float = 0.1
+    """λ_geom: weight of L_depth + L_norm (paper: 0.1)."""
+    huber_delta_depth: float = 0.05
+    """Huber δ of the depth term, in NeRF units (the scene box has half-size 1)."""
+    huber_delta_normal: float = 0.1
+    """Huber δ of the normal term, per component of the unit normal."""
+    normals: Literal["finite-difference", "autograd"] = "finite-difference"
+    """How n = -∇σ/|∇σ| is computed: central differences (paper's choice) or autograd (slower, torch path)."""
+    normal_step: float = 0.01
+    """Step h of the central differences, in NeRF units."""
+    bound: float = 2.0
+    """Half-size of the field's box in NeRF units (the scene box is [-1, 1]^3; the rest holds surroundings)."""
+    background: Literal["learned", "white", "black"] = "learned"
+    """Colour of rays leaving the box: a learned function of direction, or fixed."""
+    guided_sampling: bool = True
+    """Fast field, geometric methods: add samples around the MVS depth, spread growing as confidence falls."""
+    guided_samples: int = 24
+    """Number of MVS-guided samples per ray."""
+    samples: int = 256
+    """Fast field: stratified candidate samples per ray before occupancy filtering."""
+    log2_table: int = 15
+    """Fast field: log2 of the hash table size per level."""
+    occ_update_every: int = 16
+    """Fast field: steps between occupancy-grid updates."""
+    eval_every: int = 1000
+    """Steps between evaluations on the test views (0: only at the end)."""
+    eval_views: int = 2
+    """Number of test views rendered at each evaluation."""
+    eval_downscale: int = 2
+    """Evaluate at 1/N resolution (faster); the final render uses full resolution."""
+    checkpoint_every: int = 1000
+    """Steps between checkpoints (also written at the end, on Ctrl-C and before a NaN)."""
+    log_every: int = 50
+    """Steps between lines in log.jsonl."""
+    seed: int = 0
+    """Seed of initialisation, ray batches and sample jitter."""
+    resume: bool = False
+    """Continue the run in WS/nerf/RUN_NAME from its checkpoint."""
+    overwrite: bool = False
+    """Replace an existing run of the same name."""
+    device: str = "auto"
+    """torch device: auto (cuda if available, else cpu), cpu, cuda, cuda:1, ..."""
+    threads: int = 0
+    """CPU threads for torch (0: torch's default)."""
+    progress: bool = True
+    """Show a progress bar."""
+
+    def resolved_run_name(self) -> str:
+        return self.run_name or f"{self.method}-{self.field}"
+
+    def resolved_lr(self) -> float:
+        return self.lr if self.lr > 0 else (1e-2 if self.field == "fast" else 5e-4)
+
+    def model_config(self) -> ModelConfig:
+        return ModelConfig(
+            field=self.field, bound=self.bound, background=self.background, samples=self.samples,
+            log2_table=self.log2_table, guided_samples=self.guided_samples if self.guided_sampling else 0,
+            normals=self.normals, normal_step=self.normal_step,
+        )
+
+    def to_dict(self) -> dict:
+        return {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(self).items()}
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        dev = torch.device(name)
+    except RuntimeError as exc:
+        raise MvgnerfError(f"unknown --device {name!r}") from exc
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise MvgnerfError(f"--device {name} but CUDA is not available", hint="use --device cpu")
+    return dev
+
+
+def keep_freed_memory() -> None:
+    """Ask glibc to keep freed large blocks instead of unmapping them: torch's CPU
+    allocator frees every step's big activations, and re-faulting the pages each
+    step cost ~40% of a step's time on the benchmark machine."""
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL("libc.so.6")
+        libc.mallopt(-3, 1 << 30)  # M_MMAP_THRESHOLD
+        libc.mallopt(-1, 1 << 30)  # M_TRIM_THRESHOLD
+    except (OSError, AttributeError):
+        pass
+
+
+def make_optimizer(model: RadianceModel, lr: float, device: torch.device) -> torch.optim.Optimizer:
+    params = [p for p in model.parameters() if p.requires_grad]
+    if model.cfg.field == "fast":
+        return torch.optim.Adam(params, lr=lr, betas=(0.9, 0.99), eps=1e-15, fused=True)
+    return torch.optim.Adam(params, lr=lr, fused=device.type in ("cpu", "cuda"))
+
+
+def lr_at(base: float, final: float, progress: float) -> float:
+    return base * final ** min(max(progress, 0.0), 1.0)
+
+
+class _Run:
+    """State of one training run (kept small so tests can drive it)."""
+
+    def __init__(self, config: TrainConfig) -> None:
+        self.config = config
+        self.ws = Workspace(config.workspace)
+        self.ws.read_manifest()
+        self.method = METHODS[config.method]
+        self.device = resolve_device(config.device)
+        self.run_dir = self.ws.root / "nerf" / config.resolved_run_name()
+        self.ckpt_path = self.run_dir / CHECKPOINT_NAME
+
+    # ---------------------------------------------------------------- set-up
+    def prepare(self) -> None:
+        cfg = self.config
+        if cfg.threads > 0:
+            torch.set_num_threads(cfg.threads)
+        keep_freed_memory()
+        split = self.ws.split()
+        self.norm = self.ws.normalization()
+        views = {v.name: v for v in self.ws.views()}
+        missing = [n for n in split.train if n not in views]
+        if missing:
+            raise MvgnerfError(f"training images {missing[:3]} have no pose in sparse/", hint="re-run `mvgnerf sfm`")
+        self.train_views = [views[n] for n in split.train]
+        self.test_views = [views[n] for n in split.test if n in views]
+        if self.method.geometric:
+            check_priors(self.ws, list(split.train), cfg.method, self.method.normal, self.method.confidence != "ones")
+        state = self._existing_state()
+        if state is not None:
+            self.model_cfg = model_config_from(state["model_config"])
+        else:
+            self.model_cfg = cfg.model_config()
+        torch.manual_seed(cfg.seed)
+        self.model = RadianceModel(self.model_cfg).to(self.device)
+        self.lr = cfg.resolved_lr()
+        self.optimizer = make_optimizer(self.model, self.lr, self.device)
+        self.generator = torch.Generator(device=self.device).manual_seed(cfg.seed)
+        bank, self.bank_stats = build_ray_bank(self.ws, self.train_views, self.norm, priors=self.method.geometric)
+        if self.method.confidence == "binary" and self.bank_stats["conf_nonbinary"] > 0.01 * max(self.bank_stats["conf_values"], 1):
+            tqdm.write(
+                f"warning: --method mvg-nerf-binary expects 0/1 confidence maps (`mvgnerf confidence --mode binary`); "
+                f"{self.bank_stats['conf_nonbinary']} values are in between and are used as they are"
+            )
+        self.bank: RayBank = bank.to(self.device)
+        self.step, self.elapsed, self.history = 0, 0.0, []
+        self.batch_rays = cfg.batch_rays
+        if self.model.occupancy is not None:
+            K = torch.stack([view_rays(v, self.norm, False).K for v in self.train_views]).to(self.device)
+            cams = torch.stack([view_rays(v, self.norm, False).cam_from_nerf for v in self.train_views]).to(self.device)
+            sizes = torch.tensor([[v.camera.width, v.camera.height] for v in self.train_views], device=self.device)
+            self.model.occupancy.mark_unseen(K, cams, sizes)
+        if state is not None:
+            self._restore(state)
+        self.eval_views = [view_rays(v, self.norm, True, self.ws) for v in self.test_views[: cfg.eval_views]]
+
+    def _existing_state(self) -> dict | None:
+        cfg = self.config
+        if not self.ckpt_path.exists():
+            if cfg.resume:
+                raise MvgnerfError(f"--resume: no checkpoint at {self.ckpt_path}", hint="drop --resume to start a new run")
+            return None
+        if not cfg.resume:
+            if cfg.overwrite:
+                return None
+            raise MvgnerfError(
+                f"run {self.run_dir} already exists", hint="pass --resume to continue it, --overwrite to replace it, or --run-name"
+            )
+        state = read_checkpoint(self.ckpt_path, map_location=self.device)
+        for key, want in (("method", cfg.method), ("field", cfg.field)):
+            if state[key] != want:
+                raise MvgnerfError(
+                    f"cannot resume: {self.ckpt_path} is a {state['method']}/{state['field']} run, "
+                    f"but --method {cfg.method} --field {cfg.field} was asked for",
+                    hint=f"resume with --method {state['method']} --field {state['field']}, or choose another --run-name",
+                )
+        return state
+
+    def _restore(self, state: dict) -> None:
+        self.model.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.step, self.elapsed = int(state["step"]), float(state["elapsed"])
+        self.history = list(state.get("history", []))
+        self.batch_rays = int(state.get("batch_rays", self.batch_rays))
+        self.generator.set_state(state["rng"]["generator"].cpu())  # RNG states are CPU byte tensors
+        torch.set_rng_state(state["rng"]["torch"].cpu())
+
+    # ------------------------------------------------------------ checkpoints
+    def state(self) -> dict:
+        return {
+            "method": self.config.method,
+            "field": self.config.field,
+            "run_name": self.config.resolved_run_name(),
+            "model_config": model_config_dict(self.model_cfg),
+            "train_config": self.config.to_dict(),
+            "normalization": self.norm.to_dict(),
+            "step": self.step,
+            "elapsed": self.elapsed,
+            "batch_rays": self.batch_rays,
+            "model": self.model.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "rng": {"torch": torch.get_rng_state(), "generator": self.generator.get_state()},
+            "history": self.history,
+        }
+
+    def save(self) -> None:
+        save_checkpoint(self.ckpt_path, self.state())
+
+    def write_config(self) -> None:
+        from mvgnerf.data.atomic import atomic_write_text
+
+        info = {"method": self.config.method, "field": self.config.field, "train": self.config.to_dict(),
+                "model": model_config_dict(self.model_cfg), "kernel": _ext.kernel_status() if self.config.field == "fast" else None,
+                "priors": self.bank_stats}
+        atomic_write_text(self.run_dir / "config.json", json.dumps(info, indent=2) + "\n")
+
+    def log(self, entry: dict) -> None:
+        self.history.append(entry)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        with open(self.run_dir / "log.jsonl", "a") as f:
+            f.write(json.dumps(entry) + "\n")
+
+    # ------------------------------------------------------------- training
+    def progress(self) -> float:
+        p = self.step / max(self.config.steps, 1)
+        if self.config.max_minutes > 0:
+            p = max(p, self.elapsed / (60.0 * self.config.max_minutes))
+        return p
+
+    def train_step(self) -> dict[str, float]:
+        cfg, model, method = self.config, self.model, self.method
+        for group in self.optimizer.param_groups:
+            group["lr"] = lr_at(self.lr, cfg.lr_final, self.progress())
+        if model.occupancy is not None and self.step % cfg.occ_update_every == 0:
+            model.occupancy.update(model.field.density, model.occupancy_threshold(), warmup=self.step < 256,
+                                   generator=self.generator)
+        idx = torch.randint(0, len(self.bank), (self.batch_rays,), device=self.device, generator=self.generator)
+        batch = self.bank.batch(idx)
+        conf = None
+        if method.geometric:
+            conf = ray_confidence(method, batch["depth"], batch["confidence"])
+            batch["confidence"] = conf
+        normal_rays = (conf > 0) & (batch["normal"].norm(dim=-1) > 0.5) if method.normal else None
+        out = model.render_rays(
+            batch["origins"], batch["directions"], train=True, generator=self.generator,
+            prior_depth=batch["depth"] if method.geometric else None, prior_conf=conf,
+            normals=method.normal, normal_rays=normal_rays, R_cam=batch["R_cam"],
+        )
+        losses = mvg_losses(out, batch, method, cfg.lambda_geom, cfg.huber_delta_depth, cfg.huber_delta_normal)
+        total = losses["total"]
+        if not torch.isfinite(total):
+            self._non_finite(f"the loss is {total.item()} ({', '.join(f'{k}={v.item():.4g}' for k, v in losses.items())})")
+        self.optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        grads = [p.grad for p in model.parameters() if p.grad is not None]
+        if grads and not torch.isfinite(torch.stack([g.abs().max() for g in grads])).all():
+            self._non_finite("a gradient is not finite")
+        self.optimizer.step()
+        n_samples = int(out["num_samples"])
+        if model.cfg.field == "fast":
+            target = self.batch_rays * cfg.target_samples / max(n_samples, 1)
+            self.batch_rays = int(min(max(0.5 * self.batch_rays + 0.5 * target, 256), cfg.max_batch_rays))
+        result = {k: v.item() for k, v in losses.items()}
+        result["samples"] = n_samples
+        result["rays"] = int(idx.shape[0])
+        return result
+
+    def _non_finite(self, what: str) -> None:
+        finite = all(torch.isfinite(p).all() for p in self.model.parameters())
+        if finite:
+            self.save()
+            where = f"the state before it (step {self.step}) is saved in {self.ckpt_path}"
+        else:
+            where = f"the last periodic checkpoint is {self.ckpt_path}" if self.ckpt_path.exists() else "no checkpoint was saved"
+        raise MvgnerfError(
+            f"training diverged at step {self.step}: {what}; {where}",
+            hint="lower --lr (or --lambda-geom), check the MVS maps in stereo/, then --resume or retrain",
+        )
+
+    @torch.no_grad()
+    def evaluate(self) -> dict:
+        self.model.eval()
+        psnrs = []
+        for vr in self.eval_views:
+            small = resize_view(vr, self.config.eval_downscale)
+            o, d = small.rays(self.device)
+            out = self.model.render_chunked(o, d, normals=False)
+            mse = ((out["rgb"] - small.rgb.reshape(-1, 3)) ** 2).mean()
+            psnrs.append(psnr(mse))
+        self.model.train()
+        return {"test_psnr": sum(psnrs) / len(psnrs)} if psnrs else {}
+
+
+def run_train(config: TrainConfig) -> int:
+    if config.method not in METHODS:
+        raise MvgnerfError(f"unknown --method {config.method}", hint=f"choose one of {', '.join(METHODS)}")
+    start = time.perf_counter()
+    run = _Run(config)
+    run.prepare()
+    run.run_dir.mkdir(parents=True, exist_ok=True)
+    if not config.resume and (run.run_dir / "log.jsonl").exists():
+        (run.run_dir / "log.jsonl").unlink()
+    run.write_config()
+    total_steps = config.steps
+    bar = tqdm(total=total_steps, initial=min(run.step, total_steps), disable=not config.progress, unit="step",
+               desc=f"{config.method}/{config.field}")
+    last_eval = {}
+    try:
+        clock = time.process_time if config.clock == "process" else time.perf_counter
+        while run.step < total_steps and run.progress() < 1.0:
+            t0 = clock()
+            res = run.train_step()
+            run.step += 1
+            run.elapsed += clock() - t0
+            if run.step % config.log_every == 0 or run.step == 1:
+                run.log({"step": run.step, "time": round(run.elapsed, 3), **{k: round(v, 6) for k, v in res.items()},
+                         "psnr": round(psnr(res["rgb"]), 3)})
+            if config.eval_every > 0 and run.step % config.eval_every == 0 and run.eval_views:
+                last_eval = run.evaluate()
+                run.log({"step": run.step, "time": round(run.elapsed, 3), **last_eval})
+            if config.checkpoint_every > 0 and run.step % config.checkpoint_every == 0:
+                run.save()
+            bar.update(1)
+            bar.set_postfix(loss=f"{res['total']:.4f}", psnr=f"{psnr(res['rgb']):.2f}", rays=res["rays"],
+                            spr=f"{res['samples'] / max(res['rays'], 1):.0f}", **(
+                                {"test": f"{last_eval['test_psnr']:.2f}"} if "test_psnr" in last_eval else {}))
+    except KeyboardInterrupt:
+        bar.close()
+        run.save()
+        print(f"interrupted at step {run.step}: checkpoint saved to {run.ckpt_path} (continue with --resume)")
+        raise
+    bar.close()
+    if run.eval_views:
+        last_eval = run.evaluate()
+        run.log({"step": run.step, "time": round(run.elapsed, 3), "final": True, **last_eval})
+    run.save()
+    seconds = time.perf_counter() - start
+    prev = run.ws.stage("train") or {}
+    runs = dict(prev.get("runs", {}))
+    name = config.resolved_run_name()
+    runs[name] = {"method": config.method, "field": config.field, "steps": run.step,
+                  "train_seconds": round(run.elapsed, 1), **{k: round(v, 3) for k, v in last_eval.items()}}
+    run.ws.record_stage(
+        "train", config.to_dict(),
+        outputs={"run": f"nerf/{name}", "checkpoint": f"nerf/{name}/{CHECKPOINT_NAME}"},
+        seconds=seconds, runs=runs, latest=name,
+    )
+    msg = f"trained {name} for {run.step} steps ({run.elapsed / 60:.1f} min)"
+    if "test_psnr" in last_eval:
+        msg += f", test PSNR {last_eval['test_psnr']:.2f} dB on {len(run.eval_views)} views (1/{config.eval_downscale} res)"
+    print(f"{msg}; checkpoint {run.ckpt_path}")
+    return 0

@@ -1,0 +1,54 @@
+"""pycolmap's stereo fusion on our maps: the fused points lie on the ground-truth surface."""
+
+import shutil
+
+import numpy as np
+import pytest
+import trimesh
+
+from mvgnerf.data.arrays import read_array, write_array
+from mvgnerf.data.ply import read_point_ply
+from mvgnerf.data.workspace import Workspace
+from mvgnerf.errors import MvgnerfError
+from mvgnerf.mvs import MvsConfig, fuse, run_mvs
+from mvgnerf.mvs.inputs import depth_path, normal_path
+
+
+
+def _distances(ws: Workspace, path) -> np.ndarray:
+    pts = read_point_ply(path)
+    xyz = np.stack([pts["x"], pts["y"], pts["z"]], 1)
+    mesh = trimesh.load(ws.gt_dir / "mesh.ply", force="mesh")
+    _, dist, _ = trimesh.proximity.closest_point(mesh, xyz)
+    return dist
+
+
+def test_fusion_of_exact_maps_lies_on_the_mesh(tmp_path, mvs_scene):
+    """Exact GT maps as COLMAP's geometric maps: validates names, array format and cfg files."""
+    ws = Workspace(tmp_path / "ws")
+    shutil.copytree(mvs_scene.root, ws.root, ignore=shutil.ignore_patterns("stereo"))
+    with pytest.raises(MvgnerfError, match="fusion.cfg"):
+        fuse(ws)
+    train = sorted(ws.split().train)
+    (ws.stereo_dir).mkdir()
+    (ws.stereo_dir / "fusion.cfg").write_text("".join(f"{n}\n" for n in train))
+    for name in train:
+        write_array(depth_path(ws, name, "geometric"), read_array(ws.gt_dir / "depth_maps" / f"{name}.bin"))
+        write_array(normal_path(ws, name, "geometric"), read_array(ws.gt_dir / "normal_maps" / f"{name}.bin"))
+    path = fuse(ws)
+    assert path == ws.stereo_dir / "fused.ply"
+    dist = _distances(ws, path)
+    assert len(dist) > 1000
+    assert np.median(dist) < 0.001 and np.mean(dist < 0.01) > 0.98  # half a pixel off would be ~0.008
+
+
+def test_fusion_of_our_maps_lies_near_the_mesh(tmp_path, mvs_done, quick):
+    ws = Workspace(tmp_path / "ws")
+    shutil.copytree(mvs_done.root, ws.root)
+    # through the CLI's --fuse: every map exists, so MVS resumes and only fuses
+    run_mvs(MvsConfig(workspace=ws.root, fuse=True, **quick))
+    assert ws.stage("mvs")["outputs"]["fused"] == "stereo/fused.ply"
+    dist = _distances(ws, ws.stereo_dir / "fused.ply")
+    assert len(dist) > 500
+    # the scene is about 2 units across; pixels there are ~0.03 units
+    assert np.median(dist) < 0.02 and np.mean(dist < 0.05) > 0.85

@@ -1,0 +1,153 @@
+"""Fields: the fused C++ kernel against its pure-torch reference, encodings, occupancy."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from mvgnerf.nerf import _ext
+from mvgnerf.nerf.fields import (
+    FastField,
+    OccupancyGrid,
+    VanillaField,
+    hash_encode_torch,
+    hash_grid_resolutions,
+    positional_encoding,
+    spherical_harmonics,
+)
+
+needs_kernel = pytest.mark.skipif(_ext.load_kernel() is None, reason="C++ kernel unavailable (no compiler)")
+
+
+def _small_field(color_layers=1, seed=0):
+    torch.manual_seed(seed)
+    f = FastField(bound=1.5, levels=6, log2_table=10, base_resolution=4, finest_resolution=64, color_layers=color_layers)
+    with torch.no_grad():
+        f.table.uniform_(-1, 1)  # large features so every path carries signal
+    return f
+
+
+def _points(n=700, seed=1):
+    g = torch.Generator().manual_seed(seed)
+    return torch.rand(n, 3, generator=g) * 3.4 - 1.7, torch.randn(n, 3, generator=g)  # some outside the box
+
+
+def test_hash_encoding_matches_a_naive_per_point_loop():
+    T = 64
+    res = hash_grid_resolutions(3, 2, 8)  # 2 -> dense (27 <= 64), 8 -> hashed
+    table = torch.randn(3 * T, 2, dtype=torch.float64)
+    x = torch.rand(20, 3, dtype=torch.float64)
+    got = hash_encode_torch(x, table, res, T)
+    for n in range(20):
+        for level, r in enumerate(res):
+            p = x[n] * r
+            i0 = torch.clamp(torch.floor(p), 0, r - 1).long()
+            f = p - i0
+            acc = torch.zeros(2, dtype=torch.float64)
+            for c in range(8):
+                o = torch.tensor([(c >> k) & 1 for k in range(3)])
+                ijk = (i0 + o).tolist()
+                w = torch.prod(torch.where(o.bool(), f, 1 - f))
+                if (r + 1) ** 3 <= T:
+                    idx = ijk[0] + (r + 1) * (ijk[1] + (r + 1) * ijk[2])
+                else:
+                    idx = (ijk[0] ^ (ijk[1] * 2654435761) ^ (ijk[2] * 805459861)) % T
+                acc += w * table[level * T + idx]
+            assert torch.allclose(got[n, 2 * level : 2 * level + 2], acc)
+
+
+@needs_kernel
+@pytest.mark.parametrize("color_layers", [1, 2])
+def test_fused_kernel_matches_torch_forward_and_gradients(color_layers):
+    f = _small_field(color_layers)
+    x, d = _points()
+    g = torch.Generator().manual_seed(5)
+    w_sigma, w_rgb = torch.rand(len(x), generator=g), torch.randn(len(x), 3, generator=g)
+    results = {}
+    for use_kernel in (True, False):
+        f.use_kernel = use_kernel
+        f.zero_grad()
+        sigma, rgb = f(x, d)
+        ((sigma * w_sigma).sum() + (rgb * w_rgb).sum()).backward()
+        results[use_kernel] = (sigma.detach(), rgb.detach(), {n: p.grad.clone() for n, p in f.named_parameters()})
+    (s1, c1, g1), (s0, c0, g0) = results[True], results[False]
+    assert torch.allclose(s1, s0, rtol=1e-5, atol=1e-6) and torch.allclose(c1, c0, atol=1e-6)
+    for name in g0:
+        scale = g0[name].abs().max().clamp_min(1e-6)
+        assert (g1[name] - g0[name]).abs().max() / scale < 1e-4, name
+
+
+@needs_kernel
+def test_fused_density_only_path_matches_torch():
+    f = _small_field()
+    x, _ = _points()
+    out = {}
+    for use_kernel in (True, False):
+        f.use_kernel = use_kernel
+        f.zero_grad()
+        s = f.density(x)
+        (s * torch.linspace(0, 1, len(x))).sum().backward()
+        out[use_kernel] = (s.detach(), f.table.grad.clone(), f.density_mlp[0].weight.grad.clone())
+    for a, b in zip(out[True], out[False]):
+        assert (a - b).abs().max() / b.abs().max() < 1e-4
+    assert torch.all(out[True][0][~f.inside(x)] == 0)
+
+
+@needs_kernel
+def test_fused_kernel_is_deterministic():
+    f = _small_field()
+    x, d = _points()
+    grads = []
+    for _ in range(2):
+        f.zero_grad()
+        s, c = f(x, d)
+        (s.sum() + c.sum()).backward()
+        grads.append(f.table.grad.clone())
+    assert torch.equal(grads[0], grads[1])
+
+
+def test_autograd_normals_use_the_twice_differentiable_torch_path():
+    f = _small_field()
+    x, _ = _points(50)
+    x = x.clamp(-1.4, 1.4).requires_grad_(True)
+    assert not f.kernel_active(x)
+    s = f.density(x)
+    (g,) = torch.autograd.grad(s.sum(), x, create_graph=True)
+    g.sum().backward()
+    assert f.table.grad is not None and torch.isfinite(f.table.grad).all()
+
+
+def test_encodings_and_vanilla_field_shapes():
+    x = torch.rand(7, 3)
+    assert positional_encoding(x, 10).shape == (7, 63)
+    sh = spherical_harmonics(torch.randn(100, 3))
+    assert sh.shape == (100, 16) and torch.allclose(sh[:, 0], torch.full((100,), 0.28209479177387814))
+    v = VanillaField(bound=2.0, width=32)
+    sigma, rgb = v(x, torch.randn(7, 3))
+    assert sigma.shape == (7,) and rgb.shape == (7, 3) and torch.all(sigma >= 0)
+    assert v.density(torch.tensor([[3.0, 0, 0]])).item() == 0.0  # outside the box
+
+
+def test_occupancy_grid_follows_the_density():
+    aabb = torch.tensor([[-1.0] * 3, [1.0] * 3])
+    grid = OccupancyGrid(aabb, resolution=16)
+
+    def ball(x):
+        return torch.where(x.norm(dim=-1) < 0.5, 10.0, 0.0)
+
+    for _ in range(3):
+        grid.update(ball, threshold=1.0, warmup=True)
+    assert grid.query(torch.tensor([[0.0, 0.0, 0.0]])).item()
+    assert not grid.query(torch.tensor([[0.9, 0.9, 0.9]])).item()
+    assert not grid.query(torch.tensor([[2.0, 0.0, 0.0]])).item()  # outside the box
+    occupied = grid.binary.float().mean().item()
+    assert 0.0 < occupied < 4 / 3 * 3.1416 * 0.6**3 / 8
+    # a narrow camera on the +x axis sees the middle of the box, not its corners
+    from mvgnerf.data.camera import look_at
+
+    cam = torch.tensor(look_at([3.0, 0, 0], [0.0, 0, 0], [0, 0, 1.0]), dtype=torch.float32)[None]
+    K = torch.tensor([[[40.0, 0, 8], [0, 40.0, 8], [0, 0, 1]]])
+    grid.mark_unseen(K, cam, torch.tensor([[16, 16]]))
+    assert grid.occs[grid.cell_index(torch.tensor([[0.95, 0.95, 0.95]]))].item() == -1.0
+    assert grid.occs[grid.cell_index(torch.tensor([[0.0, 0.0, 0.0]]))].item() > 0
+    assert grid.query(torch.tensor([[0.0, 0.0, 0.0]])).item()

@@ -1,0 +1,173 @@
+"""Rendering functions against analytic or brute-force references."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from mvgnerf.nerf.rendering import (
+    accumulate,
+    composite_rgb,
+    density_gradient_autograd,
+    density_gradient_fd,
+    normals_from_gradient,
+    ray_aabb,
+    render_depth,
+    render_weights,
+    rotate_to_camera,
+    sample_intervals,
+    sample_pdf,
+    stratified_samples,
+)
+
+
+def _render_density(density_fn, o, d, near, far, n=2048):
+    t = stratified_samples(near, far, n)
+    starts, ends = sample_intervals(t, near, far)
+    x = o[:, None, :] + t[..., None] * d[:, None, :]
+    sigma = density_fn(x.reshape(-1, 3)).reshape(t.shape)
+    w, trans = render_weights(sigma, (ends - starts) * d.norm(dim=-1, keepdim=True))
+    return t, w, trans
+
+
+def test_stratified_samples_one_per_bin_and_intervals_partition():
+    near, far = torch.tensor([1.0, 2.0]), torch.tensor([3.0, 6.0])
+    u = torch.rand(2, 8, generator=torch.Generator().manual_seed(0))
+    t = stratified_samples(near, far, 8, u)  # [2, 8]
+    width = ((far - near) / 8)[:, None]
+    k = ((t - near[:, None]) / width).floor()
+    assert torch.equal(k, torch.arange(8.0).expand(2, 8))
+    centres = stratified_samples(near, far, 8)
+    assert torch.allclose(centres[0, :2], torch.tensor([1.125, 1.375]))
+    starts, ends = sample_intervals(t, near, far)
+    assert torch.allclose(starts[:, 0], near) and torch.allclose(ends[:, -1], far)
+    assert torch.allclose(starts[:, 1:], ends[:, :-1])
+    assert torch.all((starts <= t) & (t <= ends))
+    assert torch.allclose((ends - starts).sum(-1), far - near)
+
+
+def test_weights_match_a_product_of_transmittances_and_sum_at_most_one():
+    g = torch.Generator().manual_seed(1)
+    sigma = torch.rand(5, 40, generator=g) * 3
+    deltas = torch.rand(5, 40, generator=g) * 0.1
+    w, trans = render_weights(sigma, deltas)
+    alpha = 1 - torch.exp(-sigma * deltas)
+    ref_T = torch.cumprod(torch.cat([torch.ones(5, 1), 1 - alpha[:, :-1]], -1), -1)
+    assert torch.allclose(trans, ref_T, atol=1e-6)
+    assert torch.allclose(w, ref_T * alpha, atol=1e-6)
+    assert torch.all(w >= 0) and torch.all(w.sum(-1) <= 1 + 1e-6)
+    # the opacity is 1 - exp(-total optical thickness)
+    assert torch.allclose(accumulate(w), 1 - torch.exp(-(sigma * deltas).sum(-1)), atol=1e-6)
+
+
+def test_composite_with_background():
+    w = torch.tensor([[0.25, 0.25]])
+    rgb = torch.tensor([[[1.0, 0, 0], [0, 1.0, 0]]])
+    out = composite_rgb(w, rgb, torch.tensor([0.0, 0.0, 1.0]))
+    assert torch.allclose(out, torch.tensor([[0.25, 0.25, 0.5]]))
+
+
+def test_density_slab_renders_its_z_depth_on_tilted_rays():
+    # camera at the origin looking down +z; directions have camera z = 1 (the convention)
+    z0 = 2.0
+    d = torch.tensor([[0.0, 0.0, 1.0], [0.3, -0.2, 1.0], [-0.5, 0.4, 1.0]])
+    o = torch.zeros(3, 3)
+
+    def slab(x):  # opaque slab from z0 to z0 + 0.5
+        return torch.where((x[:, 2] > z0) & (x[:, 2] < z0 + 0.5), 2000.0, 0.0)
+
+    t, w, _ = _render_density(slab, o, d, torch.full((3,), 0.5), torch.full((3,), 4.0), n=4096)
+    depth = render_depth(w, t)
+    assert torch.allclose(accumulate(w), torch.ones(3), atol=1e-4)
+    # z-depth, not the distance along the ray: the same for every ray
+    assert torch.allclose(depth, torch.full((3,), z0), atol=2e-3)
+
+
+def test_ray_aabb():
+    o = torch.tensor([[-3.0, 0.0, 0.0], [-3.0, 5.0, 0.0], [0.0, 0.0, 0.0]])
+    d = torch.tensor([[1.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    aabb = torch.tensor([[-1.0, -1, -1], [1.0, 1, 1]])
+    near, far, hit = ray_aabb(o, d, aabb, near_min=0.1)
+    assert hit.tolist() == [True, False, True]
+    assert torch.allclose(near[[0, 2]], torch.tensor([2.0, 0.1])) and torch.allclose(far[[0, 2]], torch.tensor([4.0, 1.0]))
+    assert near[1] == far[1]
+
+
+def _brute_force_pdf(bins, weights, u, eps=1e-5):
+    out = np.zeros_like(u)
+    for r in range(bins.shape[0]):
+        w = weights[r] + eps
+        cdf = np.concatenate([[0.0], np.cumsum(w / w.sum())])
+        for j, uj in enumerate(u[r]):
+            i = 0
+            while i < len(w) - 1 and cdf[i + 1] <= uj:
+                i += 1
+            frac = (uj - cdf[i]) / (cdf[i + 1] - cdf[i])
+            out[r, j] = bins[r, i] + frac * (bins[r, i + 1] - bins[r, i])
+    return out
+
+
+def test_sample_pdf_matches_a_brute_force_inverse_cdf():
+    g = torch.Generator().manual_seed(2)
+    bins = torch.sort(torch.rand(4, 11, generator=g) * 5, -1)[0].double()
+    weights = torch.rand(4, 10, generator=g).double()
+    weights[1, 3:7] = 0.0  # empty bins are skipped
+    u = torch.sort(torch.rand(4, 32, generator=g).double(), -1)[0]
+    got = sample_pdf(bins, weights, 32, u)
+    ref = _brute_force_pdf(bins.numpy(), weights.numpy(), u.numpy())
+    assert np.allclose(got.numpy(), ref, atol=1e-9)
+    assert torch.all(got[:, 1:] >= got[:, :-1])  # sorted u -> sorted samples
+
+
+def test_sample_pdf_histogram_follows_the_weights():
+    bins = torch.linspace(0, 1, 5)[None]
+    weights = torch.tensor([[1.0, 0.0, 3.0, 0.0]])
+    t = sample_pdf(bins, weights, 4000)  # deterministic evenly spaced u
+    counts = torch.histc(t, bins=4, min=0, max=1)
+    assert abs(counts[0].item() / 4000 - 0.25) < 0.01 and abs(counts[2].item() / 4000 - 0.75) < 0.01
+
+
+def _sphere(center, radius, eps=0.02, peak=100.0):
+    def density(x):
+        r = (x - center).norm(dim=-1)
+        return peak * torch.sigmoid((radius - r) / eps)
+
+    return density
+
+
+def test_sphere_density_gradient_gives_analytic_outward_normals():
+    center, radius = torch.tensor([0.1, -0.2, 0.3]), 0.5
+    fn = _sphere(center, radius)
+    g = torch.Generator().manual_seed(3)
+    dirs = torch.nn.functional.normalize(torch.randn(50, 3, generator=g), dim=-1)
+    x = center + dirs * (radius + 0.01 * torch.randn(50, 1, generator=g))
+    for grad in (density_gradient_fd(fn, x, h=1e-3), density_gradient_autograd(fn, x)):
+        n = normals_from_gradient(grad)
+        assert torch.allclose(n, dirs, atol=2e-3)
+
+
+def test_rendered_sphere_normals_in_camera_frame_face_the_camera():
+    # a camera at -3 z looking at a unit sphere at the origin, rotated about y
+    center, radius = torch.zeros(3), 1.0
+    fn = _sphere(center, radius, eps=0.003, peak=1000.0)
+    a = math.radians(30.0)
+    R = torch.tensor([[math.cos(a), 0, -math.sin(a)], [0, 1.0, 0], [math.sin(a), 0, math.cos(a)]])  # cam_from_world
+    cam_center = -R.T @ torch.tensor([0.0, 0.0, 3.0])  # t = (0, 0, 3)
+    d_cam = torch.tensor([[0.0, 0.0, 1.0], [0.1, 0.05, 1.0], [-0.15, 0.1, 1.0]])
+    d = d_cam @ R  # world directions with camera z = 1
+    o = cam_center.expand(3, 3)
+    near, far, _ = ray_aabb(o, d, torch.tensor([[-1.5] * 3, [1.5] * 3]))
+    t, w, _ = _render_density(fn, o, d, near, far, n=4096)
+    x = o[:, None, :] + t[..., None] * d[:, None, :]
+    n = normals_from_gradient(density_gradient_fd(fn, x.reshape(-1, 3), 1e-3)).reshape(*t.shape, 3)
+    N = rotate_to_camera((w[..., None] * n).sum(1), R)
+    # analytic: the first hit of each ray with the sphere
+    b = (o * d).sum(-1)
+    dd = (d * d).sum(-1)
+    t_hit = (-b - torch.sqrt(b * b - dd * ((o * o).sum(-1) - radius**2))) / dd
+    n_ref = rotate_to_camera((o + t_hit[:, None] * d) / radius, R)
+    assert torch.allclose(render_depth(w, t), t_hit, atol=0.01)
+    assert torch.allclose(torch.nn.functional.normalize(N, dim=-1), n_ref, atol=0.02)
+    assert torch.all((N * d_cam).sum(-1) < 0)  # faces the camera, as MVS normals

@@ -1,0 +1,178 @@
+"""Training, checkpoints, errors, rendering and load_field on a tiny workspace."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from mvgnerf.data.arrays import read_array
+from mvgnerf.data.workspace import Workspace
+from mvgnerf.errors import MvgnerfError
+from mvgnerf.nerf import RenderConfig, TrainConfig, load_field, load_priors, run_render, run_train
+from mvgnerf.nerf import train as train_mod
+from mvgnerf.nerf.checkpoint import CHECKPOINT_NAME, read_checkpoint
+
+
+def tiny(ws, **kw) -> TrainConfig:
+    """A tiny fast-field run: small grid, few samples, seconds on a CPU."""
+    base = dict(steps=6, batch_rays=256, target_samples=8192, max_batch_rays=512, samples=64, log2_table=12,
+                guided_samples=8, eval_every=0, eval_views=0, eval_downscale=4, checkpoint_every=3,
+                log_every=1, progress=False, threads=1)
+    base.update(kw)
+    return TrainConfig(ws, **base)
+
+
+def test_load_priors_is_tolerant_of_missing_and_photometric_maps(scene_copy):
+    ws = Workspace(scene_copy)
+    p = load_priors(ws, "view_000.png", (48, 64))
+    assert p.depth.shape == (48, 64) and p.normal.shape == (48, 64, 3) and p.confidence.shape == (48, 64)
+    geo = ws.stereo_dir / "depth_maps" / "view_000.png.geometric.bin"
+    geo.rename(geo.with_name("view_000.png.photometric.bin"))
+    (ws.stereo_dir / "confidence_maps" / "view_000.png.bin").unlink()
+    p = load_priors(ws, "view_000.png")
+    assert p.depth is not None and p.confidence is None and "photometric" in p.sources["depth"]
+    assert load_priors(ws, "missing.png").depth is None
+    with pytest.raises(MvgnerfError, match="is 64x48 but the image is"):
+        load_priors(ws, "view_001.png", (10, 10))
+
+
+def test_geometric_method_without_mvs_is_a_clear_error(scene_copy):
+    shutil.rmtree(scene_copy / "stereo")
+    with pytest.raises(MvgnerfError, match="needs MVS depth maps") as err:
+        run_train(tiny(scene_copy, method="mvg-nerf"))
+    assert "mvgnerf mvs" in err.value.hint
+    shutil.rmtree(scene_copy / "nerf", ignore_errors=True)
+    assert run_train(tiny(scene_copy, method="nerf", steps=2)) == 0  # colour only needs no MVS
+
+
+def test_training_decreases_the_loss_and_records_the_stage(scene_copy):
+    cfg = tiny(scene_copy, method="mvg-nerf", steps=20, lr=2e-2)
+    assert run_train(cfg) == 0
+    log = [json.loads(line) for line in (scene_copy / "nerf" / "mvg-nerf-fast" / "log.jsonl").read_text().splitlines()]
+    steps = [e for e in log if "total" in e]
+    first = np.mean([e["total"] for e in steps[:5]])
+    last = np.mean([e["total"] for e in steps[-5:]])
+    assert last < 0.8 * first
+    assert all(k in steps[0] for k in ("rgb", "depth", "normal", "total"))
+    entry = Workspace(scene_copy).stage("train")
+    assert entry["latest"] == "mvg-nerf-fast" and entry["runs"]["mvg-nerf-fast"]["steps"] == 20
+
+
+def test_checkpoint_loads_weights_only_and_resume_continues(scene_copy):
+    assert run_train(tiny(scene_copy, steps=4)) == 0
+    path = scene_copy / "nerf" / "mvg-nerf-fast" / CHECKPOINT_NAME
+    state = torch.load(path, weights_only=True)
+    assert state["step"] == 4 and state["method"] == "mvg-nerf" and state["field"] == "fast"
+    assert state["train_config"]["steps"] == 4
+    with pytest.raises(MvgnerfError, match="already exists"):
+        run_train(tiny(scene_copy, steps=4))
+    assert run_train(tiny(scene_copy, steps=7, resume=True)) == 0
+    assert read_checkpoint(path)["step"] == 7
+
+
+def test_resume_is_exact(scene_copy):
+    """4 + 3 resumed steps give the same weights as 7 steps in one go (constant lr, as
+    the schedule follows --steps)."""
+    assert run_train(tiny(scene_copy, steps=7, run_name="straight", checkpoint_every=0, lr_final=1.0)) == 0
+    assert run_train(tiny(scene_copy, steps=4, run_name="split", checkpoint_every=0, lr_final=1.0)) == 0
+    assert run_train(tiny(scene_copy, steps=7, run_name="split", resume=True, lr_final=1.0)) == 0
+    a = read_checkpoint(scene_copy / "nerf" / "straight" / CHECKPOINT_NAME)["model"]
+    b = read_checkpoint(scene_copy / "nerf" / "split" / CHECKPOINT_NAME)["model"]
+    for k in a:
+        assert torch.allclose(a[k].float(), b[k].float(), atol=1e-6), k
+
+
+def test_resume_with_another_method_or_field_is_refused(scene_copy):
+    assert run_train(tiny(scene_copy, steps=2, run_name="r")) == 0
+    with pytest.raises(MvgnerfError, match="cannot resume: .* is a mvg-nerf/fast run"):
+        run_train(tiny(scene_copy, steps=4, run_name="r", method="nerf", resume=True))
+    with pytest.raises(MvgnerfError, match="cannot resume"):
+        run_train(tiny(scene_copy, steps=4, run_name="r", field="vanilla", resume=True))
+
+
+def test_nan_loss_stops_with_a_message_and_a_checkpoint(scene_copy, monkeypatch):
+    real = train_mod.mvg_losses
+    calls = {"n": 0}
+
+    def poisoned(*args, **kwargs):
+        out = real(*args, **kwargs)
+        calls["n"] += 1
+        if calls["n"] == 3:
+            out["total"] = out["total"] * float("nan")
+        return out
+
+    monkeypatch.setattr(train_mod, "mvg_losses", poisoned)
+    with pytest.raises(MvgnerfError, match="diverged at step 2") as err:
+        run_train(tiny(scene_copy, steps=6, checkpoint_every=0))
+    assert "--lr" in err.value.hint
+    state = read_checkpoint(scene_copy / "nerf" / "mvg-nerf-fast" / CHECKPOINT_NAME)
+    assert state["step"] == 2
+    assert all(torch.isfinite(v).all() for v in state["model"].values() if v.is_floating_point())
+
+
+def test_ctrl_c_saves_a_checkpoint(scene_copy, monkeypatch):
+    real = train_mod._Run.train_step
+    calls = {"n": 0}
+
+    def interrupted(self):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise KeyboardInterrupt
+        return real(self)
+
+    monkeypatch.setattr(train_mod._Run, "train_step", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        run_train(tiny(scene_copy, steps=6, checkpoint_every=0))
+    assert read_checkpoint(scene_copy / "nerf" / "mvg-nerf-fast" / CHECKPOINT_NAME)["step"] == 2
+
+
+def test_vanilla_field_trains_a_few_steps(scene_copy):
+    cfg = tiny(scene_copy, field="vanilla", method="nerf-depth", steps=2, batch_rays=8)
+    assert run_train(cfg) == 0
+    field, norm, meta = load_field(scene_copy / "nerf" / "nerf-depth-vanilla")
+    assert meta["field"] == "vanilla" and field.density(torch.zeros(4, 3)).shape == (4,)
+
+
+def test_load_field_and_render(scene_copy):
+    assert run_train(tiny(scene_copy, steps=3, eval_every=2, eval_views=1)) == 0
+    field, norm, meta = load_field(scene_copy)  # the workspace's latest run
+    assert meta["method"] == "mvg-nerf" and meta["run_name"] == "mvg-nerf-fast"
+    x = torch.tensor(norm.nerf_from_world_points(np.zeros((5, 3))), dtype=torch.float32)
+    with torch.no_grad():
+        assert field.density(x).shape == (5,)
+    assert run_render(RenderConfig(scene_copy, path_frames=2, downscale=2)) == 0
+    out = scene_copy / "nerf" / "mvg-nerf-fast" / "renders"
+    test_name = Workspace(scene_copy).split().test[0].rsplit(".", 1)[0]
+    for suffix in ("rgb.png", "depth.png", "normal.png", "depth.bin", "normal.bin"):
+        assert (out / "test" / f"{test_name}_{suffix}").exists()
+    assert read_array(out / "test" / f"{test_name}_depth.bin").shape == (24, 32)
+    assert (out / "path" / "frame_0001_rgb.png").exists()
+    assert "mean_psnr" in json.loads((out / "test" / "metrics.json").read_text())
+
+
+def test_configs_parse_like_the_cli():
+    """`mvgnerf train WS --method mvg-nerf --field fast` and `mvgnerf render WS` (tyro, as cli.py does)."""
+    import dataclasses
+
+    import tyro
+
+    cfg = tyro.cli(TrainConfig, args=["ws", "--method", "mvg-nerf", "--field", "fast", "--steps", "10"])
+    assert cfg.method == "mvg-nerf" and cfg.field == "fast" and str(cfg.workspace) == "ws" and cfg.steps == 10
+    assert tyro.cli(RenderConfig, args=["ws", "--path-frames", "3"]).path_frames == 3
+    import ast
+    import inspect
+
+    for cls in (TrainConfig, RenderConfig):  # every field has a one-line docstring
+        src = inspect.getsource(cls)
+        body = ast.parse(src).body[0].body
+        documented = {
+            stmt.target.id
+            for stmt, nxt in zip(body, body[1:])
+            if isinstance(stmt, ast.AnnAssign) and isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant)
+            and "\n" not in nxt.value.value.strip()
+        }
+        assert documented == {f.name for f in dataclasses.fields(cls)}, cls
