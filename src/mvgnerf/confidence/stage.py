@@ -63,6 +63,7 @@ import torch
 import tyro
 from tqdm import tqdm
 
+from mvgnerf.data.device import resolve_device as _resolve_device
 from mvgnerf.confidence.binary import fused_support_mask, read_fused_points
 from mvgnerf.confidence.inputs import depth_map_path, read_patch_match_config, resolve_depth_kind, source_views
 from mvgnerf.confidence.reprojection import confidence_from_error, pixel_errors
@@ -135,16 +136,6 @@ def read_confidence(ws: Workspace | str | Path, name: str) -> np.ndarray:
 # ------------------------------------------------------------------ the stage
 
 
-def _resolve_device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        device = torch.device(name)
-    except (RuntimeError, ValueError) as exc:
-        raise MvgnerfError(f"unknown torch device {name!r}", hint="use cpu, cuda, cuda:1 or auto") from exc
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise MvgnerfError(f"--device {name}: CUDA is not available here", hint="use --device cpu or auto")
-    return device
 
 
 def _check_config(config: ConfidenceConfig) -> None:

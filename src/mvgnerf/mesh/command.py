@@ -20,6 +20,7 @@ import numpy as np
 import torch
 import tyro
 
+from mvgnerf.data.device import resolve_device
 from mvgnerf.data.camera import pixel_centers, rays_from_pixels
 from mvgnerf.data.normalization import Normalization
 from mvgnerf.data.workspace import Workspace
@@ -64,17 +65,6 @@ class MeshConfig:
     """Where to write the mesh (default: WORKSPACE/mesh/RUN.ply, RUN the run's name)."""
 
 
-def resolve_device(name: str) -> torch.device:
-    """'auto' -> CUDA when available, else CPU; any other torch device string as given."""
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        device = torch.device(name)
-    except RuntimeError as exc:
-        raise MvgnerfError(f"unknown device {name!r}", hint="use auto, cpu, cuda, cuda:N or mps") from exc
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise MvgnerfError(f"device {name!r} requested but CUDA is not available", hint="pass --device cpu")
-    return device
 
 
 def load_trained_field(path: Path, device: torch.device) -> tuple[Any, Normalization, dict]:

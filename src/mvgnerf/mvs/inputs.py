@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from mvgnerf.data.device import resolve_device
 from mvgnerf.data.arrays import read_array
 from mvgnerf.data.camera import View
 from mvgnerf.data.images import read_image
@@ -24,17 +25,6 @@ from mvgnerf.mvs.patchmatch import ViewSet
 KINDS = ("photometric", "geometric")
 
 
-def resolve_device(name: str) -> torch.device:
-    """``auto``: CUDA when available, else CPU; otherwise the named torch device."""
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        device = torch.device(name)
-    except RuntimeError as exc:
-        raise MvgnerfError(f"unknown torch device '{name}'", hint="use auto, cpu, cuda or cuda:N") from exc
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise MvgnerfError("--device cuda was asked for but torch sees no CUDA device", hint="use --device cpu")
-    return device
 
 
 def depth_path(ws: Workspace, name: str, kind: str) -> Path:

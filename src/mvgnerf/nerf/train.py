@@ -24,6 +24,7 @@ import torch
 import tyro
 from tqdm import tqdm
 
+from mvgnerf.data.device import resolve_device
 from mvgnerf.data.workspace import Workspace
 from mvgnerf.errors import MvgnerfError
 from mvgnerf.nerf import _ext
@@ -84,8 +85,8 @@ class TrainConfig:
     """Half-size of the field's box in NeRF units (the scene box is [-1, 1]^3; the rest holds surroundings)."""
     background: Literal["learned", "white", "black"] = "learned"
     """Colour of rays leaving the box: a learned function of direction, or fixed."""
-    guided_sampling: bool = True
-    """Fast field, geometric methods: add samples around the MVS depth, spread growing as confidence falls."""
+    guided_sampling: bool = False
+    """Fast field, geometric methods: add samples around the MVS depth, spread growing as confidence falls (off: it hurt normals in benchmarks/RESULTS.md)."""
     guided_samples: int = 24
     """Number of MVS-guided samples per ray."""
     samples: int = 256
@@ -134,16 +135,6 @@ class TrainConfig:
         return {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(self).items()}
 
 
-def resolve_device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        dev = torch.device(name)
-    except RuntimeError as exc:
-        raise MvgnerfError(f"unknown --device {name!r}") from exc
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise MvgnerfError(f"--device {name} but CUDA is not available", hint="use --device cpu")
-    return dev
 
 
 def keep_freed_memory() -> None:
