@@ -133,6 +133,48 @@ def memory_worker(src: str, num_src: int) -> dict:
             "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
 
 
+def dtu_worker(data: str, dst: str, max_image_size: int, options: str) -> dict:
+    """Real photos: DTU scan 24 with its calibrated poses (``mvgnerf sfm --poses known``, which
+    triangulates sparse points), then ``mvgnerf mvs``. DTU's laser scan is not in the data,
+    so the check is the share of the object (its masks) that gets a depth, and fusion."""
+    import numpy as np
+    from PIL import Image
+
+    from mvgnerf.data.arrays import read_array
+    from mvgnerf.data.ply import read_point_ply
+    from mvgnerf.data.workspace import Workspace
+    from mvgnerf.mvs import MvsConfig, fuse, run_mvs
+    from mvgnerf.mvs.inputs import depth_path
+    from mvgnerf.sfm import SfmConfig, run_sfm
+
+    root = Path(dst)
+    if not (root / "manifest.json").exists():
+        run_sfm(SfmConfig(images=Path(data), output=root, poses="known", max_image_size=max_image_size,
+                          overwrite=True))
+    shutil.rmtree(root / "stereo", ignore_errors=True)
+    opts = json.loads(options)
+    load_before = load()
+    t0, c0 = time.perf_counter(), time.process_time()
+    run_mvs(MvsConfig(workspace=root, **opts))
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    ws = Workspace(root)
+    names = sorted(ws.stage("mvs")["per_image"])
+    inside, outside = [], []
+    for n in names:
+        d = read_array(depth_path(ws, n, "geometric"))
+        with Image.open(Path(data) / "mask" / n) as im:
+            mask = np.asarray(im.convert("L").resize((d.shape[1], d.shape[0]), Image.NEAREST)) > 127
+        inside.append((d[mask] > 0).mean())
+        outside.append((d[~mask] > 0).mean())
+    ply = fuse(ws)
+    n_fused = len(read_point_ply(ply)["x"])
+    size = ws.views()[0].camera
+    return {"images": len(names), "size": f"{size.width}x{size.height}", "s_per_image": wall / len(names),
+            "cpu_s_per_image": cpu / len(names), "load_before": load_before, "load_after": load(),
+            "object_with_depth": float(np.mean(inside)), "outside_mask_with_depth": float(np.mean(outside)),
+            "fused_points": n_fused, "options": opts}
+
+
 def kernel_worker() -> dict:
     """One cost evaluation of half a 320x240 image (4 sources, 36 samples): C++ kernel vs torch."""
     import numpy as np
@@ -178,14 +220,10 @@ def fmt(x, nd=3):
     return f"{x:.{nd}f}" if isinstance(x, float) else str(x)
 
 
-def report(runs: list[dict], memory: list[dict], kernel: dict) -> str:
-    lines = [f"Cost kernel, half a 320x240 image x 4 sources x 36 samples ({kernel['threads']} threads, load "
-              f"{kernel['load']}): torch {fmt(kernel['torch_s'])} s"
-              + (f", C++ {fmt(kernel['cpp_s'])} s ({kernel['torch_s'] / kernel['cpp_s']:.1f}x)" if "cpp_s" in kernel
-                 else ", C++ kernel unavailable"), ""]
-    lines += ["| sources | maps | within 1 % | within 5 % | median normal (deg) | completeness (fg) | "
-              "completeness (textured) | background with depth | s / image (wall) | CPU s / image | load before / after |",
-              "|---|---|---|---|---|---|---|---|---|---|---|"]
+def _accuracy_lines(runs: list[dict]) -> list[str]:
+    lines = ["| sources | maps | within 1 % | within 5 % | median normal (deg) | completeness (fg) | "
+             "completeness (textured) | background with depth | s / image (wall) | CPU s / image | load before / after |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in runs:
         for kind in ("photometric", "geometric"):
             if kind not in r:
@@ -193,26 +231,44 @@ def report(runs: list[dict], memory: list[dict], kernel: dict) -> str:
             m = r[kind]
             timing = (f"{r['s_per_image']:.1f} | {r['cpu_s_per_image']:.1f} | {r['load_before']} / {r['load_after']}"
                       if kind == "geometric" or "geometric" not in r else "| |")
-            lines.append(f"| {r['options']['max_src']} | {kind}{' (unfiltered)' if kind == 'photometric' and 'geometric' in r else ''} "
+            lines.append(f"| {r['options']['max_src']} | {kind} "
                          f"| {m['within_1pct']:.3f} | {m['within_5pct']:.3f} | {m['median_normal_deg']:.2f} "
                          f"| {m['completeness']:.3f} | {m['completeness_textured']:.3f} | {m['background_valid']:.3f} "
                          f"| {timing} |")
     lines += ["", "Per pass (s / image): " + "; ".join(
         f"{r['options']['max_src']} sources: " + ", ".join(f"{k} {v:.1f}" for k, v in r["per_pass_s"].items())
         for r in runs)]
-    lines += ["", "Fusion (pycolmap.stereo_fusion of the geometric maps) against gt/mesh.ply (scene ~2 units across):", ""]
-    lines += ["| sources | fused points | median distance | within 0.01 | within 0.05 |", "|---|---|---|---|---|"]
+    lines += ["", "Fusion (pycolmap.stereo_fusion of the geometric maps) against gt/mesh.ply (scene ~2 units across):",
+              "", "| sources | fused points | median distance | within 0.01 | within 0.05 |", "|---|---|---|---|---|"]
     for r in runs:
         f = r["fusion"]
         lines.append(f"| {r['options']['max_src']} | {f['points']} | {f['median_dist']:.4f} | {f['within_0.01']:.3f} "
                      f"| {f['within_0.05']:.3f} |")
+    return lines
+
+
+def report(runs: list[dict], memory: list[dict], kernel: dict, dtu: dict | None = None) -> str:
+    lines = [f"Cost kernel, half a 320x240 image x 4 sources x 36 samples ({kernel['threads']} threads, load "
+             f"{kernel['load']}): torch {fmt(kernel['torch_s'])} s"
+             + (f", C++ {fmt(kernel['cpp_s'])} s ({kernel['torch_s'] / kernel['cpp_s']:.1f}x)" if "cpp_s" in kernel
+                else ", C++ kernel unavailable"), ""]
+    if runs:
+        lines += _accuracy_lines(runs)
     if memory:
         lines += ["", "Peak memory, one reference image, photometric + geometric pass, fresh process:", ""]
         lines += ["| size | sources | peak RSS (MiB) | photometric s | geometric s | load |", "|---|---|---|---|---|---|"]
         for m in memory:
             lines.append(f"| {m['size']} | {m['num_src']} | {m['peak_rss_mib']:.0f} | {m['photometric_s']:.1f} "
                          f"| {m['geometric_s']:.1f} | {m['load']} |")
-    lines += ["", "Targets: " + ", ".join(f"{k} {v}" for k, v in TARGETS.items()), ""]
+    if dtu is not None:
+        lines += ["", "Real photos, DTU scan 24 (calibrated poses; no laser scan in the data, so no depth error):", ""]
+        lines += ["| images | size | object pixels with depth | outside the mask with depth | fused points "
+                  "| s / image (wall) | CPU s / image | load before / after |", "|---|---|---|---|---|---|---|---|"]
+        lines.append(f"| {dtu['images']} | {dtu['size']} | {dtu['object_with_depth']:.3f} "
+                     f"| {dtu['outside_mask_with_depth']:.3f} | {dtu['fused_points']} | {dtu['s_per_image']:.1f} "
+                     f"| {dtu['cpu_s_per_image']:.1f} | {dtu['load_before']} / {dtu['load_after']} |")
+    if runs:
+        lines += ["", "Targets: " + ", ".join(f"{k} {v}" for k, v in TARGETS.items()), ""]
     return "\n".join(lines)
 
 
@@ -222,6 +278,9 @@ def main() -> None:
         return
     if len(sys.argv) > 1 and sys.argv[1] == "--memory-worker":
         print(json.dumps(memory_worker(sys.argv[2], int(sys.argv[3]))))
+        return
+    if len(sys.argv) > 1 and sys.argv[1] == "--dtu-worker":
+        print(json.dumps(dtu_worker(sys.argv[2], sys.argv[3], int(sys.argv[4]), sys.argv[5])))
         return
     if len(sys.argv) > 1 and sys.argv[1] == "--kernel-worker":
         print(json.dumps(kernel_worker()))
@@ -234,11 +293,17 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="8 views and no 800x600 memory run")
     ap.add_argument("--no-memory", action="store_true")
     ap.add_argument("--no-append", action="store_true", help="do not append to benchmarks/RESULTS.md")
+    ap.add_argument("--dtu", type=Path, default=None,
+                    help="also run real photos: DTU scan 24 (e.g. ../shared/data/dtu_scan24), downscaled")
+    ap.add_argument("--dtu-size", type=int, default=400, help="longest image side for --dtu")
+    ap.add_argument("--only-dtu", action="store_true", help="run --dtu only")
     args = ap.parse_args()
     sys.path.insert(0, str(REPO / "src"))
     args.workdir.mkdir(parents=True, exist_ok=True)
     views = 8 if args.quick else 30
     ws = scene(args.workdir / f"scene_320x240_{views}", 320, 240, views)
+    if args.only_dtu:
+        args.max_src, args.no_memory = [], True
     kernel = worker(["--kernel-worker"])
     runs = []
     for k in args.max_src:
@@ -251,8 +316,13 @@ def main() -> None:
         for k in (4, 8):
             print(f"800x600 memory with {k} sources ...", flush=True)
             memory.append(worker(["--memory-worker", str(big), str(k)]))
+    dtu = None
+    if args.dtu is not None:
+        print("DTU scan 24 ...", flush=True)
+        dtu = worker(["--dtu-worker", str(args.dtu), str(args.workdir / f"dtu_{args.dtu_size}"), str(args.dtu_size),
+                      args.options])
     body = (f"{platform.platform()}, {os.cpu_count()} CPUs (os.cpu_count()); the machine is shared, so the "
-            "load averages (1, 5, 15 min) are given per measurement.\n\n" + report(runs, memory, kernel))
+            "load averages (1, 5, 15 min) are given per measurement.\n\n" + report(runs, memory, kernel, dtu))
     if args.no_append:
         print(body)
     else:

@@ -96,3 +96,35 @@ def test_reprojection_error_vanishes_for_consistent_depths():
 def test_triangulation_angle():
     angle = triangulation_angle(_t([1.0]), _t([[0.0, 0.0, 1.0]]), _t([[1.0, 0.0, 0.0]]))
     np.testing.assert_allclose(np.degrees(angle.item()), 45.0, rtol=1e-12)
+
+
+def test_cpp_reprojection_matches_torch():
+    import pytest
+
+    from mvgnerf.mvs.kernel import load_kernel, reprojection_errors_cpp, reprojection_terms
+
+    kernel = load_kernel()
+    if kernel is None:
+        pytest.skip("the C++ kernel cannot be built here (no compiler)")
+    T, z_ref, z_src, rays = _two_cameras_and_plane()
+    H, W = z_ref.shape
+    f = torch.float32
+    rng = np.random.default_rng(0)
+    depth = z_ref.ravel() * rng.uniform(0.97, 1.03, H * W)  # errors from 0 to a few px
+    src = z_src.copy()
+    src[:, :5] = 0.0  # no source depth: max error
+    v, u = np.meshgrid(np.arange(H) + 0.5, np.arange(W) + 0.5, indexing="ij")
+    uv = np.stack([u, v], -1).reshape(-1, 2)
+    Kt, Ks, Tt = torch.tensor(K, dtype=f), torch.tensor(K[None], dtype=f), torch.tensor(T[None], dtype=f)
+    sizes = torch.tensor([[W, H]])
+    ref = reprojection_error(torch.tensor(depth, dtype=f), torch.tensor(rays.reshape(-1, 3), dtype=f),
+                             torch.tensor(uv, dtype=f), Kt, Ks, Tt, torch.tensor(src[None], dtype=f), sizes, 3.0)
+    A, b = homography_terms(Kt, Ks, Tt)
+    B, c = reprojection_terms(Kt, Ks, Tt)
+    cpp = reprojection_errors_cpp(kernel, torch.tensor(src[None], dtype=f), sizes, A, b, B, c,
+                                  torch.arange(H * W), torch.tensor(depth, dtype=f), W, 3.0)
+    assert (ref < 3.0).float().mean() > 0.3 and (ref == 3.0).any()
+    close = (cpp - ref).abs() < 1e-3
+    # float32 rounding can move a projection across a pixel border (another nearest source pixel)
+    assert close.float().mean() > 0.99
+    assert ((cpp - ref).abs() < 0.3).all()

@@ -50,7 +50,7 @@ def test_geometric_method_without_mvs_is_a_clear_error(scene_copy):
 
 
 def test_training_decreases_the_loss_and_records_the_stage(scene_copy):
-    cfg = tiny(scene_copy, method="mvg-nerf", steps=20, lr=2e-2)
+    cfg = tiny(scene_copy, method="mvg-nerf", steps=20, lr=2e-2, guided_sampling=True)  # covers the guided sampler
     assert run_train(cfg) == 0
     log = [json.loads(line) for line in (scene_copy / "nerf" / "mvg-nerf-fast" / "log.jsonl").read_text().splitlines()]
     steps = [e for e in log if "total" in e]

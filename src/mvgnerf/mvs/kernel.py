@@ -1,4 +1,7 @@
-"""Optional compiled CPU kernel of the PatchMatch cost (same numbers as :func:`plane_costs_torch`).
+"""Optional compiled CPU kernels of the PatchMatch cost and of the geometric term.
+
+``plane_costs`` computes the same numbers as :func:`~mvgnerf.mvs.cost.plane_costs_torch`,
+``reprojection_errors`` those of :func:`~mvgnerf.mvs.geometry.reprojection_error`.
 
 On CPU the vectorised torch cost spends most of its time writing and reading
 ``[N, V, S]`` temporaries; this kernel computes each window in registers (about 18x
@@ -136,6 +139,63 @@ torch::Tensor plane_costs(
   }
   return out;
 }
+
+// Forward-backward reprojection errors [V, N] (px), capped at max_error; see
+// mvgnerf/mvs/geometry.py:reprojection_error. With p~ the reference pixel:
+//   h_s = z A p~ + b (source pixel), z_src = source depth at the nearest pixel,
+//   h_r = z_src B [u_s, v_s, 1] - c (back in the reference), error = |h_r.xy / h_r.z - p|.
+torch::Tensor reprojection_errors(
+    torch::Tensor src_depth,  // [V, Hm, Wm] float32, 0 = none
+    torch::Tensor src_sizes,  // [V, 2] int64 (W, H)
+    torch::Tensor A,          // [V, 3, 3] K_s R K_r^-1
+    torch::Tensor b,          // [V, 3]    K_s t
+    torch::Tensor B,          // [V, 3, 3] K_r R^T K_s^-1
+    torch::Tensor c,          // [V, 3]    K_r R^T t
+    torch::Tensor pix,        // [N] int64
+    torch::Tensor depth,      // [N] float32
+    int64_t width,
+    double max_error,
+    int64_t num_threads) {
+  TORCH_CHECK(src_depth.dtype() == torch::kFloat32 && src_depth.is_contiguous() && src_depth.dim() == 3, "src_depth");
+  const int64_t V = src_depth.size(0), Hm = src_depth.size(1), Wm = src_depth.size(2), N = pix.size(0);
+  const float maxe = (float)max_error;
+  auto out = torch::full({V, N}, max_error, src_depth.options());
+  const float* dmap = src_depth.data_ptr<float>();
+  const int64_t* sizes = src_sizes.data_ptr<int64_t>();
+  const float* Ap = A.data_ptr<float>();
+  const float* bp = b.data_ptr<float>();
+  const float* Bp = B.data_ptr<float>();
+  const float* cp = c.data_ptr<float>();
+  const int64_t* pixp = pix.data_ptr<int64_t>();
+  const float* dp = depth.data_ptr<float>();
+  float* outp = out.data_ptr<float>();
+#pragma omp parallel for schedule(dynamic, 1024) num_threads((int)std::max<int64_t>(num_threads, 1))
+  for (int64_t k = 0; k < N; ++k) {
+    const int64_t p = pixp[k];
+    const float u = (float)(p % width) + 0.5f, v = (float)(p / width) + 0.5f, z = dp[k];
+    for (int64_t vi = 0; vi < V; ++vi) {
+      const float* a = Ap + 9 * vi;
+      const float* bb = bp + 3 * vi;
+      const float hz = z * (a[6] * u + a[7] * v + a[8]) + bb[2];
+      if (!(hz > 1e-6f)) continue;
+      const float us = (z * (a[0] * u + a[1] * v + a[2]) + bb[0]) / hz;
+      const float vs = (z * (a[3] * u + a[4] * v + a[5]) + bb[1]) / hz;
+      const int64_t Wv = sizes[2 * vi], Hv = sizes[2 * vi + 1];
+      if (!(us >= 0.f && us < (float)Wv && vs >= 0.f && vs < (float)Hv)) continue;
+      const int64_t col = std::min((int64_t)us, Wm - 1), row = std::min((int64_t)vs, Hm - 1);
+      const float zs = dmap[(vi * Hm + row) * Wm + col];
+      if (!(zs > 0.f)) continue;
+      const float* m = Bp + 9 * vi;
+      const float* cc = cp + 3 * vi;
+      const float rz = zs * (m[6] * us + m[7] * vs + m[8]) - cc[2];
+      if (!(rz > 1e-6f)) continue;
+      const float du = (zs * (m[0] * us + m[1] * vs + m[2]) - cc[0]) / rz - u;
+      const float dv = (zs * (m[3] * us + m[4] * vs + m[5]) - cc[1]) / rz - v;
+      outp[vi * N + k] = std::min(std::sqrt(du * du + dv * dv), maxe);
+    }
+  }
+  return out;
+}
 """
 
 _KERNEL = None
@@ -154,7 +214,8 @@ def _build_key() -> str:
 
 
 def load_kernel(verbose: bool = False):
-    """The compiled kernel module (with ``plane_costs``), or ``None`` where it cannot be built.
+    """The compiled kernel module (``plane_costs``, ``reprojection_errors``), or ``None`` where it
+    cannot be built.
 
     Compiled once per source/torch/Python version (about a minute), then loaded
     from the cache in well under a second.
@@ -177,7 +238,7 @@ def load_kernel(verbose: bool = False):
         _KERNEL = load_inline(
             name=name,
             cpp_sources=[_SOURCE],
-            functions=["plane_costs"],
+            functions=["plane_costs", "reprojection_errors"],
             extra_cflags=["-O3", "-fopenmp", "-fno-math-errno"],
             extra_ldflags=["-fopenmp"],
             build_directory=str(build),
@@ -211,4 +272,25 @@ def plane_costs_cpp(kernel, src, src_sizes, A, b, K_inv, window, pix, depth, nor
         float(min_var),
         2.0,
         int(num_threads or torch.get_num_threads()),
+    )
+
+
+def reprojection_terms(K_ref: torch.Tensor, K_src: torch.Tensor, src_from_ref_: torch.Tensor):
+    """``B = K_r R^T K_s^-1 [V, 3, 3]`` and ``c = K_r R^T t [V, 3]``: the way back from a source."""
+    R, t = src_from_ref_[..., :3], src_from_ref_[..., 3]
+    Rt = R.transpose(1, 2)
+    B = K_ref @ Rt @ torch.linalg.inv(K_src)
+    c = (K_ref @ Rt @ t[..., None])[..., 0]
+    return B, c
+
+
+def reprojection_errors_cpp(kernel, src_depth, src_sizes, A, b, B, c, pix, depth, width: int, max_error: float,
+                            num_threads: int | None = None) -> torch.Tensor:
+    """Forward-backward reprojection errors ``[V, N]`` via the compiled kernel (``A, b`` from
+    :func:`~mvgnerf.mvs.geometry.homography_terms`, ``B, c`` from :func:`reprojection_terms`)."""
+    f32 = torch.float32
+    return kernel.reprojection_errors(
+        src_depth.to(f32).contiguous(), src_sizes.to(torch.int64).contiguous(), A.to(f32).contiguous(),
+        b.to(f32).contiguous(), B.to(f32).contiguous(), c.to(f32).contiguous(), pix.to(torch.int64).contiguous(),
+        depth.to(f32).contiguous(), int(width), float(max_error), int(num_threads or torch.get_num_threads()),
     )

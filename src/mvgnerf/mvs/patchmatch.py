@@ -47,7 +47,7 @@ from mvgnerf.mvs.geometry import (
     transfer_depth,
     triangulation_angle,
 )
-from mvgnerf.mvs.kernel import load_kernel, plane_costs_cpp
+from mvgnerf.mvs.kernel import load_kernel, plane_costs_cpp, reprojection_errors_cpp, reprojection_terms
 
 
 @dataclass(frozen=True)
@@ -184,6 +184,7 @@ class _Scorer:
         self.num_threads = num_threads
         if geometric and views.src_depth is None:
             raise ValueError("the geometric pass needs the sources' depth maps")
+        self.B, self.c = reprojection_terms(views.K, views.K_src, views.src_from_ref)
 
     def photometric(self, pix: torch.Tensor, depth: torch.Tensor, normal: torch.Tensor) -> torch.Tensor:
         """Per-view photometric costs ``[V, N]``."""
@@ -197,6 +198,9 @@ class _Scorer:
     def reproj(self, pix: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
         """Forward-backward reprojection error ``[V, N]`` (px) through the sources' depth maps."""
         v = self.views
+        if self.kernel is not None:
+            return reprojection_errors_cpp(self.kernel, v.src_depth, v.src_sizes, self.A, self.b, self.B, self.c,
+                                           pix, depth, v.shape[1], self.options.geom_max_error, self.num_threads)
         return reprojection_error(depth, self.rays[pix], self.uv[pix], v.K, v.K_src, v.src_from_ref,
                                   v.src_depth, v.src_sizes, self.options.geom_max_error)
 

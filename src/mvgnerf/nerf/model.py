@@ -15,7 +15,9 @@ Samplers:
   is below ``early_stop`` (the ray is already opaque). During training, rays with an MVS depth ``D`` of confidence ``c`` add ``guided``
   samples spread uniformly over ``D (1 ± s)`` with ``s = s_min + (1 - c)(s_max - s_min)``
   (NerfingMVS-style), evaluated whatever the grid says; the union renders as one
-  sorted sample set.
+  sorted sample set. ``mvgnerf train`` leaves this off by default: on the object
+  scene it cost throughput and made the finite-difference normals worse
+  (benchmarks/RESULTS.md, "NeRF geometry supervision").
 
 Normals ``n = -∇σ/|∇σ|`` are computed only at each ray's ``normal_samples`` samples of
 largest (detached) weight above ``normal_weight_min``: once the density concentrates
