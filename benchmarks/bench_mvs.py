@@ -162,7 +162,7 @@ def dtu_worker(data: str, dst: str, max_image_size: int, options: str) -> dict:
     inside, outside = [], []
     for n in names:
         d = read_array(depth_path(ws, n, "geometric"))
-        with Image.open(Path(data) / "mask" / n) as im:
+        with Image.open(Path(data) / "mask" / f"{int(Path(n).stem):03d}.png") as im:  # 000010.png -> 010.png
             mask = np.asarray(im.convert("L").resize((d.shape[1], d.shape[0]), Image.NEAREST)) > 127
         inside.append((d[mask] > 0).mean())
         outside.append((d[~mask] > 0).mean())

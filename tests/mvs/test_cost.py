@@ -113,3 +113,18 @@ def test_textureless_window_costs_max():
     costs = plane_costs_torch(src, sizes, A, b, torch.linalg.inv(K), win, pix, torch.full((400,), 2.0),
                               torch.tensor([0.0, 0.0, -1.0]).expand(400, 3), MIN_VAR)
     assert (costs == MAX_COST).all()
+
+
+def test_kernel_can_be_switched_off(monkeypatch):
+    """MVGNERF_MVS_KERNEL=torch (or no compiler) gives None, and callers use the torch cost."""
+    import mvgnerf.mvs.kernel as km
+    from mvgnerf.mvs.patchmatch import resolve_kernel
+
+    monkeypatch.setattr(km, "_TRIED", False)
+    monkeypatch.setattr(km, "_KERNEL", None)
+    monkeypatch.setenv("MVGNERF_MVS_KERNEL", "torch")
+    assert km.load_kernel() is None
+    assert resolve_kernel("auto", torch.device("cpu")) is None
+    with pytest.raises(RuntimeError, match="could not be built"):
+        resolve_kernel("cpp", torch.device("cpu"))
+    assert resolve_kernel("torch", torch.device("cpu")) is None
