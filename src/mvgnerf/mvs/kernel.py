@@ -4,7 +4,7 @@
 ``reprojection_errors`` those of :func:`~mvgnerf.mvs.geometry.reprojection_error`.
 
 On CPU the vectorised torch cost spends most of its time writing and reading
-``[N, V, S]`` temporaries; this kernel computes each window in registers (about 18x
+``[N, V, S]`` temporaries; this kernel computes each window in registers (6-19x
 faster on 2 cores, see benchmarks/RESULTS.md). It is a torch C++ extension,
 JIT-compiled once with ``torch.utils.cpp_extension.load_inline`` into
 ``$XDG_CACHE_HOME/mvgnerf/torch_extensions`` (``~/.cache/...``), parallel over
