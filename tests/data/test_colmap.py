@@ -50,3 +50,18 @@ def test_model_roundtrip_keeps_cameras_poses_and_tracks(tmp_path, text):
 def test_missing_model_is_a_clear_error(tmp_path):
     with pytest.raises(MvgnerfError, match="holds no COLMAP model"):
         read_model(tmp_path)
+
+
+def test_colmap_dense_pixels_shift_principal_point_and_tracks():
+    from mvgnerf.data.colmap import to_colmap_dense_pixels
+
+    views = make_views()
+    p = np.array([[0.1, -0.2, 0.3]])
+    uv, _ = views[3].project(p)
+    pts = SparsePoints(p, np.zeros((1, 3), np.uint8), [[(3, float(uv[0, 0]), float(uv[0, 1]))]])
+    moved, moved_pts = to_colmap_dense_pixels(views, pts)
+    # COLMAP's dense pixel (col, row) is our (col + 0.5, row + 0.5)
+    uv_moved, _ = moved[3].project(p)
+    assert np.allclose(uv_moved, uv - 0.5)
+    assert np.allclose(moved_pts.tracks[0][0][1:], uv[0] - 0.5)
+    assert np.array_equal(moved[3].camera.dist, views[3].camera.dist)

@@ -131,3 +131,23 @@ def write_model(
             rec.write_text(str(tmp))
         else:
             rec.write_binary(str(tmp))
+
+
+def to_colmap_dense_pixels(
+    views: list[View], points: SparsePoints | None = None
+) -> tuple[list[View], SparsePoints | None]:
+    """Views (and tracks) moved to the pixel convention of COLMAP's dense code.
+
+    COLMAP's PatchMatch and fusion put map pixel ``(row, col)`` at image point
+    ``(col, row)``; mvgnerf puts it at ``(col + 0.5, row + 0.5)``. Moving the principal
+    point by -0.5 px, ``K' = [[1, 0, -0.5], [0, 1, -0.5], [0, 0, 1]] K``, makes COLMAP's
+    ``K' [col, row, 1]`` equal our ``K [col + 0.5, row + 0.5, 1]``; track observations
+    move the same way. This is the one place that converts between the two.
+    """
+    shift = np.array([[1.0, 0.0, -0.5], [0.0, 1.0, -0.5], [0.0, 0.0, 1.0]])
+    moved = [View(v.name, Camera(v.camera.width, v.camera.height, shift @ v.camera.K, v.camera.dist), v.cam_from_world)
+             for v in views]
+    if points is None:
+        return moved, None
+    tracks = [[(i, u - 0.5, w - 0.5) for i, u, w in track] for track in points.tracks]
+    return moved, SparsePoints(points.xyz, points.rgb, tracks)

@@ -66,8 +66,7 @@ import numpy as np
 import tyro
 
 from mvgnerf.data.atomic import atomic_directory
-from mvgnerf.data.camera import Camera, View
-from mvgnerf.data.colmap import SparsePoints, write_model
+from mvgnerf.data.colmap import to_colmap_dense_pixels, write_model
 from mvgnerf.data.workspace import Workspace
 from mvgnerf.errors import MvgnerfError
 
@@ -136,18 +135,6 @@ def _link_or_copy(src: Path, dst: Path) -> None:
         (shutil.copytree if src.is_dir() else shutil.copyfile)(src, dst)
 
 
-def colmap_mvs_model(views: list[View], points: SparsePoints) -> tuple[list[View], SparsePoints]:
-    """Views and points with pixel coordinates moved by -0.5 (module doc, pixel centres).
-
-    ``K' = [[1, 0, -0.5], [0, 1, -0.5], [0, 0, 1]] K`` moves ``cx, cy`` by -0.5 and keeps
-    the focal lengths; track observations move the same way.
-    """
-    shift = np.array([[1.0, 0.0, -0.5], [0.0, 1.0, -0.5], [0.0, 0.0, 1.0]])
-    moved = [View(v.name, Camera(v.camera.width, v.camera.height, shift @ v.camera.K, v.camera.dist), v.cam_from_world) for v in views]
-    tracks = [[(i, u - 0.5, w - 0.5) for i, u, w in track] for track in points.tracks]
-    return moved, SparsePoints(points.xyz, points.rgb, tracks)
-
-
 def stage_fusion_workspace(ws: Workspace, names: list[str], maps: str, stage: Path, move_centers: bool = True) -> None:
     """A COLMAP dense workspace at ``stage`` that fuses exactly ``names`` from ``maps``.
 
@@ -172,7 +159,7 @@ def stage_fusion_workspace(ws: Workspace, names: list[str], maps: str, stage: Pa
     (stage / "stereo" / "normal_maps").mkdir(parents=True)
     _link_or_copy(ws.images_dir, stage / "images")
     if move_centers:
-        write_model(stage / "sparse", *colmap_mvs_model(*ws.model()))
+        write_model(stage / "sparse", *to_colmap_dense_pixels(*ws.model()))
     else:
         _link_or_copy(ws.sparse_dir, stage / "sparse")
     suffix = MAP_SUFFIX[maps]

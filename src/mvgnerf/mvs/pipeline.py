@@ -47,14 +47,14 @@ from tqdm import tqdm
 
 from mvgnerf.data.arrays import read_array, write_array
 from mvgnerf.data.atomic import atomic_path
-from mvgnerf.data.camera import Camera, View
-from mvgnerf.data.colmap import SparsePoints, write_model
+from mvgnerf.data.camera import View
+from mvgnerf.data.colmap import SparsePoints, to_colmap_dense_pixels, write_model
 from mvgnerf.data.images import read_image
 from mvgnerf.data.workspace import Workspace
 from mvgnerf.errors import MvgnerfError
 from mvgnerf.mvs.config import MvsConfig
 from mvgnerf.mvs.inputs import KINDS, depth_path, load_viewset, normal_path, resolve_device
-from mvgnerf.mvs.patchmatch import PatchMatchOptions, patch_match, resolve_kernel
+from mvgnerf.mvs.patchmatch import patch_match, resolve_kernel
 from mvgnerf.mvs.previews import write_preview
 from mvgnerf.mvs.views import SourceChoice, depth_range, observed_points, select_sources, write_stereo_configs
 
@@ -288,12 +288,7 @@ def colmap_dense_view(ws: Workspace) -> Iterator[Path]:
     """A temporary COLMAP dense workspace on ``ws`` in which COLMAP's integer pixel centres
     are ours (see the module docstring): ``images/`` and ``stereo/`` are links to the
     workspace's, ``sparse/`` has every principal point moved by ``-0.5`` px."""
-    views, points = ws.model()
-    shifted = []
-    for v in views:
-        c = v.camera
-        shifted.append(View(v.name, Camera.pinhole(c.width, c.height, c.fx, c.fy, c.cx - 0.5, c.cy - 0.5),
-                            v.cam_from_world))
+    shifted, points = to_colmap_dense_pixels(*ws.model())
     ws.stereo_dir.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=".colmap-dense.", dir=ws.stereo_dir))
     try:
