@@ -11,9 +11,11 @@ Modes (``--mode``):
   for ``--minutes`` each; depth and normal error of the rendered test views against
   the exact ground truth, and PSNR.
 
-Until the MVS stage exists, the priors are **the scene's exact ground-truth maps,
-corrupted by a synthetic error model** (:func:`write_corrupted_gt_priors`); every table
-says so. They are not MVS results.
+Priors (``--priors``): ``mvs`` (default) runs the project's own MVS (builtin PatchMatch,
+default settings) and reprojection confidence on the training views, as ``mvgnerf
+compare`` does. ``corrupted-gt`` instead writes the scene's exact ground-truth maps
+corrupted by a synthetic error model (:func:`write_corrupted_gt_priors`), the stand-in
+used before the MVS stage existed; every table says which priors it used.
 """
 
 from __future__ import annotations
@@ -33,6 +35,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import record, table  # noqa: E402
 
 CLOCK = "process"  # budgets in CPU time of the (single-threaded) training process: the machine is shared
+MVS_LABEL = ("Priors: the project's builtin PatchMatch MVS (default settings) with reprojection confidence, "
+             "on the training views only.")
 PRIOR_LABEL = (
     "**Priors: the synthetic scene's exact GT depth/normal maps CORRUPTED by a synthetic error model "
     "(holes on textureless/shiny/thin objects and at random, 1% depth noise, 8° normal noise, 4% outliers, "
@@ -101,12 +105,28 @@ def write_corrupted_gt_priors(ws_root: Path, seed: int = 0) -> dict:
     return stats
 
 
-def ensure_scene(ws_root: Path, seed: int = 0) -> dict:
+def ensure_scene(ws_root: Path, priors: str, seed: int = 0) -> str:
+    """The object scene in ``ws_root`` with priors in stereo/; returns the label of the priors."""
+    global PRIOR_LABEL
     from mvgnerf.scenes.synthetic import SceneConfig, generate_scene
 
     if not (ws_root / "manifest.json").exists():
         generate_scene(SceneConfig(output=ws_root))
-    return write_corrupted_gt_priors(ws_root, seed)
+    kind_file = ws_root / "stereo" / "priors.txt"
+    if priors == "corrupted-gt":
+        stats = write_corrupted_gt_priors(ws_root, seed)
+        kind_file.write_text("corrupted-gt\n")
+        print(f"priors: kept {stats['kept']} of {stats['pixels']} surface pixels, {stats['outliers']} outliers", flush=True)
+        return PRIOR_LABEL
+    from mvgnerf.confidence import ConfidenceConfig, run_confidence
+    from mvgnerf.mvs import MvsConfig, run_mvs
+
+    if not kind_file.exists() or kind_file.read_text().strip() != "mvs":
+        run_mvs(MvsConfig(workspace=ws_root, overwrite=True))
+        run_confidence(ConfidenceConfig(workspace=ws_root, overwrite=True))
+        kind_file.write_text("mvs\n")
+    PRIOR_LABEL = MVS_LABEL
+    return MVS_LABEL
 
 
 # ------------------------------------------------------------------ metrics
@@ -235,22 +255,33 @@ def mode_throughput(args) -> None:
 
 
 def mode_quality(args) -> None:
-    """One long run; its periodic test PSNR (2 test views at 1/4 resolution) against
-    training time, and the full evaluation at the end."""
+    """One long run (the reference) and one short run, each with its learning-rate
+    schedule over its own budget; periodic test PSNR of the long run (2 test views at
+    1/4 resolution) against training time, and the full evaluation of both at the end."""
     run = f"ttq-{args.minutes:g}min"
     train(args.ws, run, args.minutes, args.threads, eval_every=args.eval_every)
     final = evaluate_run(args.ws, run)
+    short_run = f"ttq-{args.short_minutes:g}min"
+    train(args.ws, short_run, args.short_minutes, args.threads, eval_every=args.eval_every)
+    short = evaluate_run(args.ws, short_run)
     log = [json.loads(line) for line in (args.ws / "nerf" / run / "log.jsonl").read_text().splitlines()]
     evals = [e for e in log if "test_psnr" in e]
     best_end = evals[-1]["test_psnr"]
     rows = [[e["step"], round(e["time"] / 60, 2), round(e["test_psnr"], 2), round(best_end - e["test_psnr"], 2)] for e in evals]
     within = [e for e in evals if best_end - e["test_psnr"] <= 1.0]
     first = f"{within[0]['time'] / 60:.2f} min (step {within[0]['step']})" if within else "never"
-    body = (table(["step", "train min", "test PSNR (2 views, 1/4 res)", "gap to end (dB)"], rows)
-            + f"\n\nmvg-nerf, fast field, object scene 320x240, {args.threads} thread(s), budget {args.minutes:g} min of "
-            f"{CLOCK} time (lr schedule over the budget). Within 1 dB of the end-of-run PSNR first at {first}. "
-            f"Final evaluation on all test views at full resolution: PSNR {final['psnr']:.2f} dB, depth MAE "
-            f"{final['depth_mae']:.4f}, normal error {final['normal_mean_deg']:.1f} deg, {final['steps']} steps. {PRIOR_LABEL}")
+    gap = final["psnr"] - short["psnr"]
+    summary = table(
+        ["run", "train min", "steps", "test PSNR (all test views, full res)", "depth MAE", "normal mean deg"],
+        [[name, round(r["train_minutes"], 2), r["steps"], round(r["psnr"], 2), round(r["depth_mae"], 4),
+          round(r["normal_mean_deg"], 1)] for name, r in ((run, final), (short_run, short))],
+    )
+    body = (summary + f"\n\nThe {args.short_minutes:g}-min run is {gap:.2f} dB below the {args.minutes:g}-min reference "
+            f"(target: within 1 dB: {'met' if gap <= 1.0 else 'MISSED'}).\n\nPeriodic evaluation of the reference run:\n\n"
+            + table(["step", "train min", "test PSNR (2 views, 1/4 res)", "gap to end (dB)"], rows)
+            + f"\n\nmvg-nerf, fast field, object scene 320x240, {args.threads} thread(s), budgets in {CLOCK} time "
+            f"(lr schedule over each budget). The reference run is within 1 dB of its end-of-run PSNR (2 views, 1/4 res) "
+            f"first at {first}. {PRIOR_LABEL}")
     record("NeRF time to quality", body)
 
 
@@ -273,7 +304,8 @@ def mode_geometry(args) -> None:
             f"(160x120; GT depth/normals at the nearest full-res pixel, half a full-res pixel off the low-res centre; "
             f"depth normalised by opacity). "
             f"{PRIOR_LABEL}")
-    record("NeRF geometry supervision (corrupted GT priors, not MVS)", body)
+    title = "MVS priors" if PRIOR_LABEL == MVS_LABEL else "corrupted GT priors, not MVS"
+    record(f"NeRF geometry supervision ({title})", body)
     (args.ws / "geometry_results.json").write_text(json.dumps(results, indent=2))
 
 
@@ -290,12 +322,13 @@ def main() -> None:
     p.add_argument("--warmup", type=int, default=150)
     p.add_argument("--steps", type=int, default=15)
     p.add_argument("--eval-every", type=int, default=150)
+    p.add_argument("--priors", choices=["mvs", "corrupted-gt"], default="mvs",
+                   help="depth/normal/confidence priors of the geometric methods")
     args = p.parse_args()
     if args.mode == "_child":
         print(json.dumps(throughput_child(args.ws, args.field, "mvg-nerf", args.warmup, args.steps, args.threads_list)))
         return
-    stats = ensure_scene(args.ws)
-    print(f"priors: kept {stats['kept']} of {stats['pixels']} surface pixels, {stats['outliers']} outliers", flush=True)
+    ensure_scene(args.ws, args.priors)
     {"throughput": mode_throughput, "quality": mode_quality, "geometry": mode_geometry}[args.mode](args)
 
 

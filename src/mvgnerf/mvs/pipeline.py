@@ -55,7 +55,7 @@ from mvgnerf.errors import MvgnerfError
 from mvgnerf.mvs.config import MvsConfig
 from mvgnerf.mvs.inputs import KINDS, depth_path, load_viewset, normal_path, resolve_device
 from mvgnerf.mvs.patchmatch import patch_match, resolve_kernel
-from mvgnerf.mvs.previews import write_preview
+from mvgnerf.data.preview import write_preview
 from mvgnerf.mvs.views import SourceChoice, depth_range, observed_points, select_sources, write_stereo_configs
 
 SFM_HINT = "run `mvgnerf sfm PHOTOS -o WS` (or `mvgnerf scene -o WS`) first"

@@ -1,8 +1,9 @@
-"""Preview figures: image | depth | normal side by side, as one PNG per image.
+"""Colour panels of depth, normal and confidence maps, and figures made of them.
 
-Panels are float RGB ``[H, W, 3]`` in ``[0, 1]``; more panels (the confidence map of
-``mvgnerf confidence``) are appended with :func:`compose` by the stage that makes them.
-Pixels without an estimate are black in every map panel.
+Shared by every stage that writes a picture (``mvgnerf mvs --previews``, ``mvgnerf
+confidence --previews``, the comparison report), so one map looks the same everywhere.
+Panels are float RGB ``[H, W, 3]`` in ``[0, 1]``. Pixels without an estimate (depth 0,
+normal of zero length) are black in every map panel.
 """
 
 from __future__ import annotations
@@ -42,6 +43,12 @@ def normal_panel(normal: np.ndarray) -> np.ndarray:
     valid = np.linalg.norm(normal, axis=-1) > 0
     out = (normal * np.array([1.0, -1.0, -1.0]) + 1.0) / 2.0
     return np.where(valid[..., None], out, 0.0)
+
+
+def confidence_panel(confidence: np.ndarray) -> np.ndarray:
+    """Confidence in ``[0, 1]`` as grey levels (white = confident, black = c 0 or no estimate)."""
+    c = np.clip(np.nan_to_num(np.asarray(confidence, dtype=np.float64)), 0.0, 1.0)
+    return np.repeat(c[..., None], 3, axis=-1)
 
 
 def compose(panels: list[np.ndarray], gap: int = 4) -> np.ndarray:
