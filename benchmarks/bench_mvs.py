@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/bench_mvs.py                 # 320x240 scene, 4/6/8 sources, 800x600 memory
     .venv/bin/python benchmarks/bench_mvs.py --quick         # 8 views, no 800x600 run (a smoke test)
+    .venv/bin/python benchmarks/bench_mvs.py --only-dtu --dtu ../shared/data/dtu_scan24   # real photos
 
 Accuracy (see :mod:`mvgnerf.mvs.metrics`) is over every training image of the 30-view
 ``object`` scene at 320x240: textured pixels (objects not tagged textureless/shiny, the
@@ -11,6 +12,10 @@ time, with the machine load before and after (the machine may be shared). Memory
 the peak resident set (``ru_maxrss``) of a fresh process that runs both passes for one
 800x600 reference image. Each measurement runs in its own subprocess. Results are
 printed as tables and appended to ``benchmarks/RESULTS.md`` (via ``benchmarks/common.py``).
+
+``--dtu`` adds real photos, DTU scan 24 from ``../shared/data`` with its calibrated
+cameras, checked against its foreground masks (see :func:`dtu_worker`). The confidence
+previews it writes stay in the work folder: they are derived from DTU's photos.
 """
 
 from __future__ import annotations
@@ -133,13 +138,58 @@ def memory_worker(src: str, num_src: int) -> dict:
             "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
 
 
-def dtu_worker(data: str, dst: str, max_image_size: int, options: str) -> dict:
-    """Real photos: DTU scan 24 with its calibrated poses (``mvgnerf sfm --poses known``, which
-    triangulates sparse points), then ``mvgnerf mvs``. DTU's laser scan is not in the data,
-    so the check is the share of the object (its masks) that gets a depth, and fusion."""
+def dtu_mask(data: str, name: str, shape: tuple[int, int] | None = None):
+    """DTU's foreground mask of image ``name`` (000010.png -> mask/010.png) as bool; ``shape``
+    (H, W) box-averages it down first (each 400x300 pixel is a 2x2 block of the 800x600 mask)."""
     import numpy as np
     from PIL import Image
 
+    with Image.open(Path(data) / "mask" / f"{int(Path(name).stem):03d}.png") as im:
+        im = im.convert("L")
+        if shape is not None and im.size != (shape[1], shape[0]):
+            im = im.resize((shape[1], shape[0]), Image.BOX)
+        return np.asarray(im) > 127
+
+
+def mask_agreement(xyz, views, masks) -> dict:
+    """For each point, the views whose image it projects into, and how many of those have
+    it inside their mask. Each view is projected at its mask's size (``K`` scaled,
+    corner-origin pixels: the pixel holding ``(u, v)`` is ``(floor v, floor u)``)."""
+    import numpy as np
+    import torch
+
+    from mvgnerf.data.camera import project_points
+
+    seen = np.zeros(len(xyz), np.int64)
+    inside = np.zeros(len(xyz), np.int64)
+    pts = torch.from_numpy(np.asarray(xyz, np.float64))
+    for v in views:
+        m = masks[v.name]
+        H, W = m.shape
+        K = np.diag([W / v.camera.width, H / v.camera.height, 1.0]) @ v.camera.K
+        uv, z = project_points(pts, torch.from_numpy(K), torch.from_numpy(v.cam_from_world))
+        uv, z = uv.numpy(), z.numpy()
+        ok = (z > 0) & np.all(np.isfinite(uv), axis=1)
+        col = np.floor(np.where(ok, uv[:, 0], -1)).astype(np.int64)
+        row = np.floor(np.where(ok, uv[:, 1], -1)).astype(np.int64)
+        ok &= (col >= 0) & (col < W) & (row >= 0) & (row < H)
+        seen += ok
+        inside[ok] += m[row[ok], col[ok]]
+    vis = seen > 0
+    return {"points_seen": int(vis.sum()), "mean_fraction_in_masks": float(np.mean(inside[vis] / seen[vis])),
+            "in_all_masks": float(np.mean(inside[vis] == seen[vis])), "mean_views": float(seen[vis].mean())}
+
+
+def dtu_worker(data: str, dst: str, max_image_size: int, options: str, reuse: str = "0") -> dict:
+    """Real photos: DTU scan 24 with its calibrated poses (``mvgnerf sfm --poses known``, which
+    triangulates sparse points), then ``mvgnerf mvs``, fusion and ``mvgnerf confidence
+    --previews``. DTU's laser scan is not in the data, so the checks are against its
+    foreground masks: the share of the object that gets a depth, the share of the
+    background that does, and whether fused points fall inside the masks of the views
+    that see them (all views, and the held-out test views alone)."""
+    import numpy as np
+
+    from mvgnerf.confidence import ConfidenceConfig, compute_confidence, read_confidence
     from mvgnerf.data.arrays import read_array
     from mvgnerf.data.ply import read_point_ply
     from mvgnerf.data.workspace import Workspace
@@ -151,28 +201,88 @@ def dtu_worker(data: str, dst: str, max_image_size: int, options: str) -> dict:
     if not (root / "manifest.json").exists():
         run_sfm(SfmConfig(images=Path(data), output=root, poses="known", max_image_size=max_image_size,
                           overwrite=True))
-    shutil.rmtree(root / "stereo", ignore_errors=True)
     opts = json.loads(options)
-    load_before = load()
-    t0, c0 = time.perf_counter(), time.process_time()
-    run_mvs(MvsConfig(workspace=root, **opts))
-    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     ws = Workspace(root)
-    names = sorted(ws.stage("mvs")["per_image"])
-    inside, outside = [], []
+    train = ws.split().train
+    entry = ws.stage("mvs")
+
+    def settings(config: dict) -> dict:  # what changes the maps
+        return {k: v for k, v in config.items() if k not in ("workspace", "overwrite", "previews", "fuse")}
+
+    reused = (reuse == "1" and entry is not None
+              and settings(entry["config"]) == settings(MvsConfig(workspace=root, **opts).to_dict())
+              and all(depth_path(ws, n, "geometric").exists() for n in train))
+    if reused:  # timings are those of the run that wrote the maps
+        per = entry["per_image"]
+        wall = entry["seconds"]
+        cpu = sum(p[k]["cpu_seconds"] for p in per.values() for k in ("photometric", "geometric") if k in p)
+        load_before = load_after = f"maps reused from the run of {entry['finished'][:16]}"
+    else:
+        shutil.rmtree(root / "stereo", ignore_errors=True)
+        load_before = load()
+        t0, c0 = time.perf_counter(), time.process_time()
+        run_mvs(MvsConfig(workspace=root, **opts))
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+        load_after = load()
+        entry = ws.stage("mvs")
+    names = sorted(entry["per_image"])
+
+    # completeness inside the masks, and depth on the background
+    per_image = {}
     for n in names:
-        d = read_array(depth_path(ws, n, "geometric"))
-        with Image.open(Path(data) / "mask" / f"{int(Path(n).stem):03d}.png") as im:  # 000010.png -> 010.png
-            mask = np.asarray(im.convert("L").resize((d.shape[1], d.shape[0]), Image.NEAREST)) > 127
-        inside.append((d[mask] > 0).mean())
-        outside.append((d[~mask] > 0).mean())
+        has = read_array(depth_path(ws, n, "geometric")) > 0
+        m = dtu_mask(data, n, has.shape)
+        per_image[n] = {"mask_px": int(m.sum()), "mask_with_depth": int(has[m].sum()),
+                        "bg_px": int((~m).sum()), "bg_with_depth": int(has[~m].sum())}
+    inside = np.array([p["mask_with_depth"] / p["mask_px"] for p in per_image.values()])
+    outside = np.array([p["bg_with_depth"] / p["bg_px"] for p in per_image.values()])
+    tot = {k: sum(p[k] for p in per_image.values()) for k in ("mask_px", "mask_with_depth", "bg_px", "bg_with_depth")}
+    worst = sorted(per_image, key=lambda n: per_image[n]["mask_with_depth"] / per_image[n]["mask_px"])[:3]
+
+    # fused points against the masks of the views that see them
+    t0 = time.perf_counter()
     ply = fuse(ws)
-    n_fused = len(read_point_ply(ply)["x"])
-    size = ws.views()[0].camera
+    fusion_s = time.perf_counter() - t0
+    pts = read_point_ply(ply)
+    xyz = np.stack([pts["x"], pts["y"], pts["z"]], 1)
+    views = ws.views()
+    masks = {v.name: dtu_mask(data, v.name) for v in views}  # full size: no resampling of the masks
+    test = set(ws.split().test)
+    agree_all = mask_agreement(xyz, views, masks)
+    agree_test = mask_agreement(xyz, [v for v in views if v.name in test], masks)
+
+    # confidence maps and the four-panel previews; mean confidence on and off the object
+    t0 = time.perf_counter()
+    conf = compute_confidence(ConfidenceConfig(workspace=root, previews=True, overwrite=True, device="cpu"))
+    conf_s = time.perf_counter() - t0
+    c_in, c_out, n_in, n_out = 0.0, 0.0, 0, 0
+    for n in names:
+        c = read_confidence(ws, n)
+        has = read_array(depth_path(ws, n, "geometric")) > 0
+        m = dtu_mask(data, n, has.shape)
+        c_in, n_in = c_in + float(c[m & has].sum()), n_in + int((m & has).sum())
+        c_out, n_out = c_out + float(c[~m & has].sum()), n_out + int((~m & has).sum())
+    previews = sorted((ws.stereo_dir / "previews").glob("*.png"))
+
+    size = views[0].camera
     return {"images": len(names), "size": f"{size.width}x{size.height}", "s_per_image": wall / len(names),
-            "cpu_s_per_image": cpu / len(names), "load_before": load_before, "load_after": load(),
-            "object_with_depth": float(np.mean(inside)), "outside_mask_with_depth": float(np.mean(outside)),
-            "fused_points": n_fused, "options": opts}
+            "cpu_s_per_image": cpu / len(names), "load_before": load_before, "load_after": load_after,
+            "reused_maps": reused,
+            "object_with_depth": tot["mask_with_depth"] / tot["mask_px"],
+            "object_with_depth_per_image": {"mean": float(inside.mean()), "min": float(inside.min()),
+                                            "median": float(np.median(inside)), "max": float(inside.max()),
+                                            "worst": {n: per_image[n]["mask_with_depth"] / per_image[n]["mask_px"]
+                                                      for n in worst}},
+            "outside_mask_with_depth": tot["bg_with_depth"] / tot["bg_px"],
+            "outside_mask_with_depth_per_image": {"mean": float(outside.mean()), "min": float(outside.min()),
+                                                  "max": float(outside.max())},
+            "fused_points": len(xyz), "fusion_s": fusion_s, "views": len(views), "test_views": len(test),
+            "fused_in_masks": agree_all, "fused_in_test_masks": agree_test,
+            "confidence": {"e_bar": conf["e_bar"], "mean": conf["stats"]["mean_confidence"],
+                           "mean_on_object": c_in / max(n_in, 1), "mean_on_background": c_out / max(n_out, 1),
+                           "seconds": conf_s},
+            "previews": {"count": len(previews), "folder": str(ws.stereo_dir / "previews")},
+            "options": opts}
 
 
 def kernel_worker() -> dict:
@@ -247,6 +357,39 @@ def _accuracy_lines(runs: list[dict]) -> list[str]:
     return lines
 
 
+def _dtu_lines(d: dict) -> str:
+    pi, fa, ft, c = d["object_with_depth_per_image"], d["fused_in_masks"], d["fused_in_test_masks"], d["confidence"]
+    timing = (f"| {d['s_per_image']:.1f} | {d['cpu_s_per_image']:.1f} | {d['load_before']} |" if d["reused_maps"] else
+              f"| {d['s_per_image']:.1f} | {d['cpu_s_per_image']:.1f} | {d['load_before']} / {d['load_after']} |")
+    lines = [
+        "Real photos, DTU scan 24 (calibrated poses; no laser scan in the data, so no depth error; "
+        "checks against DTU's foreground masks):", "",
+        "| images | size | mask pixels with depth | background pixels with depth | fused points "
+        "| s / image (wall) | CPU s / image | load before / after |", "|---|---|---|---|---|---|---|---|",
+        f"| {d['images']} | {d['size']} | {d['object_with_depth']:.3f} | {d['outside_mask_with_depth']:.3f} "
+        f"| {d['fused_points']} {timing}", "",
+        f"Completeness inside the masks per image: mean {pi['mean']:.3f}, median {pi['median']:.3f}, "
+        f"min {pi['min']:.3f}, max {pi['max']:.3f}; lowest: "
+        + ", ".join(f"{n} {v:.3f}" for n, v in pi["worst"].items())
+        + f". Background with depth per image: mean {d['outside_mask_with_depth_per_image']['mean']:.3f}, "
+        f"max {d['outside_mask_with_depth_per_image']['max']:.3f}.", "",
+        "Fused points (pycolmap.stereo_fusion of the geometric maps, "
+        f"{d['fusion_s']:.0f} s) projected into the views whose image they fall in:", "",
+        "| views | points seen | mean views per point | mean fraction inside those masks | inside all of them |",
+        "|---|---|---|---|---|",
+        f"| all {d['views']} | {fa['points_seen']} | {fa['mean_views']:.1f} | {fa['mean_fraction_in_masks']:.3f} "
+        f"| {fa['in_all_masks']:.3f} |",
+        f"| the {d['test_views']} held-out test views (never used by MVS) | {ft['points_seen']} "
+        f"| {ft['mean_views']:.1f} "
+        f"| {ft['mean_fraction_in_masks']:.3f} | {ft['in_all_masks']:.3f} |", "",
+        f"Confidence (`mvgnerf confidence --previews`, {c['seconds']:.0f} s): ē = {c['e_bar']:.3g} px², mean c "
+        f"{c['mean']:.3f} over pixels with depth, {c['mean_on_object']:.3f} inside the masks and "
+        f"{c['mean_on_background']:.3f} on the background. {d['previews']['count']} previews (image | depth | "
+        "normal | confidence) in the workspace's stereo/previews/ (derived from DTU photos, so not in the repository).",
+    ]
+    return "\n".join(lines)
+
+
 def report(runs: list[dict], memory: list[dict], kernel: dict, dtu: dict | None = None) -> str:
     lines = [f"Cost kernel, half a 320x240 image x 4 sources x 36 samples ({kernel['threads']} threads, load "
              f"{kernel['load']}): torch {fmt(kernel['torch_s'])} s"
@@ -261,12 +404,7 @@ def report(runs: list[dict], memory: list[dict], kernel: dict, dtu: dict | None 
             lines.append(f"| {m['size']} | {m['num_src']} | {m['peak_rss_mib']:.0f} | {m['photometric_s']:.1f} "
                          f"| {m['geometric_s']:.1f} | {m['load']} |")
     if dtu is not None:
-        lines += ["", "Real photos, DTU scan 24 (calibrated poses; no laser scan in the data, so no depth error):", ""]
-        lines += ["| images | size | object pixels with depth | outside the mask with depth | fused points "
-                  "| s / image (wall) | CPU s / image | load before / after |", "|---|---|---|---|---|---|---|---|"]
-        lines.append(f"| {dtu['images']} | {dtu['size']} | {dtu['object_with_depth']:.3f} "
-                     f"| {dtu['outside_mask_with_depth']:.3f} | {dtu['fused_points']} | {dtu['s_per_image']:.1f} "
-                     f"| {dtu['cpu_s_per_image']:.1f} | {dtu['load_before']} / {dtu['load_after']} |")
+        lines += ([] if lines[-1] == "" else [""]) + [_dtu_lines(dtu)]
     if runs:
         lines += ["", "Targets: " + ", ".join(f"{k} {v}" for k, v in TARGETS.items()), ""]
     return "\n".join(lines)
@@ -280,7 +418,7 @@ def main() -> None:
         print(json.dumps(memory_worker(sys.argv[2], int(sys.argv[3]))))
         return
     if len(sys.argv) > 1 and sys.argv[1] == "--dtu-worker":
-        print(json.dumps(dtu_worker(sys.argv[2], sys.argv[3], int(sys.argv[4]), sys.argv[5])))
+        print(json.dumps(dtu_worker(sys.argv[2], sys.argv[3], int(sys.argv[4]), sys.argv[5], sys.argv[6])))
         return
     if len(sys.argv) > 1 and sys.argv[1] == "--kernel-worker":
         print(json.dumps(kernel_worker()))
@@ -297,6 +435,9 @@ def main() -> None:
                     help="also run real photos: DTU scan 24 (e.g. ../shared/data/dtu_scan24), downscaled")
     ap.add_argument("--dtu-size", type=int, default=400, help="longest image side for --dtu")
     ap.add_argument("--only-dtu", action="store_true", help="run --dtu only")
+    ap.add_argument("--dtu-reuse", action="store_true",
+                    help="keep the DTU workspace's MVS maps when they were made with the same options "
+                         "(timings are then those of that run)")
     args = ap.parse_args()
     sys.path.insert(0, str(REPO / "src"))
     args.workdir.mkdir(parents=True, exist_ok=True)
@@ -320,7 +461,7 @@ def main() -> None:
     if args.dtu is not None:
         print("DTU scan 24 ...", flush=True)
         dtu = worker(["--dtu-worker", str(args.dtu), str(args.workdir / f"dtu_{args.dtu_size}"), str(args.dtu_size),
-                      args.options])
+                      args.options, "1" if args.dtu_reuse else "0"])
     body = (f"{platform.platform()}, {os.cpu_count()} CPUs (os.cpu_count()); the machine is shared, so the "
             "load averages (1, 5, 15 min) are given per measurement.\n\n" + report(runs, memory, kernel, dtu))
     if args.no_append:
@@ -329,7 +470,7 @@ def main() -> None:
         sys.path.insert(0, str(REPO / "benchmarks"))
         from common import record
 
-        record("MVS stage (builtin PatchMatch)", body)
+        record("MVS on real photos (DTU scan 24)" if args.only_dtu else "MVS stage (builtin PatchMatch)", body)
 
 
 if __name__ == "__main__":

@@ -43,6 +43,10 @@ with its extension, e.g. ``view_000.png.bin``) and same size as its depth map.
     and marking pixels within ``--binary-radius`` px whose depth agrees within
     ``--binary-depth-tol`` (see :mod:`mvgnerf.confidence.binary`).
 
+``--previews`` writes ``stereo/previews/NAME.png`` per confidence map: image | depth |
+normal | confidence (the paper's Fig. 5), at the depth map's size; it replaces the
+three-panel preview of ``mvgnerf mvs --previews`` of the same name.
+
 The manifest's ``confidence`` entry records ``ē`` (px², ``e_bar``; ``e_bar_used`` after
 the floor), counts and the mean confidence, overall and per image. Read a map with
 :func:`read_confidence`.
@@ -61,6 +65,7 @@ from typing import Annotated, Literal
 import numpy as np
 import torch
 import tyro
+from PIL import Image
 from tqdm import tqdm
 
 from mvgnerf.data.device import resolve_device as _resolve_device
@@ -70,11 +75,14 @@ from mvgnerf.confidence.reprojection import confidence_from_error, pixel_errors
 from mvgnerf.data.arrays import read_array, write_array
 from mvgnerf.data.atomic import atomic_directory
 from mvgnerf.data.camera import View, compose_rigid, invert_rigid
+from mvgnerf.data.images import read_image
+from mvgnerf.data.preview import confidence_panel, write_preview
 from mvgnerf.data.workspace import Workspace
 from mvgnerf.errors import MvgnerfError
 
 STAGE = "confidence"
 CONFIDENCE_DIR = "confidence_maps"
+PREVIEW_DIR = "previews"
 
 
 @dataclass
@@ -99,6 +107,8 @@ class ConfidenceConfig:
     """--mode binary: a pixel agrees with a fused point when their z-depths differ by at most this fraction of the pixel's depth (COLMAP fusion's max_depth_error)."""
     binary_radius: int = 1
     """--mode binary: pixels up to this many pixels (Chebyshev) from a fused point's projection can be marked (1 = a 3x3 block)."""
+    previews: bool = False
+    """Write stereo/previews/NAME.png per image: image | depth | normal | confidence (Fig. 5 of the paper)."""
     overwrite: bool = False
     """Replace existing stereo/confidence_maps/ (only once the new maps are complete)."""
     device: str = "auto"
@@ -303,6 +313,35 @@ def _binary_maps(config, ws, views, paths, refs, out_tmp: Path, device):
     return {"e_bar": None, "e_bar_used": None, "stats": stats, "per_image": per_image}
 
 
+def _check_preview_images(ws: Workspace, refs: list[str]) -> None:
+    """Fail before the (long) computation rather than after it."""
+    missing = [n for n in refs if not (ws.images_dir / n).exists()]
+    if missing:
+        raise MvgnerfError(
+            f"--previews needs the images, but {len(missing)} are missing from {ws.images_dir}, e.g. {missing[0]}",
+            hint="restore the workspace's images/ or run without --previews",
+        )
+
+
+def _write_previews(ws: Workspace, refs: list[str], paths: dict[str, Path], kind: str) -> Path:
+    """image | depth | normal | confidence for every confidence map, one image at a time."""
+    out = ws.stereo_dir / PREVIEW_DIR
+    for name in tqdm(refs, desc="previews", unit="image"):
+        depth = read_array(paths[name])
+        depth = np.where(np.isfinite(depth), depth, 0.0)
+        h, w = depth.shape
+        normal_file = ws.stereo_dir / "normal_maps" / f"{name}.{kind}.bin"
+        normal = read_array(normal_file) if normal_file.exists() else None
+        if normal is None or normal.shape != (h, w, 3):
+            normal = np.zeros((h, w, 3), dtype=np.float32)  # black panel: no normals to show
+        rgb = read_image(ws.images_dir / name)
+        if rgb.shape[:2] != (h, w):  # PatchMatch ran at a reduced max_image_size
+            im = Image.fromarray(np.round(rgb * 255).astype(np.uint8)).resize((w, h), Image.BILINEAR)
+            rgb = np.asarray(im, dtype=np.float32) / 255.0
+        write_preview(out / f"{name}.png", rgb, depth, normal, extra=[confidence_panel(read_confidence(ws, name))])
+    return out
+
+
 def _totals(per_image: dict[str, dict], sum_c: float) -> dict:
     with_depth = sum(p["pixels_with_depth"] for p in per_image.values())
     valid = sum(p["pixels_valid"] for p in per_image.values())
@@ -327,6 +366,8 @@ def compute_confidence(config: ConfidenceConfig) -> dict:
     _check_output(config, out_dir)
     for name in skipped:
         print(f"warning: training image {name} has no {kind} depth map; it gets no confidence map", file=sys.stderr)
+    if config.previews:
+        _check_preview_images(ws, refs)
 
     with torch.no_grad(), atomic_directory(out_dir) as out_tmp:
         if config.mode == "reprojection":
@@ -338,6 +379,10 @@ def compute_confidence(config: ConfidenceConfig) -> dict:
             result = _binary_maps(config, ws, views, paths, refs, out_tmp, device)
         else:
             raise MvgnerfError(f"--mode must be reprojection or binary, got {config.mode!r}")
+    outputs = {"confidence_maps": f"stereo/{CONFIDENCE_DIR}"}
+    if config.previews:
+        _write_previews(ws, refs, paths, kind)
+        outputs["previews"] = f"stereo/{PREVIEW_DIR}"
 
     config_dict = {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(config).items()}
     extra = {
@@ -353,11 +398,11 @@ def compute_confidence(config: ConfidenceConfig) -> dict:
     ws.record_stage(
         STAGE,
         config_dict,
-        outputs={"confidence_maps": f"stereo/{CONFIDENCE_DIR}"},
+        outputs=outputs,
         seconds=time.perf_counter() - start,
         **extra,
     )
-    return extra
+    return {**extra, "outputs": outputs}
 
 
 def run_confidence(config: ConfidenceConfig) -> int:
@@ -373,4 +418,6 @@ def run_confidence(config: ConfidenceConfig) -> int:
     else:
         line += f", {stats['fused_points']} fused points"
     print(line)
+    if config.previews:
+        print(f"wrote {stats['images']} previews (image | depth | normal | confidence) to {out.parent / PREVIEW_DIR}")
     return 0
