@@ -7,7 +7,7 @@ import pytest
 
 from mvgnerf.cli import COMMANDS, main
 
-STAGES = ["scene", "sfm", "mvs", "confidence", "train", "render", "mesh", "baseline", "eval", "run", "demo"]
+STAGES = ["scene", "sfm", "mvs", "confidence", "train", "render", "mesh", "baseline", "eval", "compare", "run", "demo"]
 
 
 def mvgnerf(*args, cwd=None):
@@ -43,13 +43,18 @@ def test_every_subcommand_has_help(name, capsys):
         assert code == 0 and f"mvgnerf {name} {sub}" in out.out and cmd.summary.split()[0] in out.out
 
 
-def test_unbuilt_stage_says_so_and_fails():
-    unbuilt = [n for n, c in COMMANDS.items() if c.target is None and not c.subcommands]
-    if not unbuilt:
-        pytest.skip("every stage is built")
-    out = mvgnerf(unbuilt[0], "ws")
-    assert out.returncode == 3
-    assert "not built yet" in out.stderr
+def test_unbuilt_command_says_so_and_fails(capsys):
+    from mvgnerf.cli import EXIT_NOT_BUILT, Command, run_command
+
+    registry = {"later": Command("Something planned.", None, "It will do a thing.")}
+    assert run_command("later", ["ws"], commands=registry) == EXIT_NOT_BUILT
+    assert "not built yet" in capsys.readouterr().err
+    assert run_command("later", ["--help"], commands=registry) == 0
+    assert "It will do a thing." in capsys.readouterr().out
+
+
+def test_every_registered_command_is_built():
+    assert all(c.target is not None or c.subcommands for c in COMMANDS.values())
 
 
 def test_user_errors_print_message_and_hint_without_traceback(tmp_path):

@@ -68,11 +68,7 @@ COMMANDS: dict[str, Command] = {
                 "Camera poses against a reference, after a Sim(3) alignment.",
                 "mvgnerf.eval.poses:EvalPosesConfig:run_eval_poses",
             ),
-            "render": Command(
-        "Render test views or a camera path from a trained NeRF: rgb, depth and normal.",
-        "mvgnerf.nerf:RenderConfig:run_render",
-    ),
-    "mesh": Command(
+            "mesh": Command(
                 "A mesh against ground-truth points or a mesh (Chamfer, accuracy, completeness, F-score).",
                 "mvgnerf.eval.geometry:EvalMeshConfig:run_eval_mesh",
             ),
@@ -82,13 +78,16 @@ COMMANDS: dict[str, Command] = {
             ),
         },
     ),
+    "compare": Command(
+        "The paper's Table 1 on a workspace: nerf, nerf-depth, mvg-nerf and COLMAP+Poisson, figures, HTML report.",
+        "mvgnerf.pipeline:CompareConfig:run_compare",
+    ),
     "run": Command(
-        "Run every stage on a folder of photos.",
-        None,
-        "Runs sfm, mvs, confidence, train and mesh in order on your photos.",
+        "Photos to a mesh: sfm, mvs, confidence, train, render and mesh in order (resumable).",
+        "mvgnerf.pipeline:RunConfig:run_all",
     ),
     "demo": Command(
-        "Generate the built-in scene and run every stage that is built on it.",
+        "Generate the built-in scene and run the whole comparison on it, with its HTML report.",
         "mvgnerf.pipeline:DemoConfig:run_demo",
     ),
 }

@@ -1,49 +1,523 @@
-"""Orchestration: ``demo`` (and later ``run`` and ``compare``) chain the stages.
+"""Orchestration: ``compare`` and ``demo`` chain the stages.
 
 This is the only module that calls more than one stage; stages never import each
 other, they talk through the workspace.
 
-The demo renders the built-in scene, then:
+``compare`` is the paper's experiment on one workspace: it makes the MVS priors when
+they are missing (MVS with its defaults, reprojection confidence), trains ``nerf``,
+``nerf-depth`` and ``mvg-nerf`` with the same field, budget and seed, renders their
+test views, meshes each one, runs COLMAP fusion + Poisson on the same MVS maps, and
+evaluates everything on the held-out split. It writes ``WS/compare/``::
 
-* runs SfM on its photos alone (``OUTPUT/sfm``) and measures the poses against the
-  exact cameras;
-* runs MVS, confidence, NeRF training and meshing on the scene workspace itself, whose
-  cameras are exact, so depth, normals and meshes compare with the ground truth in one
-  frame without an alignment step.
+    results.json          every number, per method, with the settings and timings
+    table.md, table.csv   Table 1
+    methods/NAME.json     one method's results (a rerun reuses them; --overwrite redoes)
+    meshes/NAME.ply       the NeRF variants' meshes (world units)
+    baseline/             COLMAP fusion + Poisson: fused.ply and mesh.ply
+    figures/*.png         test renders, priors with confidence, meshes from one camera
+    report.html           one self-contained page: table, figures, 3-D mesh viewer
+
+Geometry is scored against ``--gt`` (default ``WS/gt/points.ply``, written by ``mvgnerf
+scene``) inside the workspace's scene box; without ground truth the geometric columns
+are empty. Each NeRF is meshed at its own ``--threshold`` (default ``auto``: the
+density where its camera rays become half opaque, see ``mvgnerf mesh --help``), so each
+mesh is the surface that method renders.
+
+The demo renders the built-in scene and runs ``compare`` on it. Its scene workspace has
+exact cameras, so depth, normals and meshes compare with the ground truth in one frame
+without an alignment step; ``--sfm`` also runs SfM on the photos alone and measures the
+poses against the exact cameras.
 """
 
 from __future__ import annotations
 
 import json
+import platform
+import shutil
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Annotated, Literal
 
+import numpy as np
 import tyro
 
+from mvgnerf.data.atomic import atomic_write_text
+from mvgnerf.data.workspace import Workspace
 from mvgnerf.errors import MvgnerfError
 from mvgnerf.scenes.synthetic import SceneConfig, generate_scene
+
+NerfMethod = Literal["nerf", "nerf-depth", "mvg-nerf", "mvg-nerf-noconf", "mvg-nerf-binary"]
+LABELS = {
+    "nerf": "NeRF (rgb only)",
+    "nerf-depth": "NeRF + depth",
+    "mvg-nerf": "MVG-NeRF",
+    "mvg-nerf-noconf": "MVG-NeRF, c = 1",
+    "mvg-nerf-binary": "MVG-NeRF, binary c",
+    "colmap-poisson": "COLMAP fusion + Poisson",
+}
+
+
+@dataclass
+class CompareConfig:
+    """Table 1 of the paper on one workspace: nerf, nerf-depth, mvg-nerf and COLMAP fusion + Poisson, with figures and an HTML report."""
+
+    workspace: tyro.conf.Positional[Annotated[Path, tyro.conf.arg(metavar="WORKSPACE")]]
+    """Workspace with images, poses and a split (from `mvgnerf scene` or `mvgnerf sfm`); MVS priors are made if missing."""
+    methods: tuple[NerfMethod, ...] = ("nerf", "nerf-depth", "mvg-nerf")
+    """NeRF variants to train, in table order (ablations: mvg-nerf-noconf, mvg-nerf-binary)."""
+    baseline: bool = True
+    """Also run COLMAP stereo fusion + Poisson meshing on the same MVS maps (the paper's COLMAP row)."""
+    field: Literal["fast", "vanilla"] = "fast"
+    """Radiance field of every NeRF variant (see `mvgnerf train --help`)."""
+    train_minutes: float = 2.5
+    """Training budget of each NeRF variant, in minutes of --clock time (the lr schedule follows it)."""
+    steps: int = 1_000_000
+    """Upper bound on the optimisation steps of each variant (the budget usually ends training first)."""
+    clock: Literal["wall", "process"] = "wall"
+    """Clock of --train-minutes: wall time, or this process's CPU time (fairer on a shared machine)."""
+    target_samples: int = 131072
+    """Fast field: field samples per training step (the ray batch adapts to it; see `mvgnerf train --help`)."""
+    mesh_resolution: int = 256
+    """Marching-cubes grid along the longest side of the scene box (paper: 256)."""
+    threshold: float | Literal["auto"] = "auto"
+    """Density level of the meshes: a number (the paper's 50, in mvgnerf's NeRF units) or auto per method."""
+    gt: Path | None = None
+    """Ground-truth points or mesh in world units (default: WORKSPACE/gt/points.ply if present)."""
+    fscore_tau: float | None = None
+    """Distance of precision / recall / F-score in world units (default: 1% of the scene box's largest side)."""
+    figure_views: int = 2
+    """Test views shown in the render figure (and training views in the priors figure)."""
+    lpips: bool = True
+    """Compute LPIPS (AlexNet) when its weights load; otherwise it is reported as unavailable."""
+    output: Path | None = None
+    """Folder of the results (default: WORKSPACE/compare)."""
+    overwrite: bool = False
+    """Redo methods whose results exist in the output folder (by default a rerun reuses them)."""
+    seed: int = 0
+    """Seed of every training run."""
+    threads: int = 0
+    """CPU threads for torch (0: torch's default)."""
+    device: str = "auto"
+    """torch device of training, rendering and meshing: auto, cpu, cuda, cuda:1, ..."""
+    progress: bool = True
+    """Show progress bars."""
+
+    def output_dir(self) -> Path:
+        return self.output if self.output is not None else self.workspace / "compare"
+
+
+def _rel(path: Path, root: Path) -> str:
+    try:
+        return str(Path(path).resolve().relative_to(Path(root).resolve()))
+    except ValueError:
+        return str(path)
+
+
+def _ensure_priors(ws: Workspace, config: CompareConfig, timings: dict) -> None:
+    """MVS maps and confidence of the training views, made with the stages' defaults when missing."""
+    from mvgnerf.confidence import ConfidenceConfig, run_confidence
+    from mvgnerf.mvs import MvsConfig, run_mvs
+
+    need = any(m != "nerf" for m in config.methods) or config.baseline
+    if not need:
+        return
+    if ws.stage("mvs") is None:
+        print("\n[compare] mvs: PatchMatch depth and normal maps of the training views", flush=True)
+        t = time.perf_counter()
+        run_mvs(MvsConfig(workspace=ws.root, device=config.device))
+        timings["mvs"] = time.perf_counter() - t
+    if ws.stage("confidence") is None and any(m.startswith(("nerf-depth", "mvg-nerf")) for m in config.methods):
+        print("\n[compare] confidence: forward-backward reprojection confidence", flush=True)
+        t = time.perf_counter()
+        run_confidence(ConfidenceConfig(workspace=ws.root, device=config.device))
+        timings["confidence"] = time.perf_counter() - t
+
+
+def _image_and_map_metrics(ws: Workspace, run_dir: Path, config: CompareConfig) -> dict:
+    from mvgnerf.data.arrays import read_array
+    from mvgnerf.eval.images import evaluate_images
+    from mvgnerf.eval.maps import map_errors, pool_map_errors
+
+    test = list(ws.split().test)
+    folder = run_dir / "renders" / "test"
+    pairs = [(folder / f"{Path(n).stem}_rgb.png", ws.images_dir / n) for n in test]
+    images = evaluate_images(pairs, device="cpu", use_lpips=config.lpips)
+    out = {"psnr": images["psnr"], "ssim": images["ssim"],
+           "lpips": images["lpips"]["mean"] if images["lpips"]["available"] else None,
+           "lpips_status": images["lpips"], "per_view": images["per_image"]}
+    per_view = []
+    for n in test:
+        gt_depth = ws.gt_dir / "depth_maps" / f"{n}.bin"
+        if not gt_depth.is_file():
+            return out
+        gt_normal = ws.gt_dir / "normal_maps" / f"{n}.bin"
+        stem = Path(n).stem
+        per_view.append(map_errors(
+            read_array(folder / f"{stem}_depth.bin"), read_array(gt_depth),
+            read_array(folder / f"{stem}_normal.bin"), read_array(gt_normal) if gt_normal.is_file() else None,
+        ))
+    out.update(pool_map_errors(per_view))
+    return out
+
+
+def _geometry(mesh_path: Path, gt, region, tau: float | None) -> dict:
+    from mvgnerf.eval.geometry import evaluate_geometry, load_mesh
+
+    r = evaluate_geometry(load_mesh(mesh_path), gt, region, tau=tau)
+    keys = ("chamfer", "chamfer_gt_to_mesh", "chamfer_mesh_to_gt", "accuracy", "completeness", "precision", "recall",
+            "fscore", "tau", "normal_consistency", "num_mesh_faces")
+    return {k: r[k] for k in keys}
+
+
+def _run_nerf(ws: Workspace, method: str, config: CompareConfig, out: Path, gt, region) -> dict:
+    from mvgnerf.mesh import MeshConfig, run_mesh
+    from mvgnerf.nerf import RenderConfig, TrainConfig, run_render, run_train
+
+    seconds: dict[str, float] = {}
+    t = time.perf_counter()
+    run_train(TrainConfig(
+        workspace=ws.root, method=method, field=config.field, run_name=method, steps=config.steps,
+        max_minutes=config.train_minutes, clock=config.clock, target_samples=config.target_samples, overwrite=True, seed=config.seed,
+        threads=config.threads, device=config.device, progress=config.progress,
+    ))
+    seconds["train"] = time.perf_counter() - t
+    run_dir = ws.root / "nerf" / method
+    t = time.perf_counter()
+    run_render(RenderConfig(workspace=ws.root, run=method, views="test", device=config.device))
+    seconds["render"] = time.perf_counter() - t
+    t = time.perf_counter()
+    result = _image_and_map_metrics(ws, run_dir, config)
+    seconds["eval_images"] = time.perf_counter() - t
+    mesh_path = out / "meshes" / f"{method}.ply"
+    t = time.perf_counter()
+    run_mesh(MeshConfig(workspace=ws.root, run=method, resolution=config.mesh_resolution, threshold=config.threshold,
+                        output=mesh_path, device=config.device))
+    seconds["mesh"] = time.perf_counter() - t
+    mesh_stage = ws.stage("mesh") or {}
+    result["threshold"] = mesh_stage.get("threshold")
+    if gt is not None:
+        t = time.perf_counter()
+        result.update(_geometry(mesh_path, gt, region, config.fscore_tau))
+        seconds["eval_mesh"] = time.perf_counter() - t
+    train_stage = (ws.stage("train") or {}).get("runs", {}).get(method, {})
+    result.update({
+        "name": method, "label": LABELS.get(method, method), "kind": "nerf", "field": config.field,
+        "steps": train_stage.get("steps"), "train_seconds": train_stage.get("train_seconds", seconds["train"]),
+        "mesh": _rel(mesh_path, out), "run": _rel(run_dir, ws.root), "seconds": seconds,
+        "total_seconds": sum(seconds.values()),
+    })
+    return result
+
+
+def _run_baseline(ws: Workspace, config: CompareConfig, out: Path, gt, region) -> dict:
+    from mvgnerf.mesh import BaselineConfig, run_baseline
+
+    mesh_path = out / "baseline" / "mesh.ply"
+    result = {"name": "colmap-poisson", "label": LABELS["colmap-poisson"], "kind": "baseline", "mesh": _rel(mesh_path, out),
+              "fused": _rel(out / "baseline" / "fused.ply", out)}
+    t = time.perf_counter()
+    try:
+        run_baseline(BaselineConfig(workspace=ws.root, output=out / "baseline"))
+    except MvgnerfError as exc:  # an empty Poisson mesh is a result of the baseline, not a failure of compare
+        result["error"] = str(exc)
+    seconds = {"fusion_poisson": time.perf_counter() - t}
+    if gt is not None and "error" not in result:
+        t = time.perf_counter()
+        result.update(_geometry(mesh_path, gt, region, config.fscore_tau))
+        seconds["eval_mesh"] = time.perf_counter() - t
+    result.update({"seconds": seconds, "total_seconds": sum(seconds.values())})
+    return result
+
+
+def _claim(methods: list[dict]) -> dict | None:
+    """The paper's claim on this run, each part checked on the numbers."""
+    by = {m["name"]: m for m in methods}
+    nerfs = [m for m in methods if m["kind"] == "nerf" and m.get("chamfer") is not None]
+    if "mvg-nerf" not in by or "nerf" not in by or by["mvg-nerf"].get("chamfer") is None or by["nerf"].get("chamfer") is None:
+        return None
+    mvg, nerf = by["mvg-nerf"], by["nerf"]
+    checks = [
+        {"id": "lowest_chamfer", "holds": mvg["chamfer"] <= min(m["chamfer"] for m in nerfs),
+         "text": f"MVG-NeRF has the lowest Chamfer distance of the NeRF variants ({mvg['chamfer']:.3e})"},
+        {"id": "highest_fscore", "holds": mvg["fscore"] >= max(m["fscore"] for m in nerfs),
+         "text": f"MVG-NeRF has the highest F-score of the NeRF variants ({mvg['fscore']:.3f})"},
+        {"id": "chamfer_20pct_below_nerf", "holds": mvg["chamfer"] <= 0.8 * nerf["chamfer"],
+         "text": f"its Chamfer distance is at least 20% below NeRF's ({100 * (1 - mvg['chamfer'] / nerf['chamfer']):.0f}% below)"},
+        {"id": "psnr_within_half_db", "holds": mvg["psnr"] >= nerf["psnr"] - 0.5,
+         "text": f"its PSNR is within 0.5 dB of NeRF's ({mvg['psnr'] - nerf['psnr']:+.2f} dB)"},
+    ]
+    if mvg.get("depth_mae") is not None and nerf.get("depth_mae") is not None:
+        checks.append({"id": "lower_depth_error", "holds": mvg["depth_mae"] < nerf["depth_mae"],
+                       "text": f"its test-view depth error is below NeRF's ({mvg['depth_mae']:.4f} vs {nerf['depth_mae']:.4f})"})
+    if mvg.get("normal_deg") is not None and nerf.get("normal_deg") is not None:
+        checks.append({"id": "lower_normal_error", "holds": mvg["normal_deg"] < nerf["normal_deg"],
+                       "text": f"its test-view normal error is below NeRF's ({mvg['normal_deg']:.1f} vs {nerf['normal_deg']:.1f} deg)"})
+    return {"holds": all(c["holds"] for c in checks), "checks": checks}
+
+
+def _figures(ws: Workspace, config: CompareConfig, out: Path, methods: list[dict], gt_mesh: Path | None) -> list[tuple[str, Path, str]]:
+    from mvgnerf.data.arrays import read_array
+    from mvgnerf.data.images import read_image, write_png
+    from mvgnerf.data.preview import confidence_panel, depth_panel, normal_panel
+    from mvgnerf.report.figures import grid, load_mesh_for_figure, render_mesh
+
+    figs: list[tuple[str, Path, str]] = []
+    fig_dir = out / "figures"
+    split = ws.split()
+    nerfs = [m for m in methods if m["kind"] == "nerf"]
+    views = {v.name: v for v in ws.views()}
+
+    def depth_range(d: np.ndarray) -> tuple[float, float] | tuple[None, None]:
+        v = d[d > 0]
+        return tuple(np.percentile(v, [2, 98])) if len(v) else (None, None)
+
+    for name in list(split.test)[: config.figure_views]:
+        stem = Path(name).stem
+        gt_d = ws.gt_dir / "depth_maps" / f"{name}.bin"
+        gt_n = ws.gt_dir / "normal_maps" / f"{name}.bin"
+        ref_depth = read_array(gt_d) if gt_d.is_file() else None
+        lo, hi = depth_range(ref_depth) if ref_depth is not None else (None, None)
+        cells, labels = [], []
+        cells.append([read_image(ws.images_dir / name),
+                      depth_panel(ref_depth, lo, hi) if ref_depth is not None else None,
+                      normal_panel(read_array(gt_n)) if gt_n.is_file() else None])
+        labels.append("ground truth")
+        for m in nerfs:
+            folder = ws.root / m["run"] / "renders" / "test"
+            d = read_array(folder / f"{stem}_depth.bin")
+            if lo is None:
+                lo, hi = depth_range(d)
+            cells.append([read_image(folder / f"{stem}_rgb.png"), depth_panel(d, lo, hi),
+                          normal_panel(read_array(folder / f"{stem}_normal.bin"))])
+            labels.append(m["name"])
+        path = fig_dir / f"renders_{stem}.png"
+        write_png(path, grid(cells, labels, ["rgb", "depth", "normal"]))
+        figs.append((f"Test view {name}", path, "Rows: the photo with the exact depth and normals, then each method's "
+                     "render. Depth: inverse depth, near = red, one colour scale per view; normals in the camera frame."))
+
+    prior_rows, prior_labels = [], []
+    for name in list(split.train)[: config.figure_views]:
+        d_path = next((p for p in (ws.stereo_dir / "depth_maps" / f"{name}.{k}.bin" for k in ("geometric", "photometric"))
+                       if p.is_file()), None)
+        if d_path is None:
+            continue
+        n_path = ws.stereo_dir / "normal_maps" / d_path.name
+        c_path = ws.stereo_dir / "confidence_maps" / f"{name}.bin"
+        prior_rows.append([read_image(ws.images_dir / name), depth_panel(read_array(d_path)),
+                           normal_panel(read_array(n_path)) if n_path.is_file() else None,
+                           confidence_panel(read_array(c_path)) if c_path.is_file() else None])
+        prior_labels.append(Path(name).stem)
+    if prior_rows:
+        path = fig_dir / "priors.png"
+        write_png(path, grid(prior_rows, prior_labels, ["image", "MVS depth", "MVS normal", "confidence"]))
+        figs.append(("MVS priors of training views", path, "PatchMatch depth and normals with the reprojection "
+                     "confidence c = exp(-(e/e_bar)^2) (white = 1); black = no estimate. The paper's Fig. 5."))
+
+    cam_name = next(iter(split.test), None) or next(iter(views), None)
+    if cam_name in views:
+        view = views[cam_name]
+        items = ([("ground truth", gt_mesh)] if gt_mesh is not None else []) + [(m["name"], out / m["mesh"]) for m in methods]
+        renders = [render_mesh(mesh, view) if (mesh := load_mesh_for_figure(p)) is not None else None for _, p in items]
+        if any(r is not None for r in renders):
+            path = fig_dir / "meshes.png"
+            write_png(path, grid([renders], None, [n for n, _ in items]))
+            figs.append(("Meshes from one camera", path, f"Every mesh ray-cast from test camera {cam_name}; grey = missing mesh."))
+    return figs
+
+
+def run_compare(config: CompareConfig) -> int:
+    from mvgnerf.eval.geometry import load_ground_truth
+    from mvgnerf.eval.region import BoxRegion
+    from mvgnerf.report import tables
+    from mvgnerf.report.figures import load_mesh_for_figure
+    from mvgnerf.report.html import write_report
+
+    start = time.perf_counter()
+    ws = Workspace(config.workspace)
+    ws.read_manifest()
+    if not config.methods and not config.baseline:
+        raise MvgnerfError("nothing to compare: no --methods and --no-baseline")
+    if len(set(config.methods)) != len(config.methods):
+        raise MvgnerfError(f"--methods lists a method twice: {' '.join(config.methods)}")
+    if config.train_minutes <= 0 and config.steps <= 0:
+        raise MvgnerfError("--train-minutes and --steps are both 0: training would never stop")
+    split = ws.split()
+    if not split.test:
+        raise MvgnerfError(f"the split of {ws.root} has no test views", hint="the comparison scores held-out views")
+    out = config.output_dir()
+    out.mkdir(parents=True, exist_ok=True)
+    timings: dict[str, float] = {}
+    _ensure_priors(ws, config, timings)
+
+    gt_path = config.gt if config.gt is not None else (ws.gt_dir / "points.ply" if (ws.gt_dir / "points.ply").is_file() else None)
+    gt = region = None
+    if gt_path is not None:
+        gt, _ = load_ground_truth(gt_path)
+        norm = ws.normalization()
+        region = BoxRegion(norm.box_min, norm.box_max)
+    method_dir = out / "methods"
+    methods: list[dict] = []
+    names = list(config.methods) + (["colmap-poisson"] if config.baseline else [])
+    for k, name in enumerate(names, 1):
+        cached = method_dir / f"{name}.json"
+        if cached.is_file() and not config.overwrite:
+            print(f"\n[compare {k}/{len(names)}] {name}: reusing {cached} (--overwrite redoes it)", flush=True)
+            methods.append(json.loads(cached.read_text()))
+            continue
+        print(f"\n[compare {k}/{len(names)}] {name}", flush=True)
+        if name == "colmap-poisson":
+            result = _run_baseline(ws, config, out, gt, region)
+        else:
+            result = _run_nerf(ws, name, config, out, gt, region)
+        atomic_write_text(cached, json.dumps(result, indent=2) + "\n")
+        methods.append(result)
+
+    lp = next((m["lpips_status"] for m in methods if "lpips_status" in m), None)
+    notes = []
+    if lp is not None and not lp["available"]:
+        notes.append(f"LPIPS unavailable: {lp['reason']}")
+    for m in methods:
+        if m.get("error"):
+            notes.append(f"{m['name']}: {m['error']}")
+    if gt is None:
+        notes.append("No ground-truth geometry (--gt): CD, F-score, depth and normal errors are not computed.")
+    results = {
+        "title": ws.root.name,
+        "subtitle": (f"{len(split.train)} training / {len(split.test)} test views; {config.field} field, "
+                     f"{config.train_minutes:g} min ({config.clock} clock) per NeRF; meshes at {config.mesh_resolution}^3, "
+                     f"threshold {config.threshold}; {platform.machine()}, {time.strftime('%Y-%m-%d %H:%M')}"),
+        "workspace": str(ws.root.resolve()),
+        "gt": str(gt_path) if gt_path else None,
+        "fscore_tau": next((m["tau"] for m in methods if m.get("tau") is not None), None),
+        "settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(config).items()},
+        "prior_seconds": {k: round(v, 1) for k, v in timings.items()},
+        "methods": methods,
+        "claim": _claim(methods),
+        "notes": notes,
+    }
+    t = time.perf_counter()
+    gt_mesh = ws.gt_dir / "mesh.ply" if (ws.gt_dir / "mesh.ply").is_file() else None
+    figures = _figures(ws, config, out, methods, gt_mesh)
+    results["figures"] = [{"title": title, "path": _rel(p, out), "caption": c} for title, p, c in figures]
+    atomic_write_text(out / "results.json", json.dumps(results, indent=2) + "\n")
+    atomic_write_text(out / "table.md", tables.to_markdown(results))
+    atomic_write_text(out / "table.csv", tables.to_csv(results))
+    meshes = [(n, m) for n, p in ([("ground truth", gt_mesh)] if gt_mesh else []) + [(m["name"], out / m["mesh"]) for m in methods]
+              if (m := load_mesh_for_figure(p)) is not None]
+    view = None
+    views = {v.name: v for v in ws.views()}
+    if split.test and split.test[0] in views:
+        view = (views[split.test[0]].cam_from_world, (ws.normalization().box_min + ws.normalization().box_max) / 2)
+    write_report(out / "report.html", results, figures, meshes, view=view)
+    timings["report"] = time.perf_counter() - t
+    total = time.perf_counter() - start
+    ws.record_stage("compare", {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(config).items()},
+                    outputs={"report": _rel(out / "report.html", ws.root), "results": _rel(out / "results.json", ws.root)},
+                    seconds=total, claim=(results["claim"] or {}).get("holds"))
+    print("\n" + tables.to_markdown(results))
+    if results["claim"]:
+        for c in results["claim"]["checks"]:
+            print(f"  [{'x' if c['holds'] else ' '}] {c['text']}")
+    print(f"\ncompare finished in {total:.0f} s; report: {(out / 'report.html').resolve()}")
+    return 0
+
+
+@dataclass
+class RunConfig:
+    """Photos to a mesh: sfm, mvs, confidence, train, render and mesh in order, each skipped when already done."""
+
+    images: tyro.conf.Positional[Annotated[Path, tyro.conf.arg(metavar="IMAGES")]]
+    """Folder of photos (JPEG/PNG); with --poses known, a folder that also holds their cameras (see `mvgnerf sfm --help`)."""
+    output: Annotated[Path, tyro.conf.arg(aliases=("-o",))] = Path("mvgnerf-run")
+    """Workspace to create (or to resume: finished stages are kept)."""
+    poses: Literal["auto", "estimate", "known"] = "auto"
+    """Estimate the cameras with COLMAP, or import known ones (see `mvgnerf sfm --help`)."""
+    method: NerfMethod = "mvg-nerf"
+    """NeRF variant to train (see `mvgnerf train --help`)."""
+    field: Literal["fast", "vanilla"] = "fast"
+    """Radiance field (see `mvgnerf train --help`)."""
+    train_minutes: float = 10.0
+    """Training budget in minutes of wall time."""
+    mesh_resolution: int = 256
+    """Marching-cubes grid along the longest side of the scene box."""
+    threshold: float | Literal["auto"] = "auto"
+    """Density level of the mesh: a number (the paper's 50) or auto (see `mvgnerf mesh --help`)."""
+    overwrite: bool = False
+    """Redo every stage (by default a rerun resumes after the last finished stage)."""
+    device: str = "auto"
+    """torch device: auto, cpu, cuda, cuda:1, ..."""
+
+
+def run_all(config: RunConfig) -> int:
+    """The stages in order on the user's photos; the report of each stage is its own output."""
+    from mvgnerf.confidence import ConfidenceConfig, run_confidence
+    from mvgnerf.mesh import MeshConfig, run_mesh
+    from mvgnerf.mvs import MvsConfig, run_mvs
+    from mvgnerf.nerf import RenderConfig, TrainConfig, run_render, run_train
+    from mvgnerf.sfm import SfmConfig, run_sfm
+
+    start = time.perf_counter()
+    ws = Workspace(config.output)
+    geometric = config.method != "nerf"
+
+    def done(stage: str) -> bool:
+        return not config.overwrite and ws.exists() and ws.stage(stage) is not None
+
+    steps = [
+        ("sfm", lambda: run_sfm(SfmConfig(images=config.images, output=config.output, poses=config.poses,
+                                          overwrite=config.overwrite))),
+        ("mvs", lambda: run_mvs(MvsConfig(workspace=ws.root, fuse=False, previews=True, device=config.device,
+                                          overwrite=config.overwrite))) if geometric else None,
+        ("confidence", lambda: run_confidence(ConfidenceConfig(workspace=ws.root, previews=True, device=config.device,
+                                                               overwrite=config.overwrite))) if geometric else None,
+        ("train", lambda: run_train(TrainConfig(workspace=ws.root, method=config.method, field=config.field,
+                                                run_name=config.method, steps=10**7, max_minutes=config.train_minutes,
+                                                overwrite=True, device=config.device))),
+        ("render", lambda: run_render(RenderConfig(workspace=ws.root, run=config.method, views="test",
+                                                   device=config.device))),
+        ("mesh", lambda: run_mesh(MeshConfig(workspace=ws.root, run=config.method, resolution=config.mesh_resolution,
+                                             threshold=config.threshold, device=config.device))),
+    ]
+    steps = [s for s in steps if s is not None]
+    for k, (stage, fn) in enumerate(steps, 1):
+        if done(stage):
+            print(f"\n[{k}/{len(steps)}] {stage}: already done in {ws.root} (--overwrite redoes it)")
+            continue
+        print(f"\n[{k}/{len(steps)}] {stage}", flush=True)
+        fn()
+    mesh = (ws.stage("mesh") or {}).get("outputs", {}).get("mesh")
+    print(f"\nrun finished in {time.perf_counter() - start:.0f} s; workspace {ws.root.resolve()}"
+          + (f", mesh {ws.root / mesh}" if mesh else ""))
+    return 0
 
 
 @dataclass
 class DemoConfig:
-    """Generate the built-in scene and run every stage that is built on it."""
+    """Generate the built-in scene and run the whole comparison on it (`mvgnerf compare`), with its report."""
 
     output: Annotated[Path, tyro.conf.arg(aliases=("-o",))] = Path("mvgnerf-demo")
-    """Folder for the demo's workspaces (OUTPUT/scene, OUTPUT/sfm) and results."""
+    """Folder for the demo's workspaces (OUTPUT/scene, and OUTPUT/sfm with --sfm)."""
     preset: Literal["object", "truck"] = "object"
     """Built-in scene to generate (see `mvgnerf scene --help`)."""
     quick: bool = False
-    """A smaller, faster run: 20 views at 200x150 and a quarter of the training time."""
-    train_minutes: float = 4.0
-    """Wall-clock budget of the NeRF training (the --quick run uses a quarter of it)."""
+    """A run of about two minutes: 20 views at 200x150, 20 s of training per method, meshes at 128^3."""
+    train_minutes: float = 2.5
+    """Training budget of each NeRF variant in minutes (ignored with --quick)."""
+    sfm: bool = False
+    """Also run SfM on the rendered photos alone and measure its poses against the exact cameras."""
     overwrite: bool = True
     """Replace the results of an earlier demo in --output."""
 
     def scene_config(self) -> SceneConfig:
         size = {"num_views": 20, "width": 200, "height": 150} if self.quick else {}
         return SceneConfig(output=self.output / "scene", preset=self.preset, overwrite=self.overwrite, **size)
+
+    def compare_config(self, workspace: Path) -> CompareConfig:
+        cfg = CompareConfig(workspace=workspace, train_minutes=self.train_minutes, overwrite=self.overwrite)
+        if self.quick:
+            cfg = replace(cfg, train_minutes=1.0 / 3.0, mesh_resolution=128, figure_views=1)
+        return cfg
 
 
 def _step(number: int, title: str) -> float:
@@ -52,14 +526,6 @@ def _step(number: int, title: str) -> float:
 
 
 def run_demo(config: DemoConfig) -> int:
-    from mvgnerf.confidence import ConfidenceConfig, run_confidence
-    from mvgnerf.eval.geometry import EvalMeshConfig, run_eval_mesh
-    from mvgnerf.eval.poses import EvalPosesConfig, run_eval_poses
-    from mvgnerf.mesh import MeshConfig, run_mesh
-    from mvgnerf.mvs import MvsConfig, run_mvs
-    from mvgnerf.nerf import TrainConfig, run_train
-    from mvgnerf.sfm import SfmConfig, run_sfm
-
     start = time.perf_counter()
     timings: dict[str, float] = {}
     scene_cfg = config.scene_config()
@@ -68,43 +534,34 @@ def run_demo(config: DemoConfig) -> int:
     ws = generate_scene(scene_cfg)
     timings["scene"] = time.perf_counter() - t
 
-    t = _step(2, "sfm: COLMAP (pycolmap) on the rendered photos alone, then poses against the exact cameras")
-    sfm_ws = config.output / "sfm"
-    try:
-        run_sfm(SfmConfig(images=ws.images_dir, output=sfm_ws, poses="estimate", overwrite=config.overwrite))
-        run_eval_poses(EvalPosesConfig(workspace=sfm_ws, reference=ws.gt_dir / "sparse"))
-    except MvgnerfError as exc:  # later steps use the exact cameras, so the demo goes on
-        print(f"    sfm did not succeed on these photos: {exc}")
-    timings["sfm"] = time.perf_counter() - t
+    if config.sfm:
+        from mvgnerf.eval.poses import EvalPosesConfig, run_eval_poses
+        from mvgnerf.sfm import SfmConfig, run_sfm
 
-    t = _step(3, "mvs: PatchMatch depth and normal maps of the training views (exact cameras)")
-    run_mvs(MvsConfig(workspace=ws.root, fuse=True, overwrite=config.overwrite))
-    timings["mvs"] = time.perf_counter() - t
+        t = _step(2, "sfm: COLMAP (pycolmap) on the rendered photos alone, then poses against the exact cameras")
+        try:
+            run_sfm(SfmConfig(images=ws.images_dir, output=config.output / "sfm", poses="estimate", overwrite=config.overwrite))
+            run_eval_poses(EvalPosesConfig(workspace=config.output / "sfm", reference=ws.gt_dir / "sparse"))
+        except MvgnerfError as exc:  # the comparison uses the exact cameras, so the demo goes on
+            print(f"    sfm did not succeed on these photos: {exc}")
+        timings["sfm"] = time.perf_counter() - t
 
-    t = _step(4, "confidence: forward-backward reprojection confidence")
-    run_confidence(ConfidenceConfig(workspace=ws.root, overwrite=config.overwrite))
-    timings["confidence"] = time.perf_counter() - t
-
-    minutes = config.train_minutes / (4.0 if config.quick else 1.0)
-    t = _step(5, f"train: mvg-nerf with the fast field for {minutes:g} min")
-    run_train(TrainConfig(workspace=ws.root, method="mvg-nerf", field="fast", run_name="mvg-nerf",
-                          steps=10**7, max_minutes=minutes))
-    timings["train"] = time.perf_counter() - t
-
-    t = _step(6, "mesh: marching cubes on the trained density, evaluated against the exact surface")
-    mesh_path = ws.root / "mesh" / "mvg-nerf.ply"
-    run_mesh(MeshConfig(workspace=ws.root, run="mvg-nerf", threshold="auto", output=mesh_path))
-    run_eval_mesh(EvalMeshConfig(mesh=mesh_path, gt=ws.gt_dir / "points.ply", workspace=ws.root,
-                                 output=ws.root / "eval" / "mesh-mvg-nerf.json"))
-    timings["mesh"] = time.perf_counter() - t
+    compare = config.compare_config(ws.root)
+    if config.overwrite and compare.output_dir().exists():
+        shutil.rmtree(compare.output_dir())
+    t = _step(3 if config.sfm else 2, "compare: MVS priors, nerf / nerf-depth / mvg-nerf, COLMAP fusion + Poisson, report")
+    run_compare(compare)
+    timings["compare"] = time.perf_counter() - t
 
     total = time.perf_counter() - start
-    summary = {"seconds": {k: round(v, 1) for k, v in timings.items()}, "total_seconds": round(total, 1)}
-    (config.output / "demo.json").write_text(json.dumps(summary, indent=2) + "\n")
+    report = compare.output_dir() / "report.html"
+    summary = {"seconds": {k: round(v, 1) for k, v in timings.items()}, "total_seconds": round(total, 1),
+               "report": str(report.resolve()), "quick": config.quick, "preset": config.preset}
+    atomic_write_text(config.output / "demo.json", json.dumps(summary, indent=2) + "\n")
     print(
         f"\nDemo finished in {total:.0f} s ({', '.join(f'{k} {v:.0f} s' for k, v in timings.items())}).\n"
-        f"  scene workspace: {ws.root.resolve()}\n  SfM workspace:   {sfm_ws.resolve()}\n"
-        f"  mesh:            {mesh_path.resolve()}\n  timings:         {(config.output / 'demo.json').resolve()}\n"
-        "Not built yet: `mvgnerf compare` (the side-by-side table and HTML report)."
+        f"  report:          {report.resolve()}\n"
+        f"  Table 1:         {(compare.output_dir() / 'table.md').resolve()}\n"
+        f"  scene workspace: {ws.root.resolve()}"
     )
     return 0

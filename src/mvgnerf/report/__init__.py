@@ -1,0 +1,1 @@
+"""Figures, tables and the HTML report of ``mvgnerf compare``; reads results, runs no stage."""

@@ -1,0 +1,72 @@
+"""Table 1 of the comparison as rows, Markdown and CSV, from the results dict.
+
+``results["methods"]`` is a list of dicts, one per method, with the keys of
+:data:`COLUMNS` (``None`` where a metric does not apply or is unavailable, e.g.
+image metrics of the COLMAP + Poisson mesh, or LPIPS without its weights).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+
+# key, header, format, better ("up", "down" or None)
+COLUMNS: list[tuple[str, str, str, str | None]] = [
+    ("psnr", "PSNR", ".2f", "up"),
+    ("ssim", "SSIM", ".3f", "up"),
+    ("lpips", "LPIPS", ".3f", "down"),
+    ("chamfer", "CD", ".3e", "down"),
+    ("fscore", "F-score", ".3f", "up"),
+    ("depth_mae", "depth MAE", ".4f", "down"),
+    ("normal_deg", "normal err (deg)", ".1f", "down"),
+    ("train_seconds", "train s", ".0f", None),
+    ("total_seconds", "total s", ".0f", None),
+]
+
+
+def _fmt(value, spec: str) -> str:
+    if value is None:
+        return "-"
+    return format(value, spec)
+
+
+def header() -> list[str]:
+    return ["method"] + [h for _, h, _, _ in COLUMNS]
+
+
+def rows(results: dict) -> list[list[str]]:
+    """Formatted rows; the best value of each ranked column among the methods is
+    marked with ``*`` (ties included)."""
+    methods = results["methods"]
+    best: dict[str, float] = {}
+    for key, _, _, better in COLUMNS:
+        vals = [m.get(key) for m in methods if m.get(key) is not None]
+        if better and vals:
+            best[key] = max(vals) if better == "up" else min(vals)
+    out = []
+    for m in methods:
+        row = [m.get("label", m["name"])]
+        for key, _, spec, _ in COLUMNS:
+            text = _fmt(m.get(key), spec)
+            if key in best and m.get(key) is not None and format(m[key], spec) == format(best[key], spec) and len(methods) > 1:
+                text += "*"
+            row.append(text)
+        out.append(row)
+    return out
+
+
+def to_markdown(results: dict) -> str:
+    head = header()
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    lines += ["| " + " | ".join(r) + " |" for r in rows(results)]
+    return "\n".join(lines) + "\n"
+
+
+def to_csv(results: dict) -> str:
+    """Unformatted values (full precision), empty where a metric does not apply."""
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["method"] + [k for k, _, _, _ in COLUMNS])
+    for m in results["methods"]:
+        w.writerow([m["name"]] + ["" if m.get(k) is None else m[k] for k, _, _, _ in COLUMNS])
+    return buf.getvalue()

@@ -1,0 +1,34 @@
+"""Table 1: best-value marks, missing values and CSV round trip."""
+
+import csv
+import io
+
+from mvgnerf.report import tables
+
+
+def _results():
+    return {"methods": [
+        {"name": "nerf", "label": "NeRF", "psnr": 25.0, "ssim": 0.8, "lpips": None, "chamfer": 2e-3, "fscore": 0.5},
+        {"name": "mvg-nerf", "label": "MVG-NeRF", "psnr": 24.9, "ssim": 0.81, "lpips": None, "chamfer": 1e-3, "fscore": 0.7},
+        {"name": "colmap-poisson", "label": "COLMAP", "chamfer": 3e-3, "fscore": 0.6},
+    ]}
+
+
+def test_best_of_each_column_is_marked_and_missing_is_a_dash():
+    rows = {r[0]: r for r in tables.rows(_results())}
+    head = tables.header()
+    col = {h: i for i, h in enumerate(head)}
+    assert rows["NeRF"][col["PSNR"]] == "25.00*"
+    assert rows["MVG-NeRF"][col["PSNR"]] == "24.90"
+    assert rows["MVG-NeRF"][col["CD"]].endswith("*")  # lower is better
+    assert not rows["COLMAP"][col["CD"]].endswith("*")
+    assert rows["MVG-NeRF"][col["F-score"]] == "0.700*"
+    assert rows["COLMAP"][col["PSNR"]] == "-" and rows["NeRF"][col["LPIPS"]] == "-"
+
+
+def test_markdown_has_one_line_per_method_and_csv_keeps_full_precision():
+    md = tables.to_markdown(_results()).strip().splitlines()
+    assert len(md) == 2 + 3 and md[0].startswith("| method |")
+    rows = list(csv.DictReader(io.StringIO(tables.to_csv(_results()))))
+    assert [r["method"] for r in rows] == ["nerf", "mvg-nerf", "colmap-poisson"]
+    assert float(rows[1]["chamfer"]) == 1e-3 and rows[2]["psnr"] == ""

@@ -1,0 +1,94 @@
+"""``mvgnerf compare`` end to end on a tiny scene, checked against independent computations."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from mvgnerf.data.images import read_image
+from mvgnerf.data.workspace import Workspace
+from mvgnerf.errors import MvgnerfError
+from mvgnerf.pipeline import CompareConfig, run_compare
+
+
+@pytest.fixture(scope="module")
+def compared(tmp_path_factory):
+    """An 8-view 96x72 scene compared with nerf, mvg-nerf and the baseline (real MVS priors)."""
+    from mvgnerf.scenes.synthetic import SceneConfig, generate_scene
+
+    root = tmp_path_factory.mktemp("compare") / "ws"
+    generate_scene(SceneConfig(output=root, num_views=8, width=96, height=72, supersample=1, num_gt_points=3000,
+                               num_sparse_points=300, test_fraction=0.2))
+    cfg = CompareConfig(workspace=root, methods=("nerf", "mvg-nerf"), train_minutes=0.0, steps=30, target_samples=16384,
+                        mesh_resolution=32, lpips=False, progress=False, threads=1, figure_views=1)
+    assert run_compare(cfg) == 0
+    return root, cfg
+
+
+def test_compare_writes_table_results_figures_and_report(compared):
+    root, _ = compared
+    out = root / "compare"
+    results = json.loads((out / "results.json").read_text())
+    assert [m["name"] for m in results["methods"]] == ["nerf", "mvg-nerf", "colmap-poisson"]
+    for m in results["methods"][:2]:
+        for key in ("psnr", "ssim", "chamfer", "fscore", "depth_mae", "normal_deg", "train_seconds", "threshold"):
+            assert m[key] is not None and np.isfinite(m[key]), (m["name"], key)
+        assert m["lpips"] is None and m["lpips_status"]["available"] is False
+        assert (out / m["mesh"]).is_file()
+    base = results["methods"][2]
+    assert base.get("error") or np.isfinite(base["chamfer"])
+    assert base.get("psnr") is None  # a mesh has no image metrics
+    assert {c["id"] for c in results["claim"]["checks"]} >= {"lowest_chamfer", "chamfer_20pct_below_nerf", "psnr_within_half_db"}
+    md = (out / "table.md").read_text().strip().splitlines()
+    assert len(md) == 2 + 3
+    assert (out / "table.csv").read_text().splitlines()[0].startswith("method,psnr,ssim,lpips,chamfer")
+    for fig in results["figures"]:
+        assert (out / fig["path"]).is_file()
+    assert {f["path"] for f in results["figures"]} >= {"figures/priors.png", "figures/meshes.png"}
+    page = (out / "report.html").read_text()
+    assert "MVG-NeRF" in page and 'id="viewer"' in page
+    assert Workspace(root).stage("compare")["outputs"]["report"] == "compare/report.html"
+
+
+def test_compare_psnr_matches_the_rendered_pngs(compared):
+    root, _ = compared
+    results = json.loads((root / "compare" / "results.json").read_text())
+    ws = Workspace(root)
+    for m in results["methods"][:2]:
+        psnrs = []
+        for name in ws.split().test:
+            pred = read_image(root / m["run"] / "renders" / "test" / f"{name.rsplit('.', 1)[0]}_rgb.png")
+            gt = read_image(ws.images_dir / name)
+            psnrs.append(-10 * np.log10(np.mean((pred.astype(np.float64) - gt) ** 2)))
+        assert m["psnr"] == pytest.approx(np.mean(psnrs), abs=1e-6)
+
+
+def test_compare_rerun_reuses_finished_methods(compared):
+    root, cfg = compared
+    ckpt = root / "nerf" / "nerf" / "checkpoint.pt"
+    before = ckpt.stat().st_mtime_ns
+    cached = (root / "compare" / "methods" / "nerf.json").read_text()
+    assert run_compare(cfg) == 0
+    assert ckpt.stat().st_mtime_ns == before
+    assert (root / "compare" / "methods" / "nerf.json").read_text() == cached
+
+
+def test_compare_refuses_bad_requests(compared, tmp_path):
+    root, cfg = compared
+    with pytest.raises(MvgnerfError, match="twice"):
+        run_compare(CompareConfig(workspace=root, methods=("nerf", "nerf")))
+    with pytest.raises(MvgnerfError, match="nothing to compare"):
+        run_compare(CompareConfig(workspace=root, methods=(), baseline=False))
+    with pytest.raises(MvgnerfError):
+        run_compare(CompareConfig(workspace=tmp_path / "missing"))
+    # a workspace whose split has no test view
+    copy = tmp_path / "ws"
+    shutil.copytree(root, copy, ignore=shutil.ignore_patterns("nerf", "compare"))
+    ws = Workspace(copy)
+    split = ws.split()
+    ws.update(split={**split.to_dict(), "train": list(split.train) + list(split.test), "test": []})
+    with pytest.raises(MvgnerfError, match="no test views"):
+        run_compare(CompareConfig(workspace=copy))
