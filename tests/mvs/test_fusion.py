@@ -37,6 +37,9 @@ def test_fusion_of_exact_maps_lies_on_the_mesh(tmp_path, mvs_scene):
         write_array(normal_path(ws, name, "geometric"), read_array(ws.gt_dir / "normal_maps" / f"{name}.bin"))
     path = fuse(ws)
     assert path == ws.stereo_dir / "fused.ply"
+    # the visibility file sits beside the final cloud, and no temporary file is left behind
+    assert (ws.stereo_dir / "fused.ply.vis").is_file()
+    assert not [p.name for p in ws.stereo_dir.iterdir() if p.name.startswith(".")]
     dist = _distances(ws, path)
     assert len(dist) > 1000
     assert np.median(dist) < 0.001 and np.mean(dist < 0.01) > 0.98  # half a pixel off would be ~0.008

@@ -334,6 +334,9 @@ def fuse(ws: Workspace | Path, kind: str | None = None, min_num_pixels: int = 3,
     with atomic_path(out) as tmp, colmap_dense_view(ws) as dense:
         pycolmap.stereo_fusion(str(tmp), str(dense), workspace_format="COLMAP", pmvs_option_name="option-all",
                                input_type=kind, options=opts, output_type="PLY")
+        vis = Path(f"{tmp}.vis")  # pycolmap writes which images saw each point beside its output
+        if vis.exists():
+            os.replace(vis, f"{out}.vis")
     return out
 
 
