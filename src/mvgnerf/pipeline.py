@@ -76,7 +76,7 @@ class CompareConfig:
     """Upper bound on the optimisation steps of each variant (the budget usually ends training first)."""
     clock: Literal["wall", "process"] = "wall"
     """Clock of --train-minutes: wall time, or this process's CPU time (fairer on a shared machine)."""
-    target_samples: int = 131072
+    target_samples: int = 32768
     """Fast field: field samples per training step (the ray batch adapts to it; see `mvgnerf train --help`)."""
     mesh_resolution: int = 256
     """Marching-cubes grid along the longest side of the scene box (paper: 256)."""

@@ -63,8 +63,8 @@ class TrainConfig:
     """Clock of --max-minutes and the logged times: wall time, or this process's CPU time (fairer on a shared machine)."""
     batch_rays: int = 4096
     """Rays per step (the fast field adapts it to keep --target-samples samples per step)."""
-    target_samples: int = 131072
-    """Fast field: field samples per step that the adaptive batch size aims at."""
+    target_samples: int = 32768
+    """Fast field: field samples per step that the adaptive batch size aims at (32k beat 64k and 131k at a 2.5-min budget, benchmarks/RESULTS.md)."""
     max_batch_rays: int = 16384
     """Fast field: upper bound of the adaptive batch size."""
     lr: float = 0.0
