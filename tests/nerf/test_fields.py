@@ -151,3 +151,42 @@ def test_occupancy_grid_follows_the_density():
     assert grid.occs[grid.cell_index(torch.tensor([[0.95, 0.95, 0.95]]))].item() == -1.0
     assert grid.occs[grid.cell_index(torch.tensor([[0.0, 0.0, 0.0]]))].item() > 0
     assert grid.query(torch.tensor([[0.0, 0.0, 0.0]])).item()
+
+
+
+_SCALAR_CHECK = """
+import torch
+from mvgnerf.nerf import _ext
+from mvgnerf.nerf.fields import FastField
+assert _ext.load_kernel() is not None and "-mavx2" not in _ext._compile_flags()
+torch.manual_seed(0)
+f = FastField(bound=1.5, levels=6, log2_table=10, base_resolution=4, finest_resolution=64)
+with torch.no_grad():
+    f.table.uniform_(-1, 1)
+g = torch.Generator().manual_seed(1)
+x, d = torch.rand(700, 3, generator=g) * 3.4 - 1.7, torch.randn(700, 3, generator=g)
+w = torch.randn(700, 3, generator=g)
+res = {}
+for k in (True, False):
+    f.use_kernel = k
+    f.zero_grad()
+    s, c = f(x, d)
+    sd = f.density(x)
+    (s.sum() + (c * w).sum() + (sd * w[:, 0]).sum()).backward()
+    res[k] = [s.detach(), c.detach(), sd.detach()] + [p.grad.clone() for p in f.parameters()]
+for a, b in zip(res[True], res[False]):
+    assert (a - b).abs().max() <= 1e-4 * b.abs().max().clamp_min(1e-6), (a - b).abs().max()
+"""
+
+
+@needs_kernel
+@pytest.mark.skipif("-mavx2" not in _ext._compile_flags(), reason="the default build is already the scalar one")
+def test_portable_scalar_kernel_matches_torch():
+    """The kernel built without AVX2 (its portable loops) agrees with the torch path too."""
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, MVGNERF_EXT_NO_AVX2="1")
+    proc = subprocess.run([sys.executable, "-c", _SCALAR_CHECK], env=env, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr[-3000:]

@@ -45,7 +45,8 @@ def _cpu_flags() -> set[str]:
 def _compile_flags() -> list[str]:
     flags = _cpu_flags()
     arch = []
-    if platform.machine() in ("x86_64", "AMD64"):
+    # MVGNERF_EXT_NO_AVX2=1 builds the portable scalar paths (tested against the AVX2 ones)
+    if platform.machine() in ("x86_64", "AMD64") and os.environ.get("MVGNERF_EXT_NO_AVX2", "") in ("", "0"):
         if {"avx2", "fma"} <= flags:
             arch = ["-mavx2", "-mfma", "-mf16c"]
     return ["-O3", "-std=c++20", "-fPIC", "-shared", "-fopenmp", *arch]

@@ -9,8 +9,9 @@
 //   rgb  = sigmoid(Wc_k(... relu(Wc_0 ci + b) ...)) [N, 3]
 // Hash: instant-ngp's (x * 1) ^ (y * 2654435761) ^ (z * 805459861) mod T for levels
 // whose dense grid (res + 1)^3 exceeds T, dense indexing otherwise.
-// The table gradient is scattered level by level (one thread owns a level), so the
-// backward is deterministic and needs no atomics.
+// The encoding runs level by level over a block of samples (one level's table slice
+// stays in cache). The table gradient is scattered level by level (one thread owns a
+// level), so the backward is deterministic and needs no atomics.
 #include <ATen/Parallel.h>
 #include <ATen/core/Tensor.h>
 #include <ATen/ops/empty.h>
@@ -37,24 +38,14 @@ constexpr uint32_t kP2 = 805459861u;
 constexpr int kBlock = 128;
 constexpr float kMaxLogSigma = 15.0f;
 
-#ifdef MVG_AVX2
-struct LevelGroup {  // constants of 8 consecutive levels, one per AVX2 lane
-  __m256 res_f, resm1_f;
-  __m256i side, dense, offset;
-};
-#endif
-
 struct Grid {
   const float* table;  // [L * T, F]
   const int64_t* res;  // [L]
   int64_t L, T, F;
-#ifdef MVG_AVX2
-  std::vector<LevelGroup> groups;  // filled by make_grid when the vector path applies
-#endif
 };
 
-// Corner indices and trilinear weights of x in a level; returns the cell's key.
-inline int64_t corners(const float* x, int64_t res, int64_t T, int64_t* idx, float* w) {
+// Corner indices and trilinear weights of x in a level.
+inline void corners(const float* x, int64_t res, int64_t T, int64_t* idx, float* w) {
   int64_t i0[3];
   float f[3];
   for (int k = 0; k < 3; ++k) {
@@ -78,7 +69,6 @@ inline int64_t corners(const float* x, int64_t res, int64_t T, int64_t* idx, flo
       idx[c] = static_cast<int64_t>(h) & (T - 1);
     }
   }
-  return i0[0] + res * (i0[1] + res * i0[2]);
 }
 
 inline void encode_level_scalar(const Grid& g, int64_t l, const float* x, float* out) {
@@ -93,58 +83,9 @@ inline void encode_level_scalar(const Grid& g, int64_t l, const float* x, float*
   }
 }
 
-#ifdef MVG_AVX2
-// Eight levels at once (one per AVX2 lane): corner indices (global table rows) and
-// trilinear weights, idx[c] and w[c] for the 8 corners. Same arithmetic as corners().
-inline LevelGroup level_group(const Grid& g, int64_t l0) {
-  alignas(32) float rf[8], rm[8];
-  alignas(32) int32_t sd[8], dn[8], of[8];
-  for (int k = 0; k < 8; ++k) {
-    const int64_t r = g.res[l0 + k];
-    rf[k] = static_cast<float>(r);
-    rm[k] = static_cast<float>(r - 1);
-    sd[k] = static_cast<int32_t>(r + 1);
-    dn[k] = (r + 1) * (r + 1) * (r + 1) <= g.T ? -1 : 0;
-    of[k] = static_cast<int32_t>((l0 + k) * g.T);
-  }
-  return {_mm256_load_ps(rf), _mm256_load_ps(rm), _mm256_load_si256(reinterpret_cast<const __m256i*>(sd)),
-          _mm256_load_si256(reinterpret_cast<const __m256i*>(dn)), _mm256_load_si256(reinterpret_cast<const __m256i*>(of))};
-}
-
-inline void corners8(const LevelGroup& lg, const float* x, int64_t T, __m256i* idx, __m256* w, __m256i* key) {
-  __m256i i0[3];
-  __m256 f[3];
-  const __m256 zero = _mm256_setzero_ps();
-  for (int k = 0; k < 3; ++k) {
-    const __m256 p = _mm256_mul_ps(_mm256_set1_ps(x[k]), lg.res_f);
-    const __m256 fl = _mm256_min_ps(_mm256_max_ps(_mm256_floor_ps(p), zero), lg.resm1_f);
-    i0[k] = _mm256_cvttps_epi32(fl);
-    f[k] = _mm256_sub_ps(p, fl);
-  }
-  const __m256 one = _mm256_set1_ps(1.0f);
-  const __m256 g[3] = {_mm256_sub_ps(one, f[0]), _mm256_sub_ps(one, f[1]), _mm256_sub_ps(one, f[2])};
-  const __m256i mask = _mm256_set1_epi32(static_cast<int32_t>(T - 1));
-  const __m256i p1 = _mm256_set1_epi32(static_cast<int32_t>(kP1)), p2 = _mm256_set1_epi32(static_cast<int32_t>(kP2));
-  const __m256i ione = _mm256_set1_epi32(1);
-  const __m256i res_i = _mm256_sub_epi32(lg.side, ione);
-  *key = _mm256_add_epi32(i0[0], _mm256_mullo_epi32(res_i, _mm256_add_epi32(i0[1], _mm256_mullo_epi32(res_i, i0[2]))));
-  for (int c = 0; c < 8; ++c) {
-    const __m256i cx = (c & 1) ? _mm256_add_epi32(i0[0], ione) : i0[0];
-    const __m256i cy = ((c >> 1) & 1) ? _mm256_add_epi32(i0[1], ione) : i0[1];
-    const __m256i cz = ((c >> 2) & 1) ? _mm256_add_epi32(i0[2], ione) : i0[2];
-    w[c] = _mm256_mul_ps(_mm256_mul_ps((c & 1) ? f[0] : g[0], ((c >> 1) & 1) ? f[1] : g[1]),
-                         ((c >> 2) & 1) ? f[2] : g[2]);
-    const __m256i dense = _mm256_add_epi32(cx, _mm256_mullo_epi32(lg.side, _mm256_add_epi32(cy, _mm256_mullo_epi32(lg.side, cz))));
-    const __m256i hashed = _mm256_and_si256(
-        _mm256_xor_si256(_mm256_xor_si256(cx, _mm256_mullo_epi32(cy, p1)), _mm256_mullo_epi32(cz, p2)), mask);
-    idx[c] = _mm256_add_epi32(_mm256_blendv_epi8(hashed, dense, lg.dense), lg.offset);
-  }
-}
-#endif
-
 inline bool vector_levels(const Grid& g) {
 #ifdef MVG_AVX2
-  return g.F == 2 && g.L >= 8 && g.L * g.T * 2 < (int64_t{1} << 31);
+  return g.F == 2 && g.T * 2 < (int64_t{1} << 31);
 #else
   (void)g;
   return false;
@@ -152,36 +93,90 @@ inline bool vector_levels(const Grid& g) {
 }
 
 Grid make_grid(const at::Tensor& table, const at::Tensor& res, int64_t T) {
-  Grid g{table.data_ptr<float>(), res.data_ptr<int64_t>(), res.numel(), T, table.size(1)};
-#ifdef MVG_AVX2
-  if (vector_levels(g))
-    for (int64_t l = 0; l + 8 <= g.L; l += 8) g.groups.push_back(level_group(g, l));
-#endif
-  return g;
+  return Grid{table.data_ptr<float>(), res.data_ptr<int64_t>(), res.numel(), T, table.size(1)};
 }
 
-inline void encode_one(const Grid& g, const float* x, float* out) {
-  int64_t l = 0;
+#ifdef MVG_AVX2
+// Eight samples (one per AVX2 lane) in one level: corner rows within the level's table
+// idx[c][s] and trilinear weights w[c][s]. Same arithmetic as corners().
+// Lookups are then scalar loads: AVX2 gathers are slower than loads on some CPUs.
+struct Corners8 {
+  alignas(32) int32_t idx[8][8];
+  alignas(32) float w[8][8];
+};
+
+inline void corners8(const float* const xyz[3], int64_t res, int64_t T, Corners8& out) {
+  const __m256 zero = _mm256_setzero_ps(), one = _mm256_set1_ps(1.0f);
+  const __m256 rf = _mm256_set1_ps(static_cast<float>(res)), rm = _mm256_set1_ps(static_cast<float>(res - 1));
+  __m256i i[3];
+  __m256 f[2][3];
+  for (int k = 0; k < 3; ++k) {
+    const __m256 p = _mm256_mul_ps(_mm256_loadu_ps(xyz[k]), rf);
+    const __m256 fl = _mm256_min_ps(_mm256_max_ps(_mm256_floor_ps(p), zero), rm);
+    i[k] = _mm256_cvttps_epi32(fl);
+    f[1][k] = _mm256_sub_ps(p, fl);
+    f[0][k] = _mm256_sub_ps(one, f[1][k]);
+  }
+  const int64_t side = res + 1;
+  if (side * side * side <= T) {
+    const int32_t s1 = static_cast<int32_t>(side), s2 = static_cast<int32_t>(side * side);
+    const __m256i base = _mm256_add_epi32(_mm256_add_epi32(i[0], _mm256_mullo_epi32(i[1], _mm256_set1_epi32(s1))),
+                                          _mm256_mullo_epi32(i[2], _mm256_set1_epi32(s2)));
+    for (int c = 0; c < 8; ++c) {
+      const int32_t o = (c & 1) + ((c >> 1) & 1) * s1 + (c >> 2) * s2;
+      _mm256_store_si256(reinterpret_cast<__m256i*>(out.idx[c]), _mm256_add_epi32(base, _mm256_set1_epi32(o)));
+    }
+  } else {
+    const __m256i p1 = _mm256_set1_epi32(static_cast<int32_t>(kP1)), p2 = _mm256_set1_epi32(static_cast<int32_t>(kP2));
+    const __m256i mask = _mm256_set1_epi32(static_cast<int32_t>(T - 1));
+    const __m256i hy0 = _mm256_mullo_epi32(i[1], p1), hz0 = _mm256_mullo_epi32(i[2], p2);
+    const __m256i hy1 = _mm256_add_epi32(hy0, p1), hz1 = _mm256_add_epi32(hz0, p2);
+    const __m256i x[2] = {i[0], _mm256_add_epi32(i[0], _mm256_set1_epi32(1))};
+    const __m256i yz[4] = {_mm256_xor_si256(hy0, hz0), _mm256_xor_si256(hy1, hz0), _mm256_xor_si256(hy0, hz1),
+                           _mm256_xor_si256(hy1, hz1)};
+    for (int c = 0; c < 8; ++c)
+      _mm256_store_si256(reinterpret_cast<__m256i*>(out.idx[c]),
+                         _mm256_and_si256(_mm256_xor_si256(x[c & 1], yz[c >> 1]), mask));
+  }
+  for (int c = 0; c < 8; ++c)
+    _mm256_store_ps(out.w[c], _mm256_mul_ps(_mm256_mul_ps(f[c & 1][0], f[(c >> 1) & 1][1]), f[c >> 2][2]));
+}
+#endif
+
+// Encodes B <= kBlock samples into out [B, ld] (columns 0..L*F), level by level so that
+// one level's table stays in cache for the whole block.
+inline void encode_block(const Grid& g, const float* x, int B, float* out, int64_t ld) {
 #ifdef MVG_AVX2
   if (vector_levels(g)) {
-    for (; l + 8 <= g.L; l += 8) {
-      const LevelGroup& lg = g.groups[l / 8];
-      __m256i idx[8], key;
-      __m256 w[8];
-      corners8(lg, x, g.T, idx, w, &key);
-      __m256 a0 = _mm256_setzero_ps(), a1 = _mm256_setzero_ps();
-      for (int c = 0; c < 8; ++c) {
-        const __m256i i2 = _mm256_add_epi32(idx[c], idx[c]);
-        a0 = _mm256_fmadd_ps(w[c], _mm256_i32gather_ps(g.table, i2, 4), a0);
-        a1 = _mm256_fmadd_ps(w[c], _mm256_i32gather_ps(g.table + 1, i2, 4), a1);
+    alignas(32) float xs[3][kBlock + 8];
+    const int B8 = (B + 7) & ~7;
+    for (int b = 0; b < B8; ++b)
+      for (int k = 0; k < 3; ++k) xs[k][b] = b < B ? x[b * 3 + k] : 0.0f;
+    Corners8 cs;
+    for (int64_t l = 0; l < g.L; ++l) {
+      const float* tab = g.table + l * g.T * 2;
+      for (int b0 = 0; b0 < B; b0 += 8) {
+        const float* xyz[3] = {xs[0] + b0, xs[1] + b0, xs[2] + b0};
+        corners8(xyz, g.res[l], g.T, cs);
+        const int n = std::min(8, B - b0);
+        for (int s = 0; s < n; ++s) {
+          float a0 = 0.0f, a1 = 0.0f;
+          for (int c = 0; c < 8; ++c) {
+            const float* t = tab + 2 * cs.idx[c][s];
+            a0 += cs.w[c][s] * t[0];
+            a1 += cs.w[c][s] * t[1];
+          }
+          float* o = out + (b0 + s) * ld + l * 2;
+          o[0] = a0;
+          o[1] = a1;
+        }
       }
-      const __m256 lo = _mm256_unpacklo_ps(a0, a1), hi = _mm256_unpackhi_ps(a0, a1);
-      _mm256_storeu_ps(out + l * 2, _mm256_permute2f128_ps(lo, hi, 0x20));
-      _mm256_storeu_ps(out + l * 2 + 8, _mm256_permute2f128_ps(lo, hi, 0x31));
     }
+    return;
   }
 #endif
-  for (; l < g.L; ++l) encode_level_scalar(g, l, x, out);
+  for (int b = 0; b < B; ++b)
+    for (int64_t l = 0; l < g.L; ++l) encode_level_scalar(g, l, x + b * 3, out + b * ld);
 }
 
 // Small GEMMs on a block of samples, the MLPs' inner loops. With AVX2+FMA a register-
@@ -487,7 +482,7 @@ std::vector<at::Tensor> field_forward(const at::Tensor& x01, const at::Tensor& s
         s += static_cast<int64_t>(kBlock) * W;
       }
       float* rawc = s;
-      for (int b = 0; b < B; ++b) encode_one(grid, xp + (n0 + b) * 3, din[0] + static_cast<int64_t>(b) * LF);
+      encode_block(grid, xp + n0 * 3, B, din[0], LF);
       mlp_fwd(dens, B, din, gbuf);
       for (int b = 0; b < B; ++b) sp[n0 + b] = std::exp(std::min(gbuf[b * G], kMaxLogSigma));
       if (color) {
@@ -533,7 +528,8 @@ std::vector<at::Tensor> field_backward(const at::Tensor& x01, const at::Tensor& 
   const int64_t n_dens = dens.n_params, n_col = color ? col->n_params : 0;
   const int n_threads = at::get_num_threads();
   std::vector<std::vector<float>> acc(n_threads, std::vector<float>(n_dens + n_col, 0.0f));
-  at::Tensor d_enc = at::empty({N, LF}, x01.options());
+  // d_enc level-major [L, N, F]: each level's scatter then reads it contiguously
+  at::Tensor d_enc = at::empty({grid.L, N, grid.F}, x01.options());
   const int64_t n_blocks = (N + kBlock - 1) / kBlock;
   const float* gs = grad_sigma.data_ptr<float>();
   const float* gr = color ? grad_rgb.data_ptr<float>() : nullptr;
@@ -544,7 +540,8 @@ std::vector<at::Tensor> field_backward(const at::Tensor& x01, const at::Tensor& 
   at::parallel_for(0, n_blocks, 1, [&](int64_t begin, int64_t end) {
     const int tid = at::get_thread_num();
     float* g = acc[tid].data();
-    std::vector<float> scratch(static_cast<size_t>(kBlock) * W * 5);
+    std::vector<float> scratch(static_cast<size_t>(kBlock) * W * 5 + static_cast<size_t>(kBlock) * LF);
+    float* d_blk = scratch.data() + static_cast<int64_t>(5) * kBlock * W;  // B * LF
     float* mlp_scratch = scratch.data();                            // 2 * B * W
     float* d_g = scratch.data() + static_cast<int64_t>(2) * kBlock * W;  // B * W
     float* d_ci = d_g + static_cast<int64_t>(kBlock) * W;             // B * W
@@ -572,49 +569,67 @@ std::vector<at::Tensor> field_backward(const at::Tensor& x01, const at::Tensor& 
         // trunc_exp: the gradient is exp(min(g0, 15)) = sigma
         d_g[b * G] += gs[n0 + b] * sp[n0 + b];
       }
-      mlp_bwd(dens, B, din, d_g, g, dep + n0 * LF, mlp_scratch, W);
+      mlp_bwd(dens, B, din, d_g, g, d_blk, mlp_scratch, W);
+      for (int64_t l = 0; l < grid.L; ++l)
+        for (int b = 0; b < B; ++b)
+          for (int64_t f = 0; f < grid.F; ++f) dep[(l * N + n0 + b) * grid.F + f] = d_blk[b * LF + l * grid.F + f];
     }
   });
 
   const auto t_mid = std::chrono::steady_clock::now();
-  // scatter d_enc into the table, one level per thread: deterministic, no atomics
+  // scatter d_enc into the table, one level per thread (levels interleaved over the
+  // threads to balance cheap coarse and expensive fine levels): deterministic, no atomics.
+  // Plain read-modify-writes: merging runs of samples in one cell cost more than it saved.
   at::Tensor grad_table = at::zeros(table.sizes(), table.options());
   float* gt = grad_table.data_ptr<float>();
   const float* xp = x01.data_ptr<float>();
-  // Consecutive samples along a ray often fall in the same cell of a coarse level:
-  // their corner gradients are summed locally and written once per run of samples.
-  at::parallel_for(0, grid.L, 1, [&](int64_t l0, int64_t l1) {
-    int64_t idx[8], cur[8];
-    float w[8];
-    constexpr int kMaxF = 8;
-    float acc[8 * kMaxF];
-    const int64_t F = grid.F;
-    TORCH_CHECK(F <= kMaxF, "at most 8 features per level");
-    for (int64_t l = l0; l < l1; ++l) {
-      float* tab = gt + l * grid.T * F;
-      int64_t cur_key = -1;
-      auto flush = [&]() {
-        if (cur_key < 0) return;
-        for (int c = 0; c < 8; ++c)
-          for (int64_t f = 0; f < F; ++f) tab[cur[c] * F + f] += acc[c * F + f];
-      };
-      for (int64_t n = 0; n < N; ++n) {
-        const float* d = dep + n * LF + l * F;
-        bool any = false;
-        for (int64_t f = 0; f < F; ++f) any |= d[f] != 0.0f;
-        if (!any) continue;
-        const int64_t key = corners(xp + n * 3, grid.res[l], grid.T, idx, w);
-        if (key != cur_key) {
-          flush();
-          cur_key = key;
-          for (int c = 0; c < 8; ++c) cur[c] = idx[c];
-          for (int k = 0; k < 8 * F; ++k) acc[k] = 0.0f;
+  const int64_t F = grid.F;
+#ifdef MVG_AVX2
+  const bool vec = vector_levels(grid);
+#else
+  const bool vec = false;
+#endif
+  std::vector<float> xs_store;
+  if (vec) {  // coordinates as [3, N + 8] for the 8-lane corner computation
+    xs_store.assign(3 * (N + 8), 0.0f);
+    for (int64_t n = 0; n < N; ++n)
+      for (int k = 0; k < 3; ++k) xs_store[k * (N + 8) + n] = xp[n * 3 + k];
+  }
+  const int n_parts = static_cast<int>(std::min<int64_t>(n_threads, grid.L));
+  at::parallel_for(0, n_parts, 1, [&](int64_t p0, int64_t p1) {
+    for (int64_t part = p0; part < p1; ++part)
+      for (int64_t l = part; l < grid.L; l += n_parts) {
+        float* tab = gt + l * grid.T * F;
+        const float* dl = dep + l * N * F;
+#ifdef MVG_AVX2
+        if (vec) {
+          Corners8 cs;
+          for (int64_t n0 = 0; n0 < N; n0 += 8) {
+            const int n = static_cast<int>(std::min<int64_t>(8, N - n0));
+            const float* xyz[3] = {xs_store.data() + n0, xs_store.data() + (N + 8) + n0,
+                                   xs_store.data() + 2 * (N + 8) + n0};
+            corners8(xyz, grid.res[l], grid.T, cs);
+            for (int s = 0; s < n; ++s) {
+              const float d0 = dl[(n0 + s) * 2], d1 = dl[(n0 + s) * 2 + 1];
+              for (int c = 0; c < 8; ++c) {
+                float* t = tab + 2 * cs.idx[c][s];
+                t[0] += cs.w[c][s] * d0;
+                t[1] += cs.w[c][s] * d1;
+              }
+            }
+          }
+          continue;
         }
-        for (int c = 0; c < 8; ++c)
-          for (int64_t f = 0; f < F; ++f) acc[c * F + f] += w[c] * d[f];
+#endif
+        for (int64_t n = 0; n < N; ++n) {
+          int64_t idx[8];
+          float w[8];
+          corners(xp + n * 3, grid.res[l], grid.T, idx, w);
+          const float* d = dl + n * F;
+          for (int c = 0; c < 8; ++c)
+            for (int64_t f = 0; f < F; ++f) tab[idx[c] * F + f] += w[c] * d[f];
+        }
       }
-      flush();
-    }
   });
 
   if (std::getenv("MVGNERF_PROFILE") != nullptr) {
@@ -655,7 +670,8 @@ at::Tensor hash_encode(const at::Tensor& x01, const at::Tensor& table, const at:
   const float* xp = x01.data_ptr<float>();
   float* op = out.data_ptr<float>();
   at::parallel_for(0, N, 1024, [&](int64_t b, int64_t e) {
-    for (int64_t n = b; n < e; ++n) encode_one(grid, xp + n * 3, op + n * grid.L * grid.F);
+    for (int64_t n = b; n < e; n += kBlock)
+      encode_block(grid, xp + n * 3, static_cast<int>(std::min<int64_t>(kBlock, e - n)), op + n * grid.L * grid.F, grid.L * grid.F);
   });
   return out;
 }
