@@ -94,6 +94,24 @@ def test_fused_density_only_path_matches_torch():
 
 
 @needs_kernel
+@pytest.mark.parametrize("color_layers", [1, 2])
+def test_fused_inference_paths_match_torch(color_layers):
+    """Under no_grad the kernel saves nothing and computes only what is returned (density
+    alone: just the first output of the density MLP)."""
+    f = _small_field(color_layers)
+    x, d = _points()
+    out = {}
+    for use_kernel in (True, False):
+        f.use_kernel = use_kernel
+        with torch.no_grad():
+            s, c = f(x, d)
+            out[use_kernel] = (s, c, f.density(x))
+    (s1, c1, sd1), (s0, c0, sd0) = out[True], out[False]
+    assert torch.allclose(s1, s0, rtol=1e-5, atol=1e-6) and torch.allclose(c1, c0, atol=1e-6)
+    assert torch.allclose(sd1, sd0, rtol=1e-5, atol=1e-6) and torch.equal(sd1, s1)
+
+
+@needs_kernel
 def test_fused_kernel_is_deterministic():
     f = _small_field()
     x, d = _points()

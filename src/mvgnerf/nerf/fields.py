@@ -283,6 +283,16 @@ class FastField(Field):
         if color:
             params += [p for m in cols for p in (m.weight, m.bias)]
         sh = sh.contiguous() if sh is not None else torch.empty(0)
+        if not torch.is_grad_enabled():
+            # inference (e.g. the early-stop pass): nothing to save for a backward. Inside
+            # the autograd Function grad mode is always off and needs_input_grad holds even
+            # under no_grad, so it cannot tell this case apart.
+            ops = _ext.load_kernel()
+            dw, db = [m.weight for m in dens], [m.bias for m in dens]
+            cw, cb = ([m.weight for m in cols], [m.bias for m in cols]) if color else ([], [])
+            out = ops.field_forward(self._x01(x).contiguous(), sh, self.table, self.res, self.table_size,
+                                    dw, db, cw, cb, color, False)
+            return out[0], (out[1] if color else None)
         return _FusedField.apply(
             self._x01(x).contiguous(), sh, self.res, self.table_size, len(dens), len(cols), color, self.table, *params
         )

@@ -182,9 +182,10 @@ inline void encode_block(const Grid& g, const float* x, int B, float* out, int64
 // Small GEMMs on a block of samples, the MLPs' inner loops. With AVX2+FMA a register-
 // blocked micro-kernel (4 rows x 16 columns of accumulators); otherwise plain loops
 // that the compiler vectorises.
-// Y[B, N] = X[B, K] @ Bm[K, N] (+ bias[N]) (+ relu); Bm row-major. If accumulate, Y += ...
-inline void gemm_rows(const float* __restrict X, int B, int K, const float* __restrict Bm, int N,
-                      const float* __restrict bias, float* __restrict Y, bool relu) {
+// Y[B, N] = X[B, K] @ Bm[K, N] (+ bias[N]) (+ relu); Bm row-major with row stride ldb,
+// Y with row stride ldy.
+inline void gemm_rows(const float* __restrict X, int B, int K, const float* __restrict Bm, int ldb, int N,
+                      const float* __restrict bias, float* __restrict Y, int ldy, bool relu) {
   int r = 0;
 #ifdef MVG_AVX2
   if (N % 8 == 0) {
@@ -203,8 +204,8 @@ inline void gemm_rows(const float* __restrict X, int B, int K, const float* __re
           a00 = a10 = a20 = a30 = a01 = a11 = a21 = a31 = _mm256_setzero_ps();
         }
         for (int k = 0; k < K; ++k) {
-          const __m256 b0 = _mm256_loadu_ps(Bm + k * N + c);
-          const __m256 b1 = _mm256_loadu_ps(Bm + k * N + c + 8);
+          const __m256 b0 = _mm256_loadu_ps(Bm + k * ldb + c);
+          const __m256 b1 = _mm256_loadu_ps(Bm + k * ldb + c + 8);
           __m256 v = _mm256_broadcast_ss(x0 + k);
           a00 = _mm256_fmadd_ps(v, b0, a00); a01 = _mm256_fmadd_ps(v, b1, a01);
           v = _mm256_broadcast_ss(x1 + k);
@@ -220,16 +221,16 @@ inline void gemm_rows(const float* __restrict X, int B, int K, const float* __re
           a11 = _mm256_max_ps(a11, z); a20 = _mm256_max_ps(a20, z); a21 = _mm256_max_ps(a21, z);
           a30 = _mm256_max_ps(a30, z); a31 = _mm256_max_ps(a31, z);
         }
-        _mm256_storeu_ps(Y + (r + 0) * N + c, a00); _mm256_storeu_ps(Y + (r + 0) * N + c + 8, a01);
-        _mm256_storeu_ps(Y + (r + 1) * N + c, a10); _mm256_storeu_ps(Y + (r + 1) * N + c + 8, a11);
-        _mm256_storeu_ps(Y + (r + 2) * N + c, a20); _mm256_storeu_ps(Y + (r + 2) * N + c + 8, a21);
-        _mm256_storeu_ps(Y + (r + 3) * N + c, a30); _mm256_storeu_ps(Y + (r + 3) * N + c + 8, a31);
+        _mm256_storeu_ps(Y + (r + 0) * ldy + c, a00); _mm256_storeu_ps(Y + (r + 0) * ldy + c + 8, a01);
+        _mm256_storeu_ps(Y + (r + 1) * ldy + c, a10); _mm256_storeu_ps(Y + (r + 1) * ldy + c + 8, a11);
+        _mm256_storeu_ps(Y + (r + 2) * ldy + c, a20); _mm256_storeu_ps(Y + (r + 2) * ldy + c + 8, a21);
+        _mm256_storeu_ps(Y + (r + 3) * ldy + c, a30); _mm256_storeu_ps(Y + (r + 3) * ldy + c + 8, a31);
       }
       for (; c < N; c += 8) {
         __m256 a0, a1, a2, a3;
         a0 = a1 = a2 = a3 = bias != nullptr ? _mm256_loadu_ps(bias + c) : _mm256_setzero_ps();
         for (int k = 0; k < K; ++k) {
-          const __m256 b0 = _mm256_loadu_ps(Bm + k * N + c);
+          const __m256 b0 = _mm256_loadu_ps(Bm + k * ldb + c);
           a0 = _mm256_fmadd_ps(_mm256_broadcast_ss(x0 + k), b0, a0);
           a1 = _mm256_fmadd_ps(_mm256_broadcast_ss(x1 + k), b0, a1);
           a2 = _mm256_fmadd_ps(_mm256_broadcast_ss(x2 + k), b0, a2);
@@ -239,19 +240,19 @@ inline void gemm_rows(const float* __restrict X, int B, int K, const float* __re
           const __m256 z = _mm256_setzero_ps();
           a0 = _mm256_max_ps(a0, z); a1 = _mm256_max_ps(a1, z); a2 = _mm256_max_ps(a2, z); a3 = _mm256_max_ps(a3, z);
         }
-        _mm256_storeu_ps(Y + (r + 0) * N + c, a0); _mm256_storeu_ps(Y + (r + 1) * N + c, a1);
-        _mm256_storeu_ps(Y + (r + 2) * N + c, a2); _mm256_storeu_ps(Y + (r + 3) * N + c, a3);
+        _mm256_storeu_ps(Y + (r + 0) * ldy + c, a0); _mm256_storeu_ps(Y + (r + 1) * ldy + c, a1);
+        _mm256_storeu_ps(Y + (r + 2) * ldy + c, a2); _mm256_storeu_ps(Y + (r + 3) * ldy + c, a3);
       }
     }
   }
 #endif
   for (; r < B; ++r) {
     const float* x = X + r * K;
-    float* y = Y + r * N;
+    float* y = Y + r * ldy;
     for (int c = 0; c < N; ++c) y[c] = bias != nullptr ? bias[c] : 0.0f;
     for (int k = 0; k < K; ++k) {
       const float xk = x[k];
-      const float* b = Bm + k * N;
+      const float* b = Bm + k * ldb;
       for (int c = 0; c < N; ++c) y[c] += xk * b[c];
     }
     if (relu)
@@ -318,25 +319,19 @@ inline void gemm_tn_acc(const float* __restrict dY, const float* __restrict X, i
   }
 }
 
-// One linear layer (torch layout W [out, in], WT its transpose) on a block.
-inline void linear_fwd(const float* X, int B, int in, int out, const float* WT, const float* b, float* Y,
-                       bool relu) {
-  gemm_rows(X, B, in, WT, out, b, Y, relu);
-}
-
 // Backward of one layer, dY already multiplied by the activation's derivative:
-// dW += dY^T X, db += sum dY, dX = dY W (if dX is not null).
+// dW += dY^T X, db += sum dY, dX[:, :dx_cols] = dY W[:, :dx_cols] (if dX is not null).
 inline void linear_bwd(const float* X, const float* dY, int B, int in, int out, const float* W, float* dW,
-                       float* db, float* dX) {
+                       float* db, float* dX, int dx_cols) {
   gemm_tn_acc(dY, X, B, out, in, dW, db);
-  if (dX != nullptr) gemm_rows(dY, B, out, W, in, nullptr, dX, false);
+  if (dX != nullptr) gemm_rows(dY, B, out, W, in, dx_cols, nullptr, dX, dx_cols, false);
 }
 
 struct MLP {
   std::vector<const float*> W, b;  // W: [out, in] (torch layout)
-  std::vector<at::Tensor> WT_t;    // transposed copies, kept alive
-  std::vector<const float*> WT;
-  std::vector<int> in, out;
+  std::vector<at::Tensor> WT_t;    // transposed copies [in, outp] and biases [outp], kept alive
+  std::vector<const float*> WT, bp;
+  std::vector<int> in, out, outp;  // outp: out rounded up to 8 (zero columns) for the vector GEMM
   int64_t n_params = 0;  // sum of out*in + out
 
   MLP(const std::vector<at::Tensor>& weights, const std::vector<at::Tensor>& biases) {
@@ -346,12 +341,19 @@ struct MLP {
       TORCH_CHECK(w.dim() == 2 && w.is_contiguous() && w.scalar_type() == at::kFloat, "weights must be contiguous float32 [out, in]");
       TORCH_CHECK(biases[l].is_contiguous() && biases[l].numel() == w.size(0), "bias size mismatch");
       if (l > 0) TORCH_CHECK(w.size(1) == out.back(), "layer sizes do not chain");
+      const int64_t o = w.size(0), op = (o + 7) / 8 * 8;
       W.push_back(w.data_ptr<float>());
       b.push_back(biases[l].data_ptr<float>());
-      WT_t.push_back(w.t().contiguous());
-      WT.push_back(WT_t.back().data_ptr<float>());
+      at::Tensor wt = at::zeros({w.size(1), op}, w.options()), bt = at::zeros({op}, w.options());
+      wt.narrow(1, 0, o).copy_(w.t());
+      bt.narrow(0, 0, o).copy_(biases[l]);
+      WT_t.push_back(wt);
+      WT_t.push_back(bt);
+      WT.push_back(wt.data_ptr<float>());
+      bp.push_back(bt.data_ptr<float>());
       in.push_back(static_cast<int>(w.size(1)));
-      out.push_back(static_cast<int>(w.size(0)));
+      out.push_back(static_cast<int>(o));
+      outp.push_back(static_cast<int>(op));
       n_params += w.numel() + w.size(0);
     }
   }
@@ -359,21 +361,28 @@ struct MLP {
 };
 
 // Forward through an MLP on a block. inputs[l] is where layer l's input lives
-// (inputs[0] holds the block input; later ones receive hidden activations).
-inline void mlp_fwd(const MLP& m, int B, std::vector<float*>& inputs, float* out) {
+// (inputs[0] holds the block input; later ones receive hidden activations). The last
+// layer writes its first last_cols columns (a multiple of 8, <= outp) with row stride ldo.
+inline void mlp_fwd(const MLP& m, int B, std::vector<float*>& inputs, float* out, int ldo, int last_cols) {
   for (size_t l = 0; l < m.layers(); ++l) {
     const bool last = l + 1 == m.layers();
-    float* y = last ? out : inputs[l + 1];
-    linear_fwd(inputs[l], B, m.in[l], m.out[l], m.WT[l], m.b[l], y, !last);
+    if (last) {
+      gemm_rows(inputs[l], B, m.in[l], m.WT[l], m.outp[l], last_cols, m.bp[l], out, ldo, false);
+    } else {
+      TORCH_CHECK(m.outp[l] == m.out[l], "hidden widths must be multiples of 8");
+      gemm_rows(inputs[l], B, m.in[l], m.WT[l], m.outp[l], m.out[l], m.bp[l], inputs[l + 1], m.out[l], true);
+    }
   }
 }
 
 // Backward through an MLP on a block: dout [B, out_last] (w.r.t. the raw output),
-// grads accumulated into g (laid out layer by layer: W then b); d_in receives the
-// gradient w.r.t. the MLP input (if not null). scratch holds 2 * B * max_width floats.
+// grads accumulated into g (laid out layer by layer: W then b); d_in [B, d_in_cols]
+// receives the gradient w.r.t. the first d_in_cols MLP inputs (if not null).
+// scratch holds 2 * B * max_width floats.
 inline void mlp_bwd(const MLP& m, int B, const std::vector<const float*>& inputs, const float* dout, float* g,
-                    float* d_in, float* scratch, int max_width) {
-  std::vector<int64_t> offset(m.layers());
+                    float* d_in, int d_in_cols, float* scratch, int max_width) {
+  int64_t offset[16];
+  TORCH_CHECK(m.layers() <= 16, "at most 16 layers");
   int64_t off = 0;
   for (size_t l = 0; l < m.layers(); ++l) {
     offset[l] = off;
@@ -385,7 +394,7 @@ inline void mlp_bwd(const MLP& m, int B, const std::vector<const float*>& inputs
     float* dW = g + offset[l];
     float* db = dW + static_cast<int64_t>(m.out[l]) * m.in[l];
     float* dx = l == 0 ? d_in : bufs[l & 1];
-    linear_bwd(inputs[l], dy, B, m.in[l], m.out[l], m.W[l], dW, db, dx);
+    linear_bwd(inputs[l], dy, B, m.in[l], m.out[l], m.W[l], dW, db, dx, l == 0 ? d_in_cols : m.in[l]);
     if (l > 0) {
       // through the ReLU that produced inputs[l]
       const float* act = inputs[l];
@@ -415,17 +424,17 @@ void check_grid(const at::Tensor& x01, const at::Tensor& table, const at::Tensor
 int max_width(const MLP& a, const MLP* b) {
   int w = 0;
   for (int v : a.in) w = std::max(w, v);
-  for (int v : a.out) w = std::max(w, v);
+  for (int v : a.outp) w = std::max(w, v);
   if (b != nullptr) {
     for (int v : b->in) w = std::max(w, v);
-    for (int v : b->out) w = std::max(w, v);
+    for (int v : b->outp) w = std::max(w, v);
   }
   return w;
 }
 
 // Returns [sigma [N], rgb [N, 3] (or empty), saved activations...]. With save=false
-// nothing is saved (inference). Saved: the input of every density layer, the density
-// output g, then the input of every colour layer (the first is [g, sh]) and rgb.
+// nothing is saved (inference). Saved: the input of every density layer, then the input
+// of every colour layer (the first is [g, sh]).
 std::vector<at::Tensor> field_forward(const at::Tensor& x01, const at::Tensor& sh, const at::Tensor& table,
                                       const at::Tensor& res, int64_t T, const c10::List<at::Tensor>& dens_w,
                                       const c10::List<at::Tensor>& dens_b, const c10::List<at::Tensor>& col_w,
@@ -451,7 +460,6 @@ std::vector<at::Tensor> field_forward(const at::Tensor& x01, const at::Tensor& s
   std::vector<at::Tensor> saved;
   if (save) {
     for (size_t l = 0; l < dens.layers(); ++l) saved.push_back(at::empty({N, dens.in[l]}, opts));
-    saved.push_back(at::empty({N, G}, opts));
     if (color)
       for (size_t l = 0; l < col->layers(); ++l) saved.push_back(at::empty({N, col->in[l]}, opts));
   }
@@ -469,32 +477,33 @@ std::vector<at::Tensor> field_forward(const at::Tensor& x01, const at::Tensor& s
       const int64_t n0 = blk * kBlock;
       const int B = static_cast<int>(std::min<int64_t>(kBlock, N - n0));
       std::vector<float*> din(nd), cin(nc);
-      float* gbuf;
       float* s = scratch.data();
       for (size_t l = 0; l < nd; ++l) {
         din[l] = save ? saved[l].data_ptr<float>() + n0 * dens.in[l] : s;
         s += static_cast<int64_t>(kBlock) * W;
       }
-      gbuf = save ? saved[nd].data_ptr<float>() + n0 * G : s;
-      s += static_cast<int64_t>(kBlock) * W;
       for (size_t l = 0; l < nc; ++l) {
-        cin[l] = save ? saved[nd + 1 + l].data_ptr<float>() + n0 * col->in[l] : s;
+        cin[l] = save ? saved[nd + l].data_ptr<float>() + n0 * col->in[l] : s;
         s += static_cast<int64_t>(kBlock) * W;
       }
+      float* gbuf = s;
+      s += static_cast<int64_t>(kBlock) * W;
       float* rawc = s;
       encode_block(grid, xp + n0 * 3, B, din[0], LF);
-      mlp_fwd(dens, B, din, gbuf);
-      for (int b = 0; b < B; ++b) sp[n0 + b] = std::exp(std::min(gbuf[b * G], kMaxLogSigma));
+      // without colour only g[:, 0] is needed: the first 8 output columns
+      const int gcols = color ? dens.outp.back() : 8;
+      mlp_fwd(dens, B, din, gbuf, gcols, gcols);
+      for (int b = 0; b < B; ++b) sp[n0 + b] = std::exp(std::min(gbuf[b * gcols], kMaxLogSigma));
       if (color) {
-        const int CI = col->in[0];
+        const int CI = col->in[0], R = col->outp.back();
         for (int b = 0; b < B; ++b) {
           float* ci = cin[0] + static_cast<int64_t>(b) * CI;
-          for (int k = 0; k < G; ++k) ci[k] = gbuf[b * G + k];
+          for (int k = 0; k < G; ++k) ci[k] = gbuf[b * gcols + k];
           for (int k = 0; k < SH; ++k) ci[G + k] = shp[(n0 + b) * SH + k];
         }
-        mlp_fwd(*col, B, cin, rawc);
+        mlp_fwd(*col, B, cin, rawc, R, R);
         for (int b = 0; b < B; ++b)
-          for (int k = 0; k < 3; ++k) rp[(n0 + b) * 3 + k] = 1.0f / (1.0f + std::exp(-rawc[b * 3 + k]));
+          for (int k = 0; k < 3; ++k) rp[(n0 + b) * 3 + k] = 1.0f / (1.0f + std::exp(-rawc[b * R + k]));
       }
     }
   });
@@ -521,7 +530,7 @@ std::vector<at::Tensor> field_backward(const at::Tensor& x01, const at::Tensor& 
   const int G = dens.out.back();
   std::vector<at::Tensor> saved = check_list(saved_list);
   const size_t nd = dens.layers(), nc = color ? col->layers() : 0;
-  TORCH_CHECK(saved.size() == nd + 1 + nc, "saved activations do not match the MLPs");
+  TORCH_CHECK(saved.size() == nd + nc, "saved activations do not match the MLPs");
   TORCH_CHECK(grad_sigma.is_contiguous() && grad_sigma.numel() == N, "grad_sigma must be [N]");
   if (color) TORCH_CHECK(grad_rgb.is_contiguous() && grad_rgb.numel() == 3 * N, "grad_rgb must be [N, 3]");
   const int W = max_width(dens, col.get());
@@ -551,8 +560,7 @@ std::vector<at::Tensor> field_backward(const at::Tensor& x01, const at::Tensor& 
       const int B = static_cast<int>(std::min<int64_t>(kBlock, N - n0));
       std::vector<const float*> din(nd), cin(nc);
       for (size_t l = 0; l < nd; ++l) din[l] = saved[l].data_ptr<float>() + n0 * dens.in[l];
-      const float* gbuf = saved[nd].data_ptr<float>() + n0 * G;
-      for (size_t l = 0; l < nc; ++l) cin[l] = saved[nd + 1 + l].data_ptr<float>() + n0 * col->in[l];
+      for (size_t l = 0; l < nc; ++l) cin[l] = saved[nd + l].data_ptr<float>() + n0 * col->in[l];
       for (int64_t k = 0; k < static_cast<int64_t>(B) * G; ++k) d_g[k] = 0.0f;
       if (color) {
         for (int b = 0; b < B; ++b)
@@ -560,16 +568,15 @@ std::vector<at::Tensor> field_backward(const at::Tensor& x01, const at::Tensor& 
             const float c = rp[(n0 + b) * 3 + k];
             d_raw[b * 3 + k] = gr[(n0 + b) * 3 + k] * c * (1.0f - c);
           }
-        mlp_bwd(*col, B, cin, d_raw, g + n_dens, d_ci, mlp_scratch, W);
-        const int CI = col->in[0];
-        for (int b = 0; b < B; ++b)
-          for (int k = 0; k < G; ++k) d_g[b * G + k] = d_ci[b * CI + k];
+        // only the gradient w.r.t. g is needed, not w.r.t. the direction encoding
+        mlp_bwd(*col, B, cin, d_raw, g + n_dens, d_ci, G, mlp_scratch, W);
+        for (int64_t k = 0; k < static_cast<int64_t>(B) * G; ++k) d_g[k] = d_ci[k];
       }
       for (int b = 0; b < B; ++b) {
         // trunc_exp: the gradient is exp(min(g0, 15)) = sigma
         d_g[b * G] += gs[n0 + b] * sp[n0 + b];
       }
-      mlp_bwd(dens, B, din, d_g, g, d_blk, mlp_scratch, W);
+      mlp_bwd(dens, B, din, d_g, g, d_blk, static_cast<int>(LF), mlp_scratch, W);
       for (int64_t l = 0; l < grid.L; ++l)
         for (int b = 0; b < B; ++b)
           for (int64_t f = 0; f < grid.F; ++f) dep[(l * N + n0 + b) * grid.F + f] = d_blk[b * LF + l * grid.F + f];
