@@ -7,6 +7,8 @@ Modes (``--mode``):
   memory (max RSS of a child process per field).
 * ``quality``: mvg-nerf with the fast field for ``--minutes`` (30 for the reference)
   and for ``--short-minutes`` (5); test PSNR of each at the end, on all test views.
+* ``batch``: mvg-nerf for ``--minutes`` at each ``--targets`` samples per step (the
+  adaptive ray batch aims at it); test PSNR, depth and normal errors of each.
 * ``geometry``: nerf, nerf-depth, mvg-nerf (and mvg-nerf without MVS-guided sampling)
   for ``--minutes`` each; depth and normal error of the rendered test views against
   the exact ground truth, and PSNR.
@@ -285,6 +287,20 @@ def mode_quality(args) -> None:
     record("NeRF time to quality", body)
 
 
+def mode_batch(args) -> None:
+    rows = []
+    for target in args.targets:
+        run = f"batch-{target}"
+        train(args.ws, run, args.minutes, args.threads, eval_every=0, target_samples=target)
+        r = evaluate_run(args.ws, run)
+        rows.append([target, r["steps"], round(r["psnr"], 2), round(r["depth_mae"], 4), round(r["normal_mean_deg"], 1),
+                     round(r["normal_median_deg"], 1)])
+    body = (table(["samples/step", "steps", "test PSNR", "depth MAE (world)", "normal mean deg", "normal median deg"], rows)
+            + f"\n\nmvg-nerf, fast field, {args.minutes:g} min ({CLOCK} time) each, {args.threads} thread(s), object scene "
+            f"320x240; test views rendered at 1/2 resolution. {PRIOR_LABEL}")
+    record("NeRF samples per step at a fixed budget", body)
+
+
 def mode_geometry(args) -> None:
     runs = [("nerf", {}), ("nerf-depth", {}), ("mvg-nerf", {}), ("mvg-nerf-noguided", {"guided_sampling": False})]
     runs = [r for r in runs if r[0] in args.methods]
@@ -311,7 +327,7 @@ def mode_geometry(args) -> None:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--mode", choices=["throughput", "quality", "geometry", "_child"], required=True)
+    p.add_argument("--mode", choices=["throughput", "quality", "batch", "geometry", "_child"], required=True)
     p.add_argument("--ws", type=Path, default=Path("/tmp/nerf_bench_ws"), help="workspace (created if missing)")
     p.add_argument("--minutes", type=float, default=30.0)
     p.add_argument("--short-minutes", type=float, default=5.0)
@@ -322,6 +338,7 @@ def main() -> None:
     p.add_argument("--warmup", type=int, default=150)
     p.add_argument("--steps", type=int, default=15)
     p.add_argument("--eval-every", type=int, default=150)
+    p.add_argument("--targets", type=int, nargs="+", default=[16384, 32768, 65536, 131072])
     p.add_argument("--priors", choices=["mvs", "corrupted-gt"], default="mvs",
                    help="depth/normal/confidence priors of the geometric methods")
     args = p.parse_args()
@@ -329,7 +346,7 @@ def main() -> None:
         print(json.dumps(throughput_child(args.ws, args.field, "mvg-nerf", args.warmup, args.steps, args.threads_list)))
         return
     ensure_scene(args.ws, args.priors)
-    {"throughput": mode_throughput, "quality": mode_quality, "geometry": mode_geometry}[args.mode](args)
+    {"throughput": mode_throughput, "quality": mode_quality, "batch": mode_batch, "geometry": mode_geometry}[args.mode](args)
 
 
 if __name__ == "__main__":
