@@ -37,6 +37,7 @@ constexpr uint32_t kP1 = 2654435761u;
 constexpr uint32_t kP2 = 805459861u;
 constexpr int kBlock = 128;
 constexpr float kMaxLogSigma = 15.0f;
+constexpr int kPrefetch = 4;  // groups of 8 samples whose table rows are prefetched ahead
 
 struct Grid {
   const float* table;  // [L * T, F]
@@ -144,7 +145,8 @@ inline void corners8(const float* const xyz[3], int64_t res, int64_t T, Corners8
 #endif
 
 // Encodes B <= kBlock samples into out [B, ld] (columns 0..L*F), level by level so that
-// one level's table stays in cache for the whole block.
+// one level's table stays in cache for the whole block. The lookups are latency bound:
+// all corners of a level are computed first and their rows prefetched a few groups ahead.
 inline void encode_block(const Grid& g, const float* x, int B, float* out, int64_t ld) {
 #ifdef MVG_AVX2
   if (vector_levels(g)) {
@@ -152,19 +154,29 @@ inline void encode_block(const Grid& g, const float* x, int B, float* out, int64
     const int B8 = (B + 7) & ~7;
     for (int b = 0; b < B8; ++b)
       for (int k = 0; k < 3; ++k) xs[k][b] = b < B ? x[b * 3 + k] : 0.0f;
-    Corners8 cs;
+    Corners8 cs[kBlock / 8];
+    const int ng = (B + 7) / 8;
     for (int64_t l = 0; l < g.L; ++l) {
       const float* tab = g.table + l * g.T * 2;
-      for (int b0 = 0; b0 < B; b0 += 8) {
-        const float* xyz[3] = {xs[0] + b0, xs[1] + b0, xs[2] + b0};
-        corners8(xyz, g.res[l], g.T, cs);
+      for (int gi = 0; gi < ng; ++gi) {
+        const float* xyz[3] = {xs[0] + gi * 8, xs[1] + gi * 8, xs[2] + gi * 8};
+        corners8(xyz, g.res[l], g.T, cs[gi]);
+      }
+      for (int gi = 0; gi < std::min(ng, kPrefetch); ++gi)
+        for (int c = 0; c < 8; c += 2)
+          for (int s = 0; s < 8; ++s) _mm_prefetch(reinterpret_cast<const char*>(tab + 2 * cs[gi].idx[c][s]), _MM_HINT_T0);
+      for (int gi = 0; gi < ng; ++gi) {
+        if (gi + kPrefetch < ng)
+          for (int c = 0; c < 8; c += 2)
+            for (int s = 0; s < 8; ++s) _mm_prefetch(reinterpret_cast<const char*>(tab + 2 * cs[gi + kPrefetch].idx[c][s]), _MM_HINT_T0);
+        const int b0 = gi * 8;
         const int n = std::min(8, B - b0);
         for (int s = 0; s < n; ++s) {
           float a0 = 0.0f, a1 = 0.0f;
           for (int c = 0; c < 8; ++c) {
-            const float* t = tab + 2 * cs.idx[c][s];
-            a0 += cs.w[c][s] * t[0];
-            a1 += cs.w[c][s] * t[1];
+            const float* t = tab + 2 * cs[gi].idx[c][s];
+            a0 += cs[gi].w[c][s] * t[0];
+            a1 += cs[gi].w[c][s] * t[1];
           }
           float* o = out + (b0 + s) * ld + l * 2;
           o[0] = a0;
@@ -307,6 +319,30 @@ inline void gemm_tn_acc(const float* __restrict dY, const float* __restrict X, i
         _mm256_storeu_ps(dW + (n + 2) * K + k, a2); _mm256_storeu_ps(dW + (n + 3) * K + k, a3);
       }
     }
+    // remaining rows (e.g. a 3-channel output layer): one row of dW, 32 columns in registers
+    for (; n < N; ++n) {
+      float* dw = dW + n * K;
+      int k = 0;
+      for (; k + 32 <= K; k += 32) {
+        __m256 a0 = _mm256_loadu_ps(dw + k), a1 = _mm256_loadu_ps(dw + k + 8);
+        __m256 a2 = _mm256_loadu_ps(dw + k + 16), a3 = _mm256_loadu_ps(dw + k + 24);
+        for (int b = 0; b < B; ++b) {
+          const __m256 v = _mm256_broadcast_ss(dY + b * N + n);
+          const float* x = X + b * K + k;
+          a0 = _mm256_fmadd_ps(v, _mm256_loadu_ps(x), a0);
+          a1 = _mm256_fmadd_ps(v, _mm256_loadu_ps(x + 8), a1);
+          a2 = _mm256_fmadd_ps(v, _mm256_loadu_ps(x + 16), a2);
+          a3 = _mm256_fmadd_ps(v, _mm256_loadu_ps(x + 24), a3);
+        }
+        _mm256_storeu_ps(dw + k, a0); _mm256_storeu_ps(dw + k + 8, a1);
+        _mm256_storeu_ps(dw + k + 16, a2); _mm256_storeu_ps(dw + k + 24, a3);
+      }
+      for (; k < K; k += 8) {
+        __m256 a0 = _mm256_loadu_ps(dw + k);
+        for (int b = 0; b < B; ++b) a0 = _mm256_fmadd_ps(_mm256_broadcast_ss(dY + b * N + n), _mm256_loadu_ps(X + b * K + k), a0);
+        _mm256_storeu_ps(dw + k, a0);
+      }
+    }
   }
 #endif
   for (; n < N; ++n) {
@@ -399,8 +435,7 @@ inline void mlp_bwd(const MLP& m, int B, const std::vector<const float*>& inputs
       // through the ReLU that produced inputs[l]
       const float* act = inputs[l];
       const int64_t n = static_cast<int64_t>(B) * m.in[l];
-      for (int64_t k = 0; k < n; ++k)
-        if (act[k] <= 0.0f) dx[k] = 0.0f;
+      for (int64_t k = 0; k < n; ++k) dx[k] = act[k] <= 0.0f ? 0.0f : dx[k];  // select: vectorises
     }
     dy = dx;
   }
