@@ -92,3 +92,20 @@ def test_compare_refuses_bad_requests(compared, tmp_path):
     ws.update(split={**split.to_dict(), "train": list(split.train) + list(split.test), "test": []})
     with pytest.raises(MvgnerfError, match="no test views"):
         run_compare(CompareConfig(workspace=copy))
+
+
+def test_run_chains_the_stages_on_photos_with_known_poses_and_resumes(small_scene, tmp_path):
+    from mvgnerf.pipeline import RunConfig, run_all
+
+    scene_ws, _ = small_scene
+    out = tmp_path / "run"
+    cfg = RunConfig(images=scene_ws.root, output=out, train_minutes=0.0, steps=80, mesh_resolution=32)
+    assert run_all(cfg) == 0
+    ws = Workspace(out)
+    for stage in ("sfm", "mvs", "confidence", "train", "render", "mesh"):
+        assert ws.stage(stage) is not None, stage
+    mesh = out / ws.stage("mesh")["outputs"]["mesh"]
+    assert mesh.is_file() and len(list((out / "stereo" / "previews").glob("*.png"))) == len(ws.split().train)
+    before = mesh.stat().st_mtime_ns
+    assert run_all(cfg) == 0  # every stage is done: nothing is redone
+    assert mesh.stat().st_mtime_ns == before

@@ -438,7 +438,9 @@ class RunConfig:
     field: Literal["fast", "vanilla"] = "fast"
     """Radiance field (see `mvgnerf train --help`)."""
     train_minutes: float = 10.0
-    """Training budget in minutes of wall time."""
+    """Training budget in minutes of wall time (0: no time limit, --steps only)."""
+    steps: int = 1_000_000
+    """Upper bound on the optimisation steps (the time budget usually ends training first)."""
     mesh_resolution: int = 256
     """Marching-cubes grid along the longest side of the scene box."""
     threshold: float | Literal["auto"] = "auto"
@@ -458,6 +460,8 @@ def run_all(config: RunConfig) -> int:
     from mvgnerf.sfm import SfmConfig, run_sfm
 
     start = time.perf_counter()
+    if config.train_minutes <= 0 and config.steps <= 0:
+        raise MvgnerfError("--train-minutes and --steps are both 0: training would never stop")
     ws = Workspace(config.output)
     geometric = config.method != "nerf"
 
@@ -472,7 +476,7 @@ def run_all(config: RunConfig) -> int:
         ("confidence", lambda: run_confidence(ConfidenceConfig(workspace=ws.root, previews=True, device=config.device,
                                                                overwrite=config.overwrite))) if geometric else None,
         ("train", lambda: run_train(TrainConfig(workspace=ws.root, method=config.method, field=config.field,
-                                                run_name=config.method, steps=10**7, max_minutes=config.train_minutes,
+                                                run_name=config.method, steps=config.steps, max_minutes=config.train_minutes,
                                                 overwrite=True, device=config.device))),
         ("render", lambda: run_render(RenderConfig(workspace=ws.root, run=config.method, views="test",
                                                    device=config.device))),
