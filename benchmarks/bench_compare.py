@@ -37,7 +37,13 @@ def main() -> None:
     p.add_argument("--record-existing", type=Path, default=None,
                    help="only record the finished comparison in this workspace (WS/compare/results.json)")
     p.add_argument("--note", default="", help="with --record-existing: how that comparison was run")
+    p.add_argument("--tau-sweep", type=Path, default=None,
+                   help="re-mesh the NeRF runs of this compared workspace at each --taus and score the meshes")
+    p.add_argument("--taus", type=float, nargs="+", default=[10.0, 25.0, 50.0, 100.0])
     args = p.parse_args()
+    if args.tau_sweep is not None:
+        tau_sweep(args.tau_sweep, args.taus)
+        return
     if args.record_existing is not None:
         results = json.loads((args.record_existing / "compare" / "results.json").read_text())
         manifest = json.loads((args.record_existing / "manifest.json").read_text())
@@ -68,6 +74,36 @@ def main() -> None:
         note = (f"Training clock {args.clock}, {args.threads or 'default'} torch threads."
                 + (" Scene and MVS priors reused from an earlier run." if scene_s == 0.0 else ""))
         record_results(results, preset + (" --quick" if args.quick else ""), scene_s, compare_s, note)
+
+
+def tau_sweep(ws_root: Path, taus: list[float]) -> None:
+    """CD and F-score of every NeRF variant of a finished comparison at fixed density levels."""
+    from mvgnerf.data.workspace import Workspace
+    from mvgnerf.eval.geometry import evaluate_geometry, load_ground_truth, load_mesh
+    from mvgnerf.eval.region import BoxRegion
+    from mvgnerf.mesh import MeshConfig, run_mesh
+
+    results = json.loads((ws_root / "compare" / "results.json").read_text())
+    ws = Workspace(ws_root)
+    norm = ws.normalization()
+    gt, _ = load_ground_truth(ws.gt_dir / "points.ply")
+    region = BoxRegion(norm.box_min, norm.box_max)
+    rows = []
+    for m in results["methods"]:
+        if m["kind"] != "nerf":
+            continue
+        rows.append([m["name"], f"auto ({m['threshold']:.3g})", f"{m['chamfer']:.3e}", round(m["fscore"], 3),
+                     round(m["recall"], 3), round(m["precision"], 3)])
+        for tau in taus:
+            out = ws_root / "compare" / "tau-sweep" / f"{m['name']}-{tau:g}.ply"
+            run_mesh(MeshConfig(workspace=ws_root, run=m["name"], threshold=tau, output=out, color=False))
+            r = evaluate_geometry(load_mesh(out), gt, region)
+            rows.append([m["name"], f"{tau:g}", f"{r['chamfer']:.3e}", round(r["fscore"], 3), round(r["recall"], 3),
+                         round(r["precision"], 3)])
+    body = (table(["method", "tau", "CD", "F-score", "recall", "precision"], rows)
+            + f"\n\nThe NeRF runs of the comparison in `{ws_root.name}` ({results['subtitle']}) re-meshed at fixed "
+            "density levels (NeRF units; 'auto' is the comparison's own level), scored like Table 1.")
+    record("Comparison meshes at fixed density thresholds", body)
 
 
 def record_results(results: dict, preset: str, scene_s: float, compare_s: float | None, note: str) -> None:

@@ -23,7 +23,7 @@ def compared(tmp_path_factory):
     generate_scene(SceneConfig(output=root, num_views=8, width=96, height=72, supersample=1, num_gt_points=3000,
                                num_sparse_points=300, test_fraction=0.2))
     cfg = CompareConfig(workspace=root, methods=("nerf", "mvg-nerf"), train_minutes=0.0, steps=30, target_samples=16384,
-                        mesh_resolution=32, lpips=False, progress=False, threads=1, figure_views=1)
+                        mesh_resolution=32, threshold="auto", lpips=False, progress=False, threads=1, figure_views=1)
     assert run_compare(cfg) == 0
     return root, cfg
 
@@ -74,6 +74,18 @@ def test_compare_rerun_reuses_finished_methods(compared):
     assert run_compare(cfg) == 0
     assert ckpt.stat().st_mtime_ns == before
     assert (root / "compare" / "methods" / "nerf.json").read_text() == cached
+
+
+def test_an_empty_nerf_mesh_is_reported_not_fatal(compared, tmp_path):
+    root, cfg = compared
+    from dataclasses import replace
+
+    out = tmp_path / "cmp"
+    assert run_compare(replace(cfg, methods=("nerf",), baseline=False, threshold=1e9, output=out)) == 0
+    nerf = json.loads((out / "results.json").read_text())["methods"][0]
+    assert "no mesh" in nerf["error"] and nerf.get("chamfer") is None
+    assert np.isfinite(nerf["psnr"])  # the images are still scored
+    assert "no mesh" in (out / "report.html").read_text()
 
 
 def test_compare_refuses_bad_requests(compared, tmp_path):

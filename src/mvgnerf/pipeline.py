@@ -19,9 +19,13 @@ evaluates everything on the held-out split. It writes ``WS/compare/``::
 
 Geometry is scored against ``--gt`` (default ``WS/gt/points.ply``, written by ``mvgnerf
 scene``) inside the workspace's scene box; without ground truth the geometric columns
-are empty. Each NeRF is meshed at its own ``--threshold`` (default ``auto``: the
-density where its camera rays become half opaque, see ``mvgnerf mesh --help``), so each
-mesh is the surface that method renders.
+are empty. Every NeRF is meshed at the same density level, the paper's ``tau = 50``
+(``--threshold``; ``auto`` meshes each method at its own level instead, the density
+where its camera rays become half opaque, see ``mvgnerf mesh --help``). A common level
+is the paper's protocol and the fairer one: with ``auto`` the sharp density of
+``mvg-nerf`` got a high level (76) that cut holes in its mesh, while the diffuse
+density of ``nerf`` got a low one (11) that turned its fog into surfaces
+(``benchmarks/RESULTS.md``, "Comparison meshes at fixed density thresholds").
 
 The demo renders the built-in scene and runs ``compare`` on it. Its scene workspace has
 exact cameras, so depth, normals and meshes compare with the ground truth in one frame
@@ -80,8 +84,8 @@ class CompareConfig:
     """Fast field: field samples per training step (the ray batch adapts to it; see `mvgnerf train --help`)."""
     mesh_resolution: int = 256
     """Marching-cubes grid along the longest side of the scene box (paper: 256)."""
-    threshold: float | Literal["auto"] = "auto"
-    """Density level of the meshes: a number (the paper's 50, in mvgnerf's NeRF units) or auto per method."""
+    threshold: float | Literal["auto"] = 50.0
+    """Density level of every NeRF mesh (the paper's protocol: one level, 50, for all methods; NeRF units), or auto: each method's own level."""
     gt: Path | None = None
     """Ground-truth points or mesh in world units (default: WORKSPACE/gt/points.ply if present)."""
     fscore_tau: float | None = None
@@ -191,12 +195,15 @@ def _run_nerf(ws: Workspace, method: str, config: CompareConfig, out: Path, gt, 
     seconds["eval_images"] = time.perf_counter() - t
     mesh_path = out / "meshes" / f"{method}.ply"
     t = time.perf_counter()
-    run_mesh(MeshConfig(workspace=ws.root, run=method, resolution=config.mesh_resolution, threshold=config.threshold,
-                        output=mesh_path, device=config.device))
+    try:
+        run_mesh(MeshConfig(workspace=ws.root, run=method, resolution=config.mesh_resolution, threshold=config.threshold,
+                            output=mesh_path, device=config.device))
+        result["threshold"] = (ws.stage("mesh") or {}).get("threshold")
+    except MvgnerfError as exc:  # e.g. a density that never reaches tau: an empty mesh is this method's result
+        result["error"] = f"no mesh: {exc}"
+        result["threshold"] = config.threshold if config.threshold != "auto" else None
     seconds["mesh"] = time.perf_counter() - t
-    mesh_stage = ws.stage("mesh") or {}
-    result["threshold"] = mesh_stage.get("threshold")
-    if gt is not None:
+    if gt is not None and "error" not in result:
         t = time.perf_counter()
         result.update(_geometry(mesh_path, gt, region, config.fscore_tau))
         seconds["eval_mesh"] = time.perf_counter() - t
@@ -506,8 +513,8 @@ class DemoConfig:
     """Built-in scene to generate (see `mvgnerf scene --help`)."""
     quick: bool = False
     """A run of about two minutes: 20 views at 200x150, 20 s of training per method, meshes at 128^3."""
-    train_minutes: float = 2.5
-    """Training budget of each NeRF variant in minutes (ignored with --quick)."""
+    train_minutes: float = 2.0
+    """Training budget of each NeRF variant in minutes (ignored with --quick); the default keeps the demo under 15 minutes on 2 cores."""
     sfm: bool = False
     """Also run SfM on the rendered photos alone and measure its poses against the exact cameras."""
     overwrite: bool = True

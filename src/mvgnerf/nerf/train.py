@@ -366,8 +366,9 @@ def run_train(config: TrainConfig) -> int:
         (run.run_dir / "log.jsonl").unlink()
     run.write_config()
     total_steps = config.steps
-    bar = tqdm(total=total_steps, initial=min(run.step, total_steps), disable=not config.progress, unit="step",
-               desc=f"{config.method}/{config.field}")
+    # the bar counts percent of the run: steps or the time budget, whichever ends it first
+    bar = tqdm(total=100.0, initial=round(100 * min(run.progress(), 1.0), 1), disable=not config.progress, unit="%",
+               desc=f"{config.method}/{config.field}", bar_format="{l_bar}{bar}| {n:.0f}% [{elapsed}<{remaining}{postfix}]")
     last_eval = {}
     try:
         clock = time.process_time if config.clock == "process" else time.perf_counter
@@ -384,8 +385,8 @@ def run_train(config: TrainConfig) -> int:
                 run.log({"step": run.step, "time": round(run.elapsed, 3), **last_eval})
             if config.checkpoint_every > 0 and run.step % config.checkpoint_every == 0:
                 run.save()
-            bar.update(1)
-            bar.set_postfix(loss=f"{res['total']:.4f}", psnr=f"{psnr(res['rgb']):.2f}", rays=res["rays"],
+            bar.update(round(100 * min(run.progress(), 1.0), 1) - bar.n)
+            bar.set_postfix(step=run.step, loss=f"{res['total']:.4f}", psnr=f"{psnr(res['rgb']):.2f}", rays=res["rays"],
                             spr=f"{res['samples'] / max(res['rays'], 1):.0f}", **(
                                 {"test": f"{last_eval['test_psnr']:.2f}"} if "test_psnr" in last_eval else {}))
     except KeyboardInterrupt:
