@@ -512,7 +512,7 @@ class DemoConfig:
     preset: Literal["object", "truck"] = "object"
     """Built-in scene to generate (see `mvgnerf scene --help`)."""
     quick: bool = False
-    """A run of about two minutes: 20 views at 200x150, 20 s of training per method, meshes at 128^3."""
+    """A run of about three minutes: 20 views at 200x150, 20 s of training per method, meshes at 128^3 at each method's auto threshold."""
     train_minutes: float = 2.0
     """Training budget of each NeRF variant in minutes (ignored with --quick); the default keeps the demo under 15 minutes on 2 cores."""
     sfm: bool = False
@@ -527,7 +527,8 @@ class DemoConfig:
     def compare_config(self, workspace: Path) -> CompareConfig:
         cfg = CompareConfig(workspace=workspace, train_minutes=self.train_minutes, overwrite=self.overwrite)
         if self.quick:
-            cfg = replace(cfg, train_minutes=1.0 / 3.0, mesh_resolution=128, figure_views=1)
+            # 20 s of training rarely reaches the paper's tau anywhere: mesh each method at its own level
+            cfg = replace(cfg, train_minutes=1.0 / 3.0, mesh_resolution=128, threshold="auto", figure_views=1)
         return cfg
 
 
