@@ -359,9 +359,9 @@ def run_compare(config: CompareConfig) -> int:
 
     gt_path = config.gt if config.gt is not None else (ws.gt_dir / "points.ply" if (ws.gt_dir / "points.ply").is_file() else None)
     gt = region = None
+    norm = ws.normalization()
     if gt_path is not None:
         gt, _ = load_ground_truth(gt_path)
-        norm = ws.normalization()
         region = BoxRegion(norm.box_min, norm.box_max)
     method_dir = out / "methods"
     methods: list[dict] = []
@@ -415,7 +415,7 @@ def run_compare(config: CompareConfig) -> int:
     view = None
     views = {v.name: v for v in ws.views()}
     if split.test and split.test[0] in views:
-        view = (views[split.test[0]].cam_from_world, (ws.normalization().box_min + ws.normalization().box_max) / 2)
+        view = (views[split.test[0]].cam_from_world, (norm.box_min + norm.box_max) / 2)
     write_report(out / "report.html", results, figures, meshes, view=view)
     timings["report"] = time.perf_counter() - t
     total = time.perf_counter() - start

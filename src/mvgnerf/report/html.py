@@ -45,19 +45,16 @@ def cluster_vertices(vertices: np.ndarray, faces: np.ndarray, cells: int) -> tup
 
 def simplify(mesh: trimesh.Trimesh, max_faces: int) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """``(vertices, faces, colors uint8 [V, 3] or None)`` with at most ``max_faces`` faces."""
-    v = np.asarray(mesh.vertices, dtype=np.float64)
-    f = np.asarray(mesh.faces, dtype=np.int64)
-    colors = np.asarray(mesh.visual.vertex_colors)[:, :3] if mesh.visual.kind == "vertex" else None
+    v0 = np.asarray(mesh.vertices, dtype=np.float64)
+    v, f = v0, np.asarray(mesh.faces, dtype=np.int64)
+    c0 = np.asarray(mesh.visual.vertex_colors)[:, :3].astype(np.float64) if mesh.visual.kind == "vertex" else None
+    colors = c0
     cells = 512
     while len(f) > max_faces and cells >= 8:
-        v2, f2, inv = cluster_vertices(np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces), cells)
-        if colors is not None:
-            c0 = np.asarray(mesh.visual.vertex_colors)[:, :3].astype(np.float64)
+        v, f, inv = cluster_vertices(v0, np.asarray(mesh.faces), cells)  # always from the original mesh
+        if c0 is not None:
             cnt = np.bincount(inv)
-            colors2 = np.stack([np.bincount(inv, weights=c0[:, k]) for k in range(3)], axis=1) / cnt[:, None]
-        v, f = v2, f2
-        if colors is not None:
-            colors = colors2
+            colors = np.stack([np.bincount(inv, weights=c0[:, k]) for k in range(3)], axis=1) / cnt[:, None]
         cells = int(cells * 0.75)
     if colors is not None:
         colors = np.clip(np.round(colors), 0, 255).astype(np.uint8)
