@@ -172,6 +172,37 @@ def test_occupancy_grid_follows_the_density():
 
 
 
+def test_occupancy_update_is_a_max_ema_over_the_visited_cells():
+    """Against a per-cell loop over the points the update evaluated: each visited
+    cell is evaluated once; unvisited and unseen cells keep their value."""
+    aabb = torch.tensor([[-1.0] * 3, [1.0] * 3])
+    grid = OccupancyGrid(aabb, resolution=8)
+    g = torch.Generator().manual_seed(0)
+    grid.occs.uniform_(0.0, 5.0, generator=g)
+    grid.occs[:40] = -1.0
+    grid.binary = grid.occs > 2.0
+    before = grid.occs.clone()
+    seen = []
+
+    def field(x):
+        seen.append(x.clone())
+        return (x * 7).sin().abs().sum(-1) * 3
+
+    grid.update(field, threshold=10.0, decay=0.5, generator=g, fraction=0.5)
+    x = torch.cat(seen)
+    cells = grid.cell_index(x)
+    ref = before.clone()
+    visited = set()
+    for c, v in zip(cells.tolist(), field(x).tolist()):
+        assert c not in visited
+        ref[c] = max(before[c].item() * 0.5, v)
+        visited.add(c)
+    assert len(visited) > 100 and min(visited) >= 40
+    assert torch.allclose(grid.occs, ref, atol=1e-6)
+    mean = ref[ref >= 0].mean()
+    assert torch.equal(grid.binary, (ref > mean) & (ref >= 0))
+
+
 _SCALAR_CHECK = """
 import torch
 from mvgnerf.nerf import _ext

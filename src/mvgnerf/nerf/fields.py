@@ -304,6 +304,19 @@ class FastField(Field):
         rgb = torch.sigmoid(self.color_mlp(torch.cat([g, sh], dim=-1))) if color else None
         return sigma, rgb
 
+    @torch.no_grad()
+    def early_stop_mask(self, origins, directions, t, deltas, mask, eps: float, width: int) -> torch.Tensor | None:
+        """The C++ version of :meth:`RadianceModel._early_stop_torch` (``[R, S]`` bool), or
+        None where the kernel does not run (it is tested against the torch version)."""
+        if not self.kernel_active(t):
+            return None
+        dens = self._linears(self.density_mlp)
+        return _ext.load_kernel().early_stop(
+            origins.contiguous(), directions.contiguous(), t.contiguous(), deltas.contiguous(), mask.contiguous(),
+            self.aabb.contiguous(), float(eps), int(width), self.table, self.res, self.table_size,
+            [m.weight for m in dens], [m.bias for m in dens],
+        )
+
     def density(self, x: torch.Tensor) -> torch.Tensor:
         if x.shape[0] == 0:
             return x.new_zeros(0)
@@ -368,6 +381,19 @@ class OccupancyGrid(nn.Module):
         inside = ((x >= self.aabb[0]) & (x <= self.aabb[1])).all(dim=-1)
         return self.binary[self.cell_index(x)] & inside
 
+    def query_rays(
+        self,
+        origins: torch.Tensor,  # [R, 3]
+        directions: torch.Tensor,  # [R, 3]
+        t: torch.Tensor,  # [R, S]
+    ) -> torch.Tensor:  # [R, S] bool
+        """``query(o + t d)`` without the ``[R, S, 3]`` points: the C++ kernel on the CPU."""
+        ops = _ext.load_kernel() if t.device.type == "cpu" and t.dtype == torch.float32 else None
+        if ops is None:
+            return self.query(origins[:, None, :] + t[..., None] * directions[:, None, :])
+        return ops.occupancy_mask(origins.contiguous(), directions.contiguous(), t.contiguous(), self.binary.contiguous(),
+                                  self.aabb.contiguous())
+
     @torch.no_grad()
     def mark_unseen(self, K: torch.Tensor, cams_from_nerf: torch.Tensor, sizes: torch.Tensor,
                     chunk: int = 1 << 18) -> None:
@@ -391,21 +417,26 @@ class OccupancyGrid(nn.Module):
 
     @torch.no_grad()
     def update(self, density_fn, threshold: float, decay: float = 0.95, warmup: bool = False,
-               generator: torch.Generator | None = None, chunk: int = 1 << 18) -> None:
-        """One EMA update: all cells during warm-up (grids up to 64^3), else a quarter of
-        the cells at random plus as many occupied ones (each at a random point inside
-        the cell)."""
+               generator: torch.Generator | None = None, chunk: int = 1 << 18, fraction: float = 0.25) -> None:
+        """One EMA update ``occ <- max(decay * occ, σ(x))`` of the visited cells: all of
+        them during warm-up (grids up to 64^3), else ``fraction`` of the cells at random
+        plus as many occupied ones, each at a random point inside the cell."""
         n = self.resolution**3
         dev = self.occs.device
         if warmup and n <= 1 << 18:
             idx = torch.arange(n, device=dev)
         else:
-            uniform = torch.randint(0, n, (n // 4,), device=dev, generator=generator)
+            m = max(int(n * fraction), 1)
+            uniform = torch.randint(0, n, (m,), device=dev, generator=generator)
             occupied = torch.nonzero(self.binary).flatten()
-            if len(occupied) > n // 4:
-                pick = torch.randint(0, len(occupied), (n // 4,), device=dev, generator=generator)
+            if len(occupied) > m:
+                pick = torch.randint(0, len(occupied), (m,), device=dev, generator=generator)
                 occupied = occupied[pick]
-            idx = torch.unique(torch.cat([uniform, occupied]))
+            visit = torch.zeros(n, dtype=torch.bool, device=dev)
+            visit[uniform] = True
+            visit[occupied] = True
+            # deduplicated and sorted (cache-friendly lookups) without a sort
+            idx = torch.nonzero(visit).flatten()
         idx = idx[self.occs[idx] >= 0]
         jitter = torch.rand(len(idx), 3, device=dev, generator=generator)
         new = torch.cat([density_fn(self.cell_centers(idx[s : s + chunk], jitter[s : s + chunk]))

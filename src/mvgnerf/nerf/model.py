@@ -69,6 +69,7 @@ class ModelConfig:
     occ_threshold: float = 0.01
     guided_samples: int = 24
     early_stop: float = 1e-4
+    early_stop_round: int = 16
     guided_spread_min: float = 0.02
     guided_spread_max: float = 0.2
     # normals
@@ -143,17 +144,48 @@ class RadianceModel(nn.Module):
 
     @torch.no_grad()
     def _early_stop(self, o, d, t, near, far, dnorm, mask):
+        """``[R, S]`` bool: the masked samples whose transmittance exceeds ``early_stop``
+        (:meth:`_early_stop_torch`; the fast field's C++ kernel where it runs)."""
+        starts, ends = sample_intervals(t, near, far)
+        deltas = (ends - starts) * dnorm
+        keep = None
+        if isinstance(self.field, FastField):
+            keep = self.field.early_stop_mask(o, d, t, deltas, mask, self.cfg.early_stop, self.cfg.early_stop_round)
+        return keep if keep is not None else self._early_stop_torch(o, d, t, deltas, mask)
+
+    @torch.no_grad()
+    def _early_stop_torch(self, o, d, t, deltas, mask):
         """Drop samples behind which the ray is already opaque: a density-only pass
         without gradients gives the transmittance ``T_i``; samples with
         ``T_i < early_stop`` can change neither the colour nor any gradient by more
-        than that fraction (nerfacc's ``early_stop_eps``)."""
+        than that fraction (nerfacc's ``early_stop_eps``).
+
+        The pass runs front to back in rounds over each ray's occupied samples (ranks
+        ``[0, 16)``, ``[16, 48)``, ... doubling): a ray whose transmittance after a round
+        is below ``early_stop`` is not evaluated further. ``T_i`` is a prefix sum, so the
+        samples kept are exactly those of one pass over every occupied sample, which
+        evaluates many more densities behind surfaces."""
         R, S = t.shape
-        idx = torch.nonzero(mask.reshape(-1)).flatten()
-        x = (o[:, None, :] + t[..., None] * d[:, None, :]).reshape(-1, 3)[idx]
-        sigma = torch.zeros(R * S, device=t.device, dtype=t.dtype).index_put((idx,), self.field.density(x)).reshape(R, S)
-        starts, ends = sample_intervals(t, near, far)
-        _, trans = render_weights(sigma, (ends - starts) * dnorm)
-        return mask & (trans > self.cfg.early_stop)
+        rank = torch.cumsum(mask, dim=-1, dtype=torch.int32) - 1  # among the ray's occupied samples
+        sigma = torch.zeros(R * S, device=t.device, dtype=t.dtype)
+        evaluated = torch.zeros_like(mask)
+        active = torch.ones(R, dtype=torch.bool, device=t.device)
+        lo, width = 0, self.cfg.early_stop_round
+        while lo < S:
+            hi = lo + width
+            sel = mask & (rank >= lo) & (rank < hi) & active[:, None]
+            idx = torch.nonzero(sel.reshape(-1)).flatten()
+            if idx.numel() == 0:
+                break
+            ray = idx // S
+            x = o[ray] + t.reshape(-1)[idx, None] * d[ray]
+            sigma[idx] = self.field.density(x)
+            evaluated |= sel
+            optical = (sigma.view(R, S) * deltas).sum(dim=-1)
+            active &= torch.exp(-optical) > self.cfg.early_stop
+            lo, width = hi, 2 * width
+        _, trans = render_weights(sigma.view(R, S), deltas)
+        return evaluated & (trans > self.cfg.early_stop)
 
     def _normals(self, field, x, weights, mask, normal_rays, R_cam):
         """``N̂ = R Σ w n`` ``[R, 3]`` over each ray's ``normal_samples`` largest weights
@@ -219,8 +251,7 @@ class RadianceModel(nn.Module):
             mask, field = None, self.field
         else:
             t = stratified_samples(near, far, cfg.samples, jitter(cfg.samples))  # [R, S]
-            x = o[:, None, :] + t[..., None] * d[:, None, :]
-            mask = self.occupancy.query(x) & (far > near)[:, None]
+            mask = self.occupancy.query_rays(o, d, t) & (far > near)[:, None]
             if train and prior_depth is not None and cfg.guided_samples > 0:
                 conf = prior_conf if prior_conf is not None else torch.ones_like(prior_depth)
                 t_g, valid = self._guided(near, far, prior_depth, conf, generator)

@@ -718,16 +718,152 @@ at::Tensor hash_encode(const at::Tensor& x01, const at::Tensor& table, const at:
   return out;
 }
 
+// ------------------------------------------------------------------ sampler ops
+// Mirror OccupancyGrid.query and RadianceModel._early_stop_torch (tested against them).
+
+// x = o + t d without FMA contraction, as torch computes it (cell boundaries must agree).
+__attribute__((optimize("fp-contract=off"))) inline void ray_point(const float* o, const float* d, float t, float* x) {
+  for (int k = 0; k < 3; ++k) {
+    const float td = t * d[k];
+    x[k] = o[k] + td;
+  }
+}
+
+void check_rays(const at::Tensor& origins, const at::Tensor& dirs, const at::Tensor& t, const at::Tensor& aabb) {
+  for (const at::Tensor* a : {&origins, &dirs, &t, &aabb})
+    TORCH_CHECK(a->device().is_cpu() && a->is_contiguous() && a->scalar_type() == at::kFloat, "sampler ops take contiguous float32 CPU tensors");
+  TORCH_CHECK(origins.dim() == 2 && origins.size(1) == 3 && dirs.sizes() == origins.sizes(), "origins, directions must be [R, 3]");
+  TORCH_CHECK(t.dim() == 2 && t.size(0) == origins.size(0), "t must be [R, S]");
+  TORCH_CHECK(aabb.numel() == 6, "aabb must be [2, 3]");
+}
+
+// [R, S] bool: sample inside the box and in an occupied cell of the resolution^3 grid.
+__attribute__((optimize("fp-contract=off")))
+at::Tensor occupancy_mask(const at::Tensor& origins, const at::Tensor& dirs, const at::Tensor& t, const at::Tensor& binary,
+                          const at::Tensor& aabb) {
+  check_rays(origins, dirs, t, aabb);
+  TORCH_CHECK(binary.scalar_type() == at::kBool && binary.is_contiguous(), "binary must be a contiguous bool grid");
+  const int64_t R = t.size(0), S = t.size(1), n = binary.numel();
+  const int64_t r = std::llround(std::cbrt(static_cast<double>(n)));
+  TORCH_CHECK(r * r * r == n, "binary must hold resolution^3 cells");
+  at::Tensor out = at::empty({R, S}, t.options().dtype(at::kBool));
+  const float *op = origins.data_ptr<float>(), *dp = dirs.data_ptr<float>(), *tp = t.data_ptr<float>(), *ab = aabb.data_ptr<float>();
+  const bool* bp = binary.data_ptr<bool>();
+  bool* mp = out.data_ptr<bool>();
+  const float ext[3] = {ab[3] - ab[0], ab[4] - ab[1], ab[5] - ab[2]};
+  const float rf = static_cast<float>(r);
+  at::parallel_for(0, R, 64, [&](int64_t b, int64_t e) {
+    for (int64_t ray = b; ray < e; ++ray)
+      for (int64_t i = 0; i < S; ++i) {
+        float x[3];
+        ray_point(op + ray * 3, dp + ray * 3, tp[ray * S + i], x);
+        bool inside = true;
+        int64_t ijk[3];
+        for (int k = 0; k < 3; ++k) {
+          inside &= (x[k] >= ab[k]) & (x[k] <= ab[3 + k]);
+          const float u = (x[k] - ab[k]) / ext[k] * rf;
+          ijk[k] = std::clamp<int64_t>(static_cast<int64_t>(u), 0, r - 1);
+        }
+        mp[ray * S + i] = inside && bp[(ijk[0] * r + ijk[1]) * r + ijk[2]];
+      }
+  });
+  return out;
+}
+
+// Early stop of the fast sampler: the density at each ray's masked samples front to
+// back, in rounds of `width` samples (doubling) over the rays whose transmittance is
+// still above eps; returns [R, S] bool: evaluated and T_i > eps, T_i = exp(-sum_{j<i} sigma_j delta_j).
+at::Tensor early_stop(const at::Tensor& origins, const at::Tensor& dirs, const at::Tensor& t, const at::Tensor& deltas,
+                      const at::Tensor& mask, const at::Tensor& aabb, double eps, int64_t width, const at::Tensor& table,
+                      const at::Tensor& res, int64_t T, const c10::List<at::Tensor>& dens_w,
+                      const c10::List<at::Tensor>& dens_b) {
+  check_rays(origins, dirs, t, aabb);
+  TORCH_CHECK(deltas.sizes() == t.sizes() && deltas.is_contiguous() && deltas.scalar_type() == at::kFloat, "deltas must be float32 [R, S]");
+  TORCH_CHECK(mask.sizes() == t.sizes() && mask.is_contiguous() && mask.scalar_type() == at::kBool, "mask must be bool [R, S]");
+  TORCH_CHECK(width > 0, "round width must be positive");
+  const int64_t R = t.size(0), S = t.size(1);
+  const float *op = origins.data_ptr<float>(), *dp = dirs.data_ptr<float>(), *tp = t.data_ptr<float>();
+  const float *dl = deltas.data_ptr<float>(), *ab = aabb.data_ptr<float>();
+  const bool* mp = mask.data_ptr<bool>();
+  const float ext[3] = {ab[3] - ab[0], ab[4] - ab[1], ab[5] - ab[2]};
+  std::vector<float> sigma(static_cast<size_t>(R * S), 0.0f), optical(R, 0.0f);
+  std::vector<uint8_t> evaluated(static_cast<size_t>(R * S), 0), active(R, 1);
+  std::vector<int64_t> next(R, 0);  // first sample not yet looked at
+  std::vector<int64_t> where;
+  const at::Tensor no_sh = at::empty({0}, t.options());
+  const c10::List<at::Tensor> none;
+  const float log_eps = -std::log(static_cast<float>(eps));
+  for (int64_t w = width;; w *= 2) {
+    where.clear();
+    for (int64_t ray = 0; ray < R; ++ray) {
+      if (!active[ray]) continue;
+      int64_t i = next[ray], taken = 0;
+      for (; i < S && taken < w; ++i)
+        if (mp[ray * S + i]) {
+          where.push_back(ray * S + i);
+          ++taken;
+        }
+      next[ray] = i;
+      if (i >= S) active[ray] = 0;  // nothing left after this round
+    }
+    const int64_t M = static_cast<int64_t>(where.size());
+    if (M == 0) break;
+    at::Tensor x01 = at::empty({M, 3}, t.options());
+    std::vector<uint8_t> inside(M);
+    float* xp = x01.data_ptr<float>();
+    at::parallel_for(0, M, 4096, [&](int64_t b, int64_t e) {
+      for (int64_t m = b; m < e; ++m) {
+        const int64_t ray = where[m] / S;
+        float x[3];
+        ray_point(op + ray * 3, dp + ray * 3, tp[where[m]], x);
+        bool in = true;
+        for (int k = 0; k < 3; ++k) {
+          in &= (x[k] >= ab[k]) & (x[k] <= ab[3 + k]);
+          xp[m * 3 + k] = std::clamp((x[k] - ab[k]) / ext[k], 0.0f, 1.0f);
+        }
+        inside[m] = in;
+      }
+    });
+    const at::Tensor s = field_forward(x01, no_sh, table, res, T, dens_w, dens_b, none, none, false, false)[0];
+    const float* sp = s.data_ptr<float>();
+    for (int64_t m = 0; m < M; ++m) {
+      const int64_t k = where[m];
+      sigma[k] = inside[m] ? sp[m] : 0.0f;
+      evaluated[k] = 1;
+      optical[k / S] += sigma[k] * dl[k];
+    }
+    for (int64_t ray = 0; ray < R; ++ray)
+      if (active[ray] && !(optical[ray] < log_eps)) active[ray] = 0;
+  }
+  at::Tensor keep = at::empty({R, S}, mask.options());
+  bool* kp = keep.data_ptr<bool>();
+  at::parallel_for(0, R, 64, [&](int64_t b, int64_t e) {
+    for (int64_t ray = b; ray < e; ++ray) {
+      float acc = 0.0f;  // sum_{j<i} sigma_j delta_j; exp(-acc) > eps in log space
+      for (int64_t i = 0; i < S; ++i) {
+        const int64_t k = ray * S + i;
+        kp[k] = evaluated[k] && acc < log_eps;
+        acc += sigma[k] * dl[k];
+      }
+    }
+  });
+  return keep;
+}
+
 }  // namespace
 
 TORCH_LIBRARY(mvgnerf_nerf, m) {
   m.def("field_forward(Tensor x01, Tensor sh, Tensor table, Tensor res, int T, Tensor[] dens_w, Tensor[] dens_b, Tensor[] col_w, Tensor[] col_b, bool color, bool save) -> Tensor[]");
   m.def("field_backward(Tensor x01, Tensor grad_sigma, Tensor grad_rgb, Tensor sigma, Tensor rgb, Tensor[] saved, Tensor table, Tensor res, int T, Tensor[] dens_w, Tensor[] dens_b, Tensor[] col_w, Tensor[] col_b, bool color) -> Tensor[]");
   m.def("hash_encode(Tensor x01, Tensor table, Tensor res, int T) -> Tensor");
+  m.def("occupancy_mask(Tensor origins, Tensor dirs, Tensor t, Tensor binary, Tensor aabb) -> Tensor");
+  m.def("early_stop(Tensor origins, Tensor dirs, Tensor t, Tensor deltas, Tensor mask, Tensor aabb, float eps, int width, Tensor table, Tensor res, int T, Tensor[] dens_w, Tensor[] dens_b) -> Tensor");
 }
 
 TORCH_LIBRARY_IMPL(mvgnerf_nerf, CPU, m) {
   m.impl("field_forward", &field_forward);
   m.impl("field_backward", &field_backward);
   m.impl("hash_encode", &hash_encode);
+  m.impl("occupancy_mask", &occupancy_mask);
+  m.impl("early_stop", &early_stop);
 }

@@ -1,0 +1,114 @@
+"""The radiance model's fast sampler against per-ray brute-force references."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from mvgnerf.nerf.model import ModelConfig, RadianceModel
+from mvgnerf.nerf.rendering import ray_aabb, sample_intervals, stratified_samples
+
+
+def _rays(n: int, gen: torch.Generator):
+    o = torch.tensor([0.0, 0.0, -3.5]) + 0.3 * torch.randn(n, 3, generator=gen)
+    d = torch.cat([0.35 * torch.randn(n, 2, generator=gen), torch.ones(n, 1)], dim=-1)
+    return o, d
+
+
+def _ball(x: torch.Tensor) -> torch.Tensor:  # [N, 3] -> [N]: a soft ball with a wavy shell
+    r = x.norm(dim=-1)
+    return 40.0 * torch.sigmoid((0.8 - r) * 30.0) * (1.2 + (5 * x).sin().prod(-1))
+
+
+@pytest.mark.parametrize("round_width", [1, 16, 1000])
+def test_early_stop_rounds_keep_exactly_the_samples_of_a_full_pass(round_width):
+    """Samples kept = occupied samples whose transmittance ``T_i`` (brute force, a
+    product over the ray's earlier occupied samples) exceeds ``early_stop``."""
+    cfg = ModelConfig(field="fast", bound=1.5, levels=2, log2_table=8, finest_resolution=32, hidden=8,
+                      samples=96, early_stop=1e-3, early_stop_round=round_width)
+    model = RadianceModel(cfg)
+    model.field.use_kernel = False  # the torch rounds with an analytic density
+    calls = []
+
+    def density(x):
+        calls.append(x.shape[0])
+        return _ball(x)
+
+    model.field.density = density
+    gen = torch.Generator().manual_seed(0)
+    o, d = _rays(64, gen)
+    near, far, _ = ray_aabb(o, d, model.aabb, cfg.near_min)
+    t = stratified_samples(near, far, cfg.samples, torch.rand(64, cfg.samples, generator=gen))
+    mask = torch.rand(64, cfg.samples, generator=gen) > 0.3  # stands in for the occupancy grid
+    mask &= (far > near)[:, None]
+    keep = model._early_stop(o, d, t, near, far, d.norm(dim=-1, keepdim=True), mask)
+
+    starts, ends = sample_intervals(t, near, far)
+    delta = (ends - starts) * d.norm(dim=-1, keepdim=True)
+    x = o[:, None, :] + t[..., None] * d[:, None, :]
+    checked = 0
+    for r in range(64):
+        trans = 1.0
+        for i in range(cfg.samples):
+            if not mask[r, i]:
+                continue
+            if abs(trans - cfg.early_stop) > 1e-6:  # not on the threshold within rounding
+                assert bool(keep[r, i]) == (trans > cfg.early_stop), (r, i, trans)
+                checked += 1
+            trans *= math.exp(-_ball(x[r, i][None]).item() * delta[r, i].item())
+    assert checked > 0.9 * int(mask.sum())
+    assert keep.any() and (~keep & mask).any()  # some rays hit the ball and stop early
+    if round_width < 1000:  # rounds evaluate fewer densities than one pass over every occupied sample
+        assert sum(calls) < int(mask.sum())
+    else:
+        assert sum(calls) == int(mask.sum())
+
+
+def _kernel():
+    from mvgnerf.nerf import _ext
+
+    return _ext.load_kernel()
+
+
+needs_kernel = pytest.mark.skipif(_kernel() is None, reason="the C++ kernel does not build here")
+
+
+@needs_kernel
+def test_kernel_early_stop_matches_the_torch_rounds():
+    cfg = ModelConfig(field="fast", bound=1.5, levels=4, log2_table=10, finest_resolution=64, hidden=16, samples=128,
+                      early_stop=1e-3)
+    torch.manual_seed(0)
+    model = RadianceModel(cfg)
+    with torch.no_grad():  # a dense, varied field so that rays stop at different depths
+        model.field.table.uniform_(-3.0, 3.0)
+        model.field.density_mlp[-1].bias[0] = 2.0
+    gen = torch.Generator().manual_seed(1)
+    o, d = _rays(300, gen)
+    near, far, _ = ray_aabb(o, d, model.aabb, cfg.near_min)
+    t = stratified_samples(near, far, cfg.samples, torch.rand(300, cfg.samples, generator=gen))
+    mask = (torch.rand(300, cfg.samples, generator=gen) > 0.4) & (far > near)[:, None]
+    starts, ends = sample_intervals(t, near, far)
+    deltas = (ends - starts) * d.norm(dim=-1, keepdim=True)
+    fast = model.field.early_stop_mask(o, d, t, deltas, mask, cfg.early_stop, cfg.early_stop_round)
+    ref = model._early_stop_torch(o, d, t, deltas, mask)
+    assert fast is not None and fast.dtype == torch.bool
+    assert ref.sum() > 1000 and (mask & ~ref).sum() > 1000  # both kept and stopped samples
+    assert (fast != ref).sum() <= 2  # only ties at the threshold may differ
+
+
+@needs_kernel
+def test_kernel_occupancy_mask_matches_the_grid_query():
+    from mvgnerf.nerf.fields import OccupancyGrid
+
+    grid = OccupancyGrid(torch.tensor([[-1.0, -1.2, -0.8], [1.0, 1.2, 0.8]]), resolution=16)
+    gen = torch.Generator().manual_seed(2)
+    grid.binary = torch.rand(16**3, generator=gen) > 0.5
+    o = torch.randn(200, 3, generator=gen) * 2
+    d = torch.randn(200, 3, generator=gen)
+    t = torch.sort(torch.rand(200, 90, generator=gen) * 6, dim=-1)[0]
+    fast = grid.query_rays(o, d, t)
+    ref = grid.query(o[:, None, :] + t[..., None] * d[:, None, :])
+    assert ref.any() and (~ref).any()
+    assert torch.equal(fast, ref)
