@@ -129,18 +129,16 @@ class RadianceModel(nn.Module):
     def _eval_dense(self, field, o, d, t, mask):
         """Evaluate ``field`` at the masked samples of ``t [R, S]``; zeros elsewhere."""
         R, S = t.shape
-        x = o[:, None, :] + t[..., None] * d[:, None, :]  # [R, S, 3]
-        sigma = torch.zeros(R, S, device=t.device, dtype=t.dtype)
-        rgb = torch.zeros(R, S, 3, device=t.device, dtype=t.dtype)
         if mask is None:
+            x = o[:, None, :] + t[..., None] * d[:, None, :]  # [R, S, 3]
             s, c = field(x.reshape(-1, 3), d[:, None, :].expand(R, S, 3).reshape(-1, 3))
-            return s.reshape(R, S), c.reshape(R, S, 3), x
+            return s.reshape(R, S), c.reshape(R, S, 3)
         idx = torch.nonzero(mask.reshape(-1)).flatten()
         ray = idx // S
-        s, c = field(x.reshape(-1, 3)[idx], d[ray])
-        sigma = sigma.reshape(-1).index_put((idx,), s).reshape(R, S)
-        rgb = rgb.reshape(-1, 3).index_put((idx,), c).reshape(R, S, 3)
-        return sigma, rgb, x
+        s, c = field(o[ray] + t.reshape(-1)[idx, None] * d[ray], d[ray])  # only the masked points
+        sigma = t.new_zeros(R * S).index_put((idx,), s).reshape(R, S)
+        rgb = t.new_zeros(R * S, 3).index_put((idx,), c).reshape(R, S, 3)
+        return sigma, rgb
 
     @torch.no_grad()
     def _early_stop(self, o, d, t, near, far, dnorm, mask):
@@ -187,7 +185,7 @@ class RadianceModel(nn.Module):
         _, trans = render_weights(sigma.view(R, S), deltas)
         return evaluated & (trans > self.cfg.early_stop)
 
-    def _normals(self, field, x, weights, mask, normal_rays, R_cam):
+    def _normals(self, field, o, d, t, weights, mask, normal_rays, R_cam):
         """``N̂ = R Σ w n`` ``[R, 3]`` over each ray's ``normal_samples`` largest weights
         above ``normal_weight_min`` (bounded cost: at most 6 x that many density
         evaluations per ray for the central differences)."""
@@ -201,16 +199,16 @@ class RadianceModel(nn.Module):
         sel = top_w > cfg.normal_weight_min
         if normal_rays is not None:
             sel &= normal_rays[:, None]
-        ray = torch.arange(R, device=x.device)[:, None].expand(R, k)[sel]  # [M]
+        ray = torch.arange(R, device=t.device)[:, None].expand(R, k)[sel]  # [M]
         flat = ray * S + top_i[sel]  # [M] indices into [R * S]
-        pts = x.reshape(-1, 3)[flat]
+        pts = o[ray] + t.reshape(-1)[flat, None] * d[ray]
         if cfg.normals == "autograd":
             grad = density_gradient_autograd(field.density, pts, create_graph=torch.is_grad_enabled())
         else:
             grad = density_gradient_fd(field.density, pts, cfg.normal_step)
         n = normals_from_gradient(grad)  # [M, 3]
         w = weights.reshape(-1)[flat]
-        normal = torch.zeros(R, 3, device=x.device, dtype=x.dtype).index_add(0, ray, w[:, None] * n)
+        normal = torch.zeros(R, 3, device=t.device, dtype=t.dtype).index_add(0, ray, w[:, None] * n)
         return rotate_to_camera(normal, R_cam) if R_cam is not None else normal
 
     # ------------------------------------------------------------ rendering
@@ -240,7 +238,7 @@ class RadianceModel(nn.Module):
         if cfg.field == "vanilla":
             t_c = stratified_samples(near, far, cfg.coarse_samples, jitter(cfg.coarse_samples))
             starts, ends = sample_intervals(t_c, near, far)
-            sig_c, rgb_c, _ = self._eval_dense(self.coarse, o, d, t_c, None)
+            sig_c, rgb_c = self._eval_dense(self.coarse, o, d, t_c, None)
             w_c, _ = render_weights(sig_c, (ends - starts) * dnorm)
             bg = self.background(d)
             out["rgb_coarse"] = composite_rgb(w_c, rgb_c, bg)
@@ -262,14 +260,14 @@ class RadianceModel(nn.Module):
             if cfg.early_stop > 0:
                 mask = self._early_stop(o, d, t, near, far, dnorm, mask)
         starts, ends = sample_intervals(t, near, far)
-        sigma, rgb, x = self._eval_dense(field, o, d, t, mask)
+        sigma, rgb = self._eval_dense(field, o, d, t, mask)
         weights, _ = render_weights(sigma, (ends - starts) * dnorm)
         out["rgb"] = composite_rgb(weights, rgb, bg)
         out["depth"] = render_depth(weights, t)
         out["opacity"] = weights.sum(dim=-1)
         out["num_samples"] = torch.tensor(int(mask.sum()) if mask is not None else t.numel())
         if normals:
-            out["normal"] = self._normals(field, x, weights, mask, normal_rays, R_cam)
+            out["normal"] = self._normals(field, o, d, t, weights, mask, normal_rays, R_cam)
         return out
 
     @torch.no_grad()
