@@ -112,3 +112,45 @@ def test_kernel_occupancy_mask_matches_the_grid_query():
     ref = grid.query(o[:, None, :] + t[..., None] * d[:, None, :])
     assert ref.any() and (~ref).any()
     assert torch.equal(fast, ref)
+
+
+def test_packed_fast_path_renders_like_dense_compositing():
+    """``render_rays`` (packed samples) against a dense reference: the field at every
+    kept sample, zeros elsewhere, composited with the dense functions."""
+    from mvgnerf.nerf.rendering import composite_rgb, render_depth, render_weights
+
+    cfg = ModelConfig(field="fast", bound=1.5, levels=4, log2_table=10, finest_resolution=64, hidden=16, samples=64,
+                      early_stop=1e-3)
+    torch.manual_seed(0)
+    model = RadianceModel(cfg)
+    with torch.no_grad():
+        model.field.table.uniform_(-3.0, 3.0)
+        model.field.density_mlp[-1].bias[0] = 2.0
+        model.occupancy.binary = torch.rand(model.occupancy.binary.shape) > 0.3
+    gen = torch.Generator().manual_seed(1)
+    o, d = _rays(100, gen)
+    kept = {}
+    orig = model._early_stop
+
+    def spy(*a):
+        kept["mask"] = orig(*a)
+        return kept["mask"]
+
+    model._early_stop = spy
+    out = model.render_rays(o, d)  # bin centres: deterministic
+    mask = kept["mask"]
+    assert mask.any() and (mask.sum(-1) == 0).any()  # rays with and without samples
+    near, far, _ = ray_aabb(o, d, model.aabb, cfg.near_min)
+    t = stratified_samples(near, far, cfg.samples)
+    starts, ends = sample_intervals(t, near, far)
+    with torch.no_grad():
+        x = o[:, None, :] + t[..., None] * d[:, None, :]
+        s, c = model.field(x.reshape(-1, 3), d[:, None, :].expand(-1, cfg.samples, 3).reshape(-1, 3))
+    sigma = torch.where(mask, s.reshape(mask.shape), 0.0)
+    rgb = c.reshape(*mask.shape, 3) * mask[..., None]
+    w, _ = render_weights(sigma, (ends - starts) * d.norm(dim=-1, keepdim=True))
+    bg = model.background(d)
+    assert torch.allclose(out["rgb"], composite_rgb(w, rgb, bg), atol=1e-5)
+    assert torch.allclose(out["depth"], render_depth(w, t), atol=1e-4)
+    assert torch.allclose(out["opacity"], w.sum(-1), atol=1e-5)
+    assert int(out["num_samples"]) == int(mask.sum())

@@ -9,6 +9,7 @@ import torch
 
 from mvgnerf.nerf.rendering import (
     accumulate,
+    accumulate_packed,
     composite_rgb,
     density_gradient_autograd,
     density_gradient_fd,
@@ -16,6 +17,7 @@ from mvgnerf.nerf.rendering import (
     ray_aabb,
     render_depth,
     render_weights,
+    render_weights_packed,
     rotate_to_camera,
     sample_intervals,
     sample_pdf,
@@ -60,6 +62,39 @@ def test_weights_match_a_product_of_transmittances_and_sum_at_most_one():
     assert torch.all(w >= 0) and torch.all(w.sum(-1) <= 1 + 1e-6)
     # the opacity is 1 - exp(-total optical thickness)
     assert torch.allclose(accumulate(w), 1 - torch.exp(-(sigma * deltas).sum(-1)), atol=1e-6)
+
+
+def test_packed_weights_and_sums_match_a_per_ray_loop():
+    """Packed rays of different lengths (one empty, one opaque with huge thickness before
+    others) against a float64 product of transmittances on each ray alone."""
+    g = torch.Generator().manual_seed(3)
+    lengths = [5, 0, 12, 1, 30, 7]
+    sigma = [torch.rand(n, generator=g) * 4 for n in lengths]
+    sigma[2][3] = 1e6  # an opaque ray early in the pack
+    deltas = [torch.rand(n, generator=g) * 0.1 for n in lengths]
+    vals = [torch.rand(n, 3, generator=g) for n in lengths]
+    t = [torch.sort(torch.rand(n, generator=g))[0] for n in lengths]
+    ray = torch.cat([torch.full((n,), r, dtype=torch.long) for r, n in enumerate(lengths)])
+    R = len(lengths)
+    w, trans = render_weights_packed(torch.cat(sigma), torch.cat(deltas), ray, R)
+    rgb = accumulate_packed(w, torch.cat(vals), ray, R)
+    depth = accumulate_packed(w, torch.cat(t), ray, R)
+    opacity = accumulate_packed(w, None, ray, R)
+    start = 0
+    for r, n in enumerate(lengths):
+        if n == 0:
+            assert opacity[r] == 0 and torch.all(rgb[r] == 0)
+            continue
+        alpha = 1 - torch.exp(-sigma[r].double() * deltas[r].double())
+        t_ref = torch.cumprod(torch.cat([torch.ones(1, dtype=torch.float64), 1 - alpha[:-1]]), 0)
+        w_ref = (t_ref * alpha).float()[None]
+        assert torch.allclose(w[start : start + n], w_ref[0], atol=1e-6, rtol=1e-5)
+        assert torch.allclose(trans[start : start + n], t_ref.float(), atol=1e-6, rtol=1e-5)
+        assert torch.allclose(rgb[r], accumulate(w_ref, vals[r][None])[0], atol=1e-6)
+        assert torch.allclose(depth[r], accumulate(w_ref, t[r][None])[0], atol=1e-6)
+        assert torch.allclose(opacity[r], w_ref.sum(), atol=1e-6)
+        start += n
+    assert trans[ray == 4][0] == 1.0  # rays after the opaque one start at full transmittance
 
 
 def test_composite_with_background():

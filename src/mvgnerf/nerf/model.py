@@ -11,8 +11,10 @@ Samplers:
   inverse-CDF of the coarse weights; the fine network renders the sorted union (192).
 * ``fast``: ``samples`` stratified candidates in the field's box, of which only those
   in occupied cells of the :class:`~mvgnerf.nerf.fields.OccupancyGrid` are evaluated.
-  A density-only pass without gradients first drops samples where the transmittance
-  is below ``early_stop`` (the ray is already opaque). During training, rays with an MVS depth ``D`` of confidence ``c`` add ``guided``
+  A density-only pass without gradients, front to back in rounds, first drops samples
+  where the transmittance is below ``early_stop`` (the ray is already opaque); the
+  rest are evaluated and composited packed (:func:`~mvgnerf.nerf.rendering.render_weights_packed`),
+  so the cost follows the samples kept, not ``samples`` per ray. During training, rays with an MVS depth ``D`` of confidence ``c`` add ``guided``
   samples spread uniformly over ``D (1 ± s)`` with ``s = s_min + (1 - c)(s_max - s_min)``
   (NerfingMVS-style), evaluated whatever the grid says; the union renders as one
   sorted sample set. ``mvgnerf train`` leaves this off by default: on the object
@@ -33,6 +35,7 @@ from torch import nn
 
 from mvgnerf.nerf.fields import Background, FastField, OccupancyGrid, VanillaField
 from mvgnerf.nerf.rendering import (
+    accumulate_packed,
     composite_rgb,
     density_gradient_autograd,
     density_gradient_fd,
@@ -40,6 +43,7 @@ from mvgnerf.nerf.rendering import (
     ray_aabb,
     render_depth,
     render_weights,
+    render_weights_packed,
     rotate_to_camera,
     sample_intervals,
     sample_pdf,
@@ -126,19 +130,12 @@ class RadianceModel(nn.Module):
         t = torch.where(valid, t, far[:, None].expand(R, G))
         return t, valid
 
-    def _eval_dense(self, field, o, d, t, mask):
-        """Evaluate ``field`` at the masked samples of ``t [R, S]``; zeros elsewhere."""
+    def _eval_dense(self, field, o, d, t):
+        """``σ [R, S]``, ``rgb [R, S, 3]`` of ``field`` at every sample of ``t [R, S]``."""
         R, S = t.shape
-        if mask is None:
-            x = o[:, None, :] + t[..., None] * d[:, None, :]  # [R, S, 3]
-            s, c = field(x.reshape(-1, 3), d[:, None, :].expand(R, S, 3).reshape(-1, 3))
-            return s.reshape(R, S), c.reshape(R, S, 3)
-        idx = torch.nonzero(mask.reshape(-1)).flatten()
-        ray = idx // S
-        s, c = field(o[ray] + t.reshape(-1)[idx, None] * d[ray], d[ray])  # only the masked points
-        sigma = t.new_zeros(R * S).index_put((idx,), s).reshape(R, S)
-        rgb = t.new_zeros(R * S, 3).index_put((idx,), c).reshape(R, S, 3)
-        return sigma, rgb
+        x = o[:, None, :] + t[..., None] * d[:, None, :]  # [R, S, 3]
+        s, c = field(x.reshape(-1, 3), d[:, None, :].expand(R, S, 3).reshape(-1, 3))
+        return s.reshape(R, S), c.reshape(R, S, 3)
 
     @torch.no_grad()
     def _early_stop(self, o, d, t, near, far, dnorm, mask):
@@ -238,7 +235,7 @@ class RadianceModel(nn.Module):
         if cfg.field == "vanilla":
             t_c = stratified_samples(near, far, cfg.coarse_samples, jitter(cfg.coarse_samples))
             starts, ends = sample_intervals(t_c, near, far)
-            sig_c, rgb_c = self._eval_dense(self.coarse, o, d, t_c, None)
+            sig_c, rgb_c = self._eval_dense(self.coarse, o, d, t_c)
             w_c, _ = render_weights(sig_c, (ends - starts) * dnorm)
             bg = self.background(d)
             out["rgb_coarse"] = composite_rgb(w_c, rgb_c, bg)
@@ -260,12 +257,28 @@ class RadianceModel(nn.Module):
             if cfg.early_stop > 0:
                 mask = self._early_stop(o, d, t, near, far, dnorm, mask)
         starts, ends = sample_intervals(t, near, far)
-        sigma, rgb = self._eval_dense(field, o, d, t, mask)
-        weights, _ = render_weights(sigma, (ends - starts) * dnorm)
-        out["rgb"] = composite_rgb(weights, rgb, bg)
-        out["depth"] = render_depth(weights, t)
-        out["opacity"] = weights.sum(dim=-1)
-        out["num_samples"] = torch.tensor(int(mask.sum()) if mask is not None else t.numel())
+        deltas = (ends - starts) * dnorm  # [R, S]
+        if mask is None:  # vanilla: dense samples
+            sigma, rgb = self._eval_dense(field, o, d, t)
+            weights, _ = render_weights(sigma, deltas)
+            out["rgb"] = composite_rgb(weights, rgb, bg)
+            out["depth"] = render_depth(weights, t)
+            out["opacity"] = weights.sum(dim=-1)
+            out["num_samples"] = torch.tensor(t.numel())
+        else:  # fast: packed samples, only the kept ones
+            S = t.shape[1]
+            idx = torch.nonzero(mask.reshape(-1)).flatten()  # [N] sorted: by ray, then along it
+            ray = idx // S
+            t_k = t.reshape(-1)[idx]
+            sig_k, rgb_k = field(o[ray] + t_k[:, None] * d[ray], d[ray])
+            w_k, _ = render_weights_packed(sig_k, deltas.reshape(-1)[idx], ray, R)
+            opacity = accumulate_packed(w_k, None, ray, R)
+            out["rgb"] = accumulate_packed(w_k, rgb_k, ray, R) + (1.0 - opacity)[:, None] * bg
+            out["depth"] = accumulate_packed(w_k, t_k, ray, R)
+            out["opacity"] = opacity
+            out["num_samples"] = torch.tensor(idx.numel())
+            if normals:
+                weights = t.new_zeros(R * S).index_put((idx,), w_k).reshape(R, S)
         if normals:
             out["normal"] = self._normals(field, o, d, t, weights, mask, normal_rays, R_cam)
         return out

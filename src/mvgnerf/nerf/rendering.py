@@ -21,6 +21,10 @@ Conventions (see :mod:`mvgnerf.data.camera`)
   (``n · x_cam < 0``), the orientation of MVS normal maps, so nothing is flipped:
   a flip would hide wrongly oriented geometry from the normal loss.
 
+Packed samples (the fast sampler, as nerfacc's): ``N`` samples in one flat array with
+``ray_indices [N]`` non-decreasing, each ray's samples contiguous and in order along
+the ray; the ``*_packed`` functions equal their dense versions on the same samples.
+
 Shapes are in comments: ``R`` rays, ``S`` samples per ray, ``N`` points.
 """
 
@@ -101,6 +105,42 @@ def render_weights(
     trans = torch.exp(-tau_excl)
     alpha = 1.0 - torch.exp(-tau)
     return trans * alpha, trans
+
+
+def render_weights_packed(
+    sigma: torch.Tensor,  # [N] >= 0
+    deltas: torch.Tensor,  # [N] Euclidean interval lengths
+    ray_indices: torch.Tensor,  # [N] int64, non-decreasing
+    num_rays: int,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`render_weights` on packed samples: ``weights [N]``, ``transmittance [N]``.
+
+    The exclusive sum ``Σ_{j<i} σ_j δ_j`` within each ray is a cumulative sum over the
+    whole pack minus its value at the ray's first sample, in float64: the pack's total
+    grows with every opaque ray before, and float32 would lose the small sums after it.
+    """
+    tau = sigma * deltas  # [N]
+    excl = torch.cumsum(tau.double(), dim=0) - tau.double()  # Σ over all earlier samples of the pack
+    counts = torch.bincount(ray_indices, minlength=num_rays)  # [R]
+    first = torch.cumsum(counts, dim=0) - counts  # [R] index of each ray's first sample
+    tau_excl = (excl - excl[first[ray_indices]]).to(sigma.dtype)
+    trans = torch.exp(-tau_excl)
+    alpha = 1.0 - torch.exp(-tau)
+    return trans * alpha, trans
+
+
+def accumulate_packed(
+    weights: torch.Tensor,  # [N]
+    values: torch.Tensor | None,  # [N, C] or [N]; None = opacity
+    ray_indices: torch.Tensor,  # [N] int64
+    num_rays: int,
+) -> torch.Tensor:
+    """``Σ_i w_i v_i`` per ray on packed samples: ``[R, C]`` (``[R]`` for scalars or opacity)."""
+    if values is None:
+        return weights.new_zeros(num_rays).index_add(0, ray_indices, weights)
+    if values.dim() == 1:
+        return weights.new_zeros(num_rays).index_add(0, ray_indices, weights * values)
+    return weights.new_zeros(num_rays, values.shape[1]).index_add(0, ray_indices, weights[:, None] * values)
 
 
 def accumulate(
