@@ -195,9 +195,11 @@ def train(ws_root: Path, run: str, minutes: float, threads: int, **kw) -> None:
 # ------------------------------------------------------------------- modes
 
 
-def throughput_child(ws_root: Path, field: str, method: str, warmup: int, steps: int, threads_list: list[int]) -> list[dict]:
-    """Warm up once (1 thread), then time ``steps`` steps per thread count: wall time
-    and process CPU time (the machine is shared: CPU time is what this process got)."""
+def throughput_child(ws_root: Path, field: str, method: str, warmups: list[int], steps: int,
+                     threads_list: list[int]) -> list[dict]:
+    """Train (1 thread) up to each step of ``warmups``, then time ``steps`` steps per
+    thread count there: wall time and process CPU time (CPU time is what this process
+    got when the machine is shared). Later steps sample fewer points per ray."""
     import torch
 
     from mvgnerf.nerf.train import TrainConfig, _Run
@@ -206,35 +208,37 @@ def throughput_child(ws_root: Path, field: str, method: str, warmup: int, steps:
                       threads=1, batch_rays=256 if field == "vanilla" else 4096)
     run = _Run(cfg)
     run.prepare()
-    for _ in range(warmup):
-        run.train_step()
-        run.step += 1
     out = []
-    for threads in threads_list:
-        torch.set_num_threads(threads)
-        run.train_step()  # settle the thread pool
-        run.step += 1
-        rays = samples = 0
-        t0, c0 = time.perf_counter(), time.process_time()
-        for _ in range(steps):
-            r = run.train_step()
+    for warmup in sorted(warmups):
+        torch.set_num_threads(1)
+        while run.step < warmup:
+            run.train_step()
             run.step += 1
-            rays += r["rays"]
-            samples += r["samples"]
-        dt, dc = time.perf_counter() - t0, time.process_time() - c0
-        out.append({"field": field, "method": method, "threads": threads, "rays_per_s": rays / dt,
-                    "samples_per_s": samples / dt, "rays_per_cpu_s": rays / dc, "samples_per_cpu_s": samples / dc,
-                    "cpu_share": dc / dt, "samples_per_ray": samples / max(rays, 1), "step_s": dt / steps,
-                    "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-                    "load": os.getloadavg()[0], "after_steps": run.step})
+        for threads in threads_list:
+            torch.set_num_threads(threads)
+            run.train_step()  # settle the thread pool
+            run.step += 1
+            rays = samples = 0
+            t0, c0 = time.perf_counter(), time.process_time()
+            for _ in range(steps):
+                r = run.train_step()
+                run.step += 1
+                rays += r["rays"]
+                samples += r["samples"]
+            dt, dc = time.perf_counter() - t0, time.process_time() - c0
+            out.append({"field": field, "method": method, "threads": threads, "rays_per_s": rays / dt,
+                        "samples_per_s": samples / dt, "rays_per_cpu_s": rays / dc, "samples_per_cpu_s": samples / dc,
+                        "cpu_share": dc / dt, "samples_per_ray": samples / max(rays, 1), "step_s": dt / steps,
+                        "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+                        "load": os.getloadavg()[0], "after_steps": run.step})
     return out
 
 
 def mode_throughput(args) -> None:
     rows = []
-    for field, warmup, steps in (("fast", args.warmup, args.steps), ("vanilla", 1, 2)):
+    for field, warmups, steps in (("fast", args.warmup, args.steps), ("vanilla", [1], 2)):
         cmd = [sys.executable, __file__, "--mode", "_child", "--ws", str(args.ws), "--field", field,
-               "--warmup", str(warmup), "--steps", str(steps), "--threads-list", *map(str, args.threads_list)]
+               "--warmup", *map(str, warmups), "--steps", str(steps), "--threads-list", *map(str, args.threads_list)]
         out = subprocess.run(cmd, capture_output=True, text=True)
         if out.returncode != 0:
             print(out.stderr[-3000:], file=sys.stderr)
@@ -247,11 +251,13 @@ def mode_throughput(args) -> None:
     body = (
         table(["field", "threads", "rays/s (wall)", "samples/s (wall)", "rays per CPU-s", "samples per CPU-s",
                "CPU share", "samples/ray", "s/step (wall)", "peak RSS MiB", "load", "step"], rows)
-        + f"\n\nFull mvg-nerf training steps (ray batch, occupancy-filtered sampling with early stop, MVS-guided "
-        f"samples, field forward + backward, volume rendering, loss with finite-difference normals, Adam) on the "
-        f"object scene 320x240 after {args.warmup} warm-up steps (fast; vanilla: 1, 256 rays/step). samples/s counts "
-        f"field samples evaluated with gradients (not the density-only early-stop pass nor the normal offsets). "
-        f"'CPU share' = process CPU time / wall time: below the thread count, other jobs held the cores. {PRIOR_LABEL}"
+        + f"\n\nFull mvg-nerf training steps (ray batch, occupancy-filtered sampling with early stop, "
+        f"field forward + backward, packed volume rendering, loss with finite-difference normals, Adam, and the "
+        f"occupancy-grid updates every 16 steps) on the object scene 320x240, {args.steps} steps timed after "
+        f"{', '.join(map(str, sorted(args.warmup)))} training steps (fast; vanilla: after 1 step, 256 rays/step). "
+        f"samples/s counts field samples evaluated with gradients (not the density-only early-stop pass nor the "
+        f"normal offsets). 'CPU share' = process CPU time / wall time: below the thread count, other jobs held the "
+        f"cores. {PRIOR_LABEL}"
     )
     record("NeRF training throughput", body)
 
@@ -278,8 +284,13 @@ def mode_quality(args) -> None:
         [[name, round(r["train_minutes"], 2), r["steps"], round(r["psnr"], 2), round(r["depth_mae"], 4),
           round(r["normal_mean_deg"], 1)] for name, r in ((run, final), (short_run, short))],
     )
-    body = (summary + f"\n\nThe {args.short_minutes:g}-min run is {gap:.2f} dB below the {args.minutes:g}-min reference "
-            f"(target: within 1 dB: {'met' if gap <= 1.0 else 'MISSED'}).\n\nPeriodic evaluation of the reference run:\n\n"
+    if gap < -0.5:
+        verdict = (f"the {args.short_minutes:g}-min run is {-gap:.2f} dB ABOVE the {args.minutes:g}-min reference: the "
+                   f"reference got worse with longer training, so the 1 dB target says nothing here")
+    else:
+        verdict = (f"the {args.short_minutes:g}-min run is {gap:.2f} dB below the {args.minutes:g}-min reference "
+                   f"(target: within 1 dB: {'met' if gap <= 1.0 else 'MISSED'})")
+    body = (summary + f"\n\n{verdict[0].upper() + verdict[1:]}.\n\nPeriodic evaluation of the reference run:\n\n"
             + table(["step", "train min", "test PSNR (2 views, 1/4 res)", "gap to end (dB)"], rows)
             + f"\n\nmvg-nerf, fast field, object scene 320x240, {args.threads} thread(s), budgets in {CLOCK} time "
             f"(lr schedule over each budget). The reference run is within 1 dB of its end-of-run PSNR (2 views, 1/4 res) "
@@ -335,8 +346,9 @@ def main() -> None:
     p.add_argument("--threads-list", type=int, nargs="+", default=[1, 2])
     p.add_argument("--methods", nargs="+", default=["nerf", "nerf-depth", "mvg-nerf", "mvg-nerf-noguided"])
     p.add_argument("--field", default="fast")
-    p.add_argument("--warmup", type=int, default=150)
-    p.add_argument("--steps", type=int, default=15)
+    p.add_argument("--warmup", type=int, nargs="+", default=[150, 800],
+                   help="throughput: training steps before each timing (early steps sample more points per ray)")
+    p.add_argument("--steps", type=int, default=32, help="throughput: steps timed (32 holds exactly two occupancy updates)")
     p.add_argument("--eval-every", type=int, default=150)
     p.add_argument("--targets", type=int, nargs="+", default=[16384, 32768, 65536, 131072])
     p.add_argument("--priors", choices=["mvs", "corrupted-gt"], default="mvs",

@@ -154,3 +154,37 @@ def test_packed_fast_path_renders_like_dense_compositing():
     assert torch.allclose(out["depth"], render_depth(w, t), atol=1e-4)
     assert torch.allclose(out["opacity"], w.sum(-1), atol=1e-5)
     assert int(out["num_samples"]) == int(mask.sum())
+
+
+def test_normals_leave_out_saturated_points_and_keep_their_gradient_bounded():
+    """Inside an opaque region the density sits at trunc_exp's clamp: central differences
+    give grad sigma = 0 while the backward passes exp(15) through the clamp, and the
+    normal's Jacobian there is 1/sqrt(eps); that product made long runs diverge. The
+    normal leaves such points out (no contribution, no gradient); a point on the slope
+    counts. Without the guard (threshold -1) the gradient explodes."""
+    from mvgnerf.nerf.fields import trunc_exp
+
+    a = torch.nn.Parameter(torch.tensor(1.0))
+
+    def density(x):  # log-density 30 a (1 - |x|): clamped (flat) for |x| < 0.5, a slope outside
+        return trunc_exp(30.0 * a * (1.0 - x.norm(dim=-1)))
+
+    o = torch.tensor([[0.1, -0.1, -1.0], [0.0, 0.0, -1.0]])
+    d = torch.tensor([[0.0, 0.0, 1.0], [0.0, 0.0, 1.0]])
+    t = torch.tensor([[1.05], [0.05]])  # ray 0 inside the flat core, ray 1 at z = -0.95 on the slope
+    grads = {}
+    for threshold in (1.0, -1.0):
+        cfg = ModelConfig(field="fast", bound=1.5, levels=2, log2_table=8, finest_resolution=32, hidden=8,
+                          samples=16, normal_min_log_gradient=threshold)
+        model = RadianceModel(cfg)
+        model.field.density = density
+        a.grad = None
+        weights = torch.ones(2, 1, requires_grad=True)
+        normal = model._normals(model.field, o, d, t, weights, None, None, None)
+        (normal * torch.tensor([0.3, -0.2, 0.5])).sum().backward()
+        grads[threshold] = a.grad.abs().item()
+        if threshold > 0:
+            assert torch.all(normal[0] == 0) and weights.grad[0, 0] == 0
+            assert torch.allclose(normal[1], torch.tensor([0.0, 0.0, -1.0]), atol=1e-4)  # outward, towards -z
+    assert grads[1.0] < 1.0
+    assert grads[-1.0] > 1e6

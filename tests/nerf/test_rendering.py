@@ -13,6 +13,7 @@ from mvgnerf.nerf.rendering import (
     composite_rgb,
     density_gradient_autograd,
     density_gradient_fd,
+    flat_density,
     normals_from_gradient,
     ray_aabb,
     render_depth,
@@ -206,3 +207,24 @@ def test_rendered_sphere_normals_in_camera_frame_face_the_camera():
     assert torch.allclose(render_depth(w, t), t_hit, atol=0.01)
     assert torch.allclose(torch.nn.functional.normalize(N, dim=-1), n_ref, atol=0.02)
     assert torch.all((N * d_cam).sum(-1) < 0)  # faces the camera, as MVS normals
+
+
+def test_flat_density_flags_saturated_and_flat_points_only():
+    """A ball whose inside sits at a clamp (as trunc_exp's) inside a smooth falloff: the
+    six offsets of an inside point are equal, its gradient is zero and it is flagged;
+    points on the falloff, where |grad log sigma| = 20 per unit, are kept."""
+
+    def fn(x):
+        return torch.exp((20.0 * (1.0 - x.norm(dim=-1))).clamp(max=15.0))
+
+    inside = torch.tensor([[0.0, 0.0, 0.0], [0.1, -0.1, 0.05]])
+    shell = torch.tensor([[0.0, 0.0, 0.9], [0.6, 0.6, 0.0], [-0.95, 0.0, 0.1]])
+    x = torch.cat([inside, shell])
+    grad, dens = density_gradient_fd(fn, x, 1e-2, return_density=True)
+    ref = torch.stack([fn(torch.cat([x + e, x - e])).reshape(2, -1) for e in torch.eye(3) * 1e-2]).mean(dim=(0, 1))
+    assert torch.allclose(dens, ref, rtol=1e-6)
+    flat = flat_density(grad, dens, 1.0)
+    assert flat.tolist() == [True, True, False, False, False]
+    assert torch.all(grad[:2] == 0)
+    # the log-gradient is 20 on the falloff: a threshold above it flags those too
+    assert flat_density(grad, dens, 25.0).all()

@@ -39,6 +39,7 @@ from mvgnerf.nerf.rendering import (
     composite_rgb,
     density_gradient_autograd,
     density_gradient_fd,
+    flat_density,
     normals_from_gradient,
     ray_aabb,
     render_depth,
@@ -80,6 +81,7 @@ class ModelConfig:
     normals: str = "finite-difference"
     normal_step: float = 0.01
     normal_weight_min: float = 1e-3
+    normal_min_log_gradient: float = 1.0
     normal_samples: int = 8
 
 
@@ -185,7 +187,10 @@ class RadianceModel(nn.Module):
     def _normals(self, field, o, d, t, weights, mask, normal_rays, R_cam):
         """``N̂ = R Σ w n`` ``[R, 3]`` over each ray's ``normal_samples`` largest weights
         above ``normal_weight_min`` (bounded cost: at most 6 x that many density
-        evaluations per ray for the central differences)."""
+        evaluations per ray for the central differences), leaving out points of flat
+        or saturated density (:func:`~mvgnerf.nerf.rendering.flat_density`): there the
+        normal is undefined, and its loss gradient grew without bound and made long
+        runs diverge (benchmarks/RESULTS.md, "NeRF time to quality")."""
         cfg = self.cfg
         R, S = weights.shape
         w_sel = weights.detach()
@@ -200,9 +205,12 @@ class RadianceModel(nn.Module):
         flat = ray * S + top_i[sel]  # [M] indices into [R * S]
         pts = o[ray] + t.reshape(-1)[flat, None] * d[ray]
         if cfg.normals == "autograd":
-            grad = density_gradient_autograd(field.density, pts, create_graph=torch.is_grad_enabled())
+            grad, dens = density_gradient_autograd(field.density, pts, create_graph=torch.is_grad_enabled(),
+                                                   return_density=True)
         else:
-            grad = density_gradient_fd(field.density, pts, cfg.normal_step)
+            grad, dens = density_gradient_fd(field.density, pts, cfg.normal_step, return_density=True)
+        ok = ~flat_density(grad, dens, cfg.normal_min_log_gradient)
+        ray, flat, grad = ray[ok], flat[ok], grad[ok]
         n = normals_from_gradient(grad)  # [M, 3]
         w = weights.reshape(-1)[flat]
         normal = torch.zeros(R, 3, device=t.device, dtype=t.dtype).index_add(0, ray, w[:, None] * n)

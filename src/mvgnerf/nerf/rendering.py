@@ -218,31 +218,51 @@ def density_gradient_fd(
     density_fn: DensityFn,
     x: torch.Tensor,  # [N, 3]
     h: float,
-) -> torch.Tensor:
+    return_density: bool = False,
+) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
     """``∇σ(x) [N, 3]`` by central differences ``(σ(x + h e_k) - σ(x - h e_k)) / 2h``.
 
     ``h`` is in NeRF units; the six offsets are evaluated in one batch of ``6N``
-    points. Gradients flow into the field's parameters through all six.
+    points. Gradients flow into the field's parameters through all six. With
+    ``return_density`` also the mean of the six densities ``[N]``, the scale of ``σ``
+    at ``x`` (for :func:`flat_density`).
     """
     eye = torch.eye(3, device=x.device, dtype=x.dtype) * h  # [3, 3]
     offsets = torch.cat([eye, -eye], dim=0)  # [6, 3]
     pts = (x[None, :, :] + offsets[:, None, :]).reshape(-1, 3)  # [6N, 3]
     sig = density_fn(pts).reshape(6, -1)  # [6, N]
-    return ((sig[:3] - sig[3:]) / (2.0 * h)).T  # [N, 3]
+    grad = ((sig[:3] - sig[3:]) / (2.0 * h)).T  # [N, 3]
+    return (grad, sig.mean(dim=0)) if return_density else grad
 
 
 def density_gradient_autograd(
     density_fn: DensityFn,
     x: torch.Tensor,  # [N, 3]
     create_graph: bool = True,
-) -> torch.Tensor:
+    return_density: bool = False,
+) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
     """``∇σ(x) [N, 3]`` by autograd (needs a field whose density is twice differentiable
-    when ``create_graph`` is used for training)."""
+    when ``create_graph`` is used for training); with ``return_density`` also ``σ(x) [N]``."""
     with torch.enable_grad():
         x = x.detach().requires_grad_(True)
         sigma = density_fn(x)
         (grad,) = torch.autograd.grad(sigma.sum(), x, create_graph=create_graph)
-    return grad
+    return (grad, sigma) if return_density else grad
+
+
+def flat_density(
+    grad: torch.Tensor,  # [N, 3] ∇σ
+    density: torch.Tensor,  # [N] σ (its scale at the point)
+    min_log_gradient: float,
+) -> torch.Tensor:
+    """``[N]`` bool: points where ``|∇σ| <= min_log_gradient · σ``, i.e. ``|∇ log σ|`` is
+    at most ``min_log_gradient`` per NeRF unit: flat or saturated density (inside an
+    opaque region the density sits at its clamp and ``∇σ = 0``). Their normal is
+    undefined, and the Jacobian of ``∇σ / |∇σ|`` with respect to the field's
+    log-density, about ``1 / (2h |∇ log σ|)``, is unbounded there: such points must not
+    carry a normal loss."""
+    g = grad.detach().norm(dim=-1)
+    return g <= min_log_gradient * density.detach().clamp_min(0.0)
 
 
 def normals_from_gradient(
