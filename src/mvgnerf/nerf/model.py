@@ -81,7 +81,7 @@ class ModelConfig:
     normals: str = "finite-difference"
     normal_step: float = 0.01
     normal_weight_min: float = 1e-3
-    normal_min_log_gradient: float = 1.0
+    normal_min_log_gradient: float = 0.01
     normal_samples: int = 8
 
 
