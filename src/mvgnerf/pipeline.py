@@ -333,6 +333,11 @@ def _figures(ws: Workspace, config: CompareConfig, out: Path, methods: list[dict
     return figs
 
 
+def _check_training_budget(train_minutes: float, steps: int) -> None:
+    if train_minutes <= 0 and steps <= 0:
+        raise MvgnerfError("--train-minutes and --steps are both 0: training would never stop")
+
+
 def run_compare(config: CompareConfig) -> int:
     from mvgnerf.eval.geometry import load_ground_truth
     from mvgnerf.eval.region import BoxRegion
@@ -347,8 +352,7 @@ def run_compare(config: CompareConfig) -> int:
         raise MvgnerfError("nothing to compare: no --methods and --no-baseline")
     if len(set(config.methods)) != len(config.methods):
         raise MvgnerfError(f"--methods lists a method twice: {' '.join(config.methods)}")
-    if config.train_minutes <= 0 and config.steps <= 0:
-        raise MvgnerfError("--train-minutes and --steps are both 0: training would never stop")
+    _check_training_budget(config.train_minutes, config.steps)
     split = ws.split()
     if not split.test:
         raise MvgnerfError(f"the split of {ws.root} has no test views", hint="the comparison scores held-out views")
@@ -467,8 +471,7 @@ def run_all(config: RunConfig) -> int:
     from mvgnerf.sfm import SfmConfig, run_sfm
 
     start = time.perf_counter()
-    if config.train_minutes <= 0 and config.steps <= 0:
-        raise MvgnerfError("--train-minutes and --steps are both 0: training would never stop")
+    _check_training_budget(config.train_minutes, config.steps)
     ws = Workspace(config.output)
     geometric = config.method != "nerf"
 

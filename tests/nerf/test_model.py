@@ -43,10 +43,10 @@ def test_early_stop_rounds_keep_exactly_the_samples_of_a_full_pass(round_width):
     t = stratified_samples(near, far, cfg.samples, torch.rand(64, cfg.samples, generator=gen))
     mask = torch.rand(64, cfg.samples, generator=gen) > 0.3  # stands in for the occupancy grid
     mask &= (far > near)[:, None]
-    keep = model._early_stop(o, d, t, near, far, d.norm(dim=-1, keepdim=True), mask)
-
     starts, ends = sample_intervals(t, near, far)
     delta = (ends - starts) * d.norm(dim=-1, keepdim=True)
+    keep = model._early_stop(o, d, t, delta, mask)
+
     x = o[:, None, :] + t[..., None] * d[:, None, :]
     checked = 0
     for r in range(64):

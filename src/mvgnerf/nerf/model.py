@@ -140,11 +140,9 @@ class RadianceModel(nn.Module):
         return s.reshape(R, S), c.reshape(R, S, 3)
 
     @torch.no_grad()
-    def _early_stop(self, o, d, t, near, far, dnorm, mask):
+    def _early_stop(self, o, d, t, deltas, mask):
         """``[R, S]`` bool: the masked samples whose transmittance exceeds ``early_stop``
         (:meth:`_early_stop_torch`; the fast field's C++ kernel where it runs)."""
-        starts, ends = sample_intervals(t, near, far)
-        deltas = (ends - starts) * dnorm
         keep = None
         if isinstance(self.field, FastField):
             keep = self.field.early_stop_mask(o, d, t, deltas, mask, self.cfg.early_stop, self.cfg.early_stop_round)
@@ -262,10 +260,10 @@ class RadianceModel(nn.Module):
                 mask = torch.cat([mask, valid], dim=-1).gather(-1, order)
             field = self.field
             bg = self.background(d)
-            if cfg.early_stop > 0:
-                mask = self._early_stop(o, d, t, near, far, dnorm, mask)
         starts, ends = sample_intervals(t, near, far)
         deltas = (ends - starts) * dnorm  # [R, S]
+        if mask is not None and cfg.early_stop > 0:
+            mask = self._early_stop(o, d, t, deltas, mask)
         if mask is None:  # vanilla: dense samples
             sigma, rgb = self._eval_dense(field, o, d, t)
             weights, _ = render_weights(sigma, deltas)

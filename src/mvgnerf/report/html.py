@@ -45,13 +45,13 @@ def cluster_vertices(vertices: np.ndarray, faces: np.ndarray, cells: int) -> tup
 
 def simplify(mesh: trimesh.Trimesh, max_faces: int) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """``(vertices, faces, colors uint8 [V, 3] or None)`` with at most ``max_faces`` faces."""
-    v0 = np.asarray(mesh.vertices, dtype=np.float64)
-    v, f = v0, np.asarray(mesh.faces, dtype=np.int64)
+    v0, f0 = np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int64)
+    v, f = v0, f0
     c0 = np.asarray(mesh.visual.vertex_colors)[:, :3].astype(np.float64) if mesh.visual.kind == "vertex" else None
     colors = c0
     cells = 512
     while len(f) > max_faces and cells >= 8:
-        v, f, inv = cluster_vertices(v0, np.asarray(mesh.faces), cells)  # always from the original mesh
+        v, f, inv = cluster_vertices(v0, f0, cells)  # always from the original mesh
         if c0 is not None:
             cnt = np.bincount(inv)
             colors = np.stack([np.bincount(inv, weights=c0[:, k]) for k in range(3)], axis=1) / cnt[:, None]
