@@ -19,6 +19,17 @@ from mvgnerf.nerf.fields import (
 needs_kernel = pytest.mark.skipif(_ext.load_kernel() is None, reason="C++ kernel unavailable (no compiler)")
 
 
+def test_kernel_builds_where_a_compiler_is_found():
+    """The kernel tests skip without the kernel: where a compiler exists, a kernel that
+    fails to compile must fail here instead of silently skipping them."""
+    import os
+    import shutil
+
+    if os.environ.get("MVGNERF_NO_EXT", "") not in ("", "0") or shutil.which(os.environ.get("CXX", "g++")) is None:
+        pytest.skip("no compiler, or the kernel is disabled")
+    assert _ext.load_kernel() is not None, _ext.kernel_status()
+
+
 def _small_field(color_layers=1, seed=0):
     torch.manual_seed(seed)
     f = FastField(bound=1.5, levels=6, log2_table=10, base_resolution=4, finest_resolution=64, color_layers=color_layers)

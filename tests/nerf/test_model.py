@@ -45,7 +45,7 @@ def test_early_stop_rounds_keep_exactly_the_samples_of_a_full_pass(round_width):
     mask &= (far > near)[:, None]
     starts, ends = sample_intervals(t, near, far)
     delta = (ends - starts) * d.norm(dim=-1, keepdim=True)
-    keep = model._early_stop(o, d, t, delta, mask)
+    keep = model._early_stop_torch(o, d, t, delta, mask)
 
     x = o[:, None, :] + t[..., None] * d[:, None, :]
     checked = 0
@@ -75,27 +75,57 @@ def _kernel():
 needs_kernel = pytest.mark.skipif(_kernel() is None, reason="the C++ kernel does not build here")
 
 
-@needs_kernel
-def test_kernel_early_stop_matches_the_torch_rounds():
-    cfg = ModelConfig(field="fast", bound=1.5, levels=4, log2_table=10, finest_resolution=64, hidden=16, samples=128,
-                      early_stop=1e-3)
+def _dense_model(samples: int) -> RadianceModel:
+    cfg = ModelConfig(field="fast", bound=1.5, levels=4, log2_table=10, finest_resolution=64, hidden=16,
+                      samples=samples, early_stop=1e-3)
     torch.manual_seed(0)
     model = RadianceModel(cfg)
     with torch.no_grad():  # a dense, varied field so that rays stop at different depths
         model.field.table.uniform_(-3.0, 3.0)
         model.field.density_mlp[-1].bias[0] = 2.0
+    return model
+
+
+@needs_kernel
+@pytest.mark.parametrize("given_mask", [False, True])
+def test_kernel_march_matches_the_torch_reference(given_mask):
+    """The C++ march (occupancy, intervals, early stop in one pass) keeps the samples of
+    the torch reference, with the same intervals; its saved density pass gives the full
+    fused field's values and parameter gradients at them."""
+    model = _dense_model(128)
+    cfg, f = model.cfg, model.field
     gen = torch.Generator().manual_seed(1)
+    model.occupancy.binary = torch.rand(model.occupancy.binary.shape, generator=gen) > 0.3
     o, d = _rays(300, gen)
+    o[:20] += 5.0  # rays that miss the box: no samples
     near, far, _ = ray_aabb(o, d, model.aabb, cfg.near_min)
+    dnorm = d.norm(dim=-1, keepdim=True)
     t = stratified_samples(near, far, cfg.samples, torch.rand(300, cfg.samples, generator=gen))
-    mask = (torch.rand(300, cfg.samples, generator=gen) > 0.4) & (far > near)[:, None]
-    starts, ends = sample_intervals(t, near, far)
-    deltas = (ends - starts) * d.norm(dim=-1, keepdim=True)
-    fast = model.field.early_stop_mask(o, d, t, deltas, mask, cfg.early_stop, cfg.early_stop_round)
-    ref = model._early_stop_torch(o, d, t, deltas, mask)
-    assert fast is not None and fast.dtype == torch.bool
-    assert ref.sum() > 1000 and (mask & ~ref).sum() > 1000  # both kept and stopped samples
-    assert (fast != ref).sum() <= 2  # only ties at the threshold may differ
+    mask = (torch.rand(300, cfg.samples, generator=gen) > 0.4) & (far > near)[:, None] if given_mask else None
+    idx_ref, delta_ref, _ = model._march_torch(o, d, t, near, far, dnorm, mask)
+    idx, delta, state = f.march(o, d, t, near, far, model.occupancy.binary, mask, cfg.early_stop,
+                                cfg.early_stop_round, save=True)
+    assert 1000 < idx_ref.numel() < 0.5 * (far > near).sum() * cfg.samples  # kept and stopped samples
+    common = torch.isin(idx, idx_ref)  # only ties at the threshold may differ
+    assert (~common).sum() + idx_ref.numel() - common.sum() <= 2
+    assert torch.equal(delta[common], delta_ref[torch.isin(idx_ref, idx)])
+    idx2, delta2, none = f.march(o, d, t, near, far, model.occupancy.binary, mask, cfg.early_stop,
+                                 cfg.early_stop_round, save=False)
+    assert torch.equal(idx2, idx) and torch.equal(delta2, delta) and none is None
+    ray = idx // cfg.samples
+    x = o[ray] + t.reshape(-1)[idx, None] * d[ray]
+    s_ref, c_ref = f(x, d[ray])
+    s, c = f.forward_packed(state, d[ray])
+    assert torch.allclose(s, s_ref, rtol=1e-6, atol=1e-6) and torch.allclose(c, c_ref, atol=1e-6)
+    w_s, w_c = torch.randn_like(s), torch.randn_like(c)
+    params = list(f.parameters())
+    g_ref = torch.autograd.grad((s_ref * w_s).sum() + (c_ref * w_c).sum(), params)
+    g = torch.autograd.grad((s * w_s).sum() + (c * w_c).sum(), params)
+    for a, b in zip(g, g_ref):
+        assert torch.allclose(a, b, rtol=1e-5, atol=1e-5 * b.abs().max().item())
+    with torch.no_grad():
+        s0, c0 = f.forward_packed(state, d[ray])
+    assert torch.allclose(s0, s_ref, rtol=1e-6, atol=1e-6) and torch.allclose(c0, c_ref, atol=1e-6)
 
 
 @needs_kernel
@@ -129,31 +159,28 @@ def test_packed_fast_path_renders_like_dense_compositing():
         model.occupancy.binary = torch.rand(model.occupancy.binary.shape) > 0.3
     gen = torch.Generator().manual_seed(1)
     o, d = _rays(100, gen)
-    kept = {}
-    orig = model._early_stop
-
-    def spy(*a):
-        kept["mask"] = orig(*a)
-        return kept["mask"]
-
-    model._early_stop = spy
-    out = model.render_rays(o, d)  # bin centres: deterministic
-    mask = kept["mask"]
-    assert mask.any() and (mask.sum(-1) == 0).any()  # rays with and without samples
     near, far, _ = ray_aabb(o, d, model.aabb, cfg.near_min)
     t = stratified_samples(near, far, cfg.samples)
     starts, ends = sample_intervals(t, near, far)
+    deltas = (ends - starts) * d.norm(dim=-1, keepdim=True)
     with torch.no_grad():
         x = o[:, None, :] + t[..., None] * d[:, None, :]
+        occupied = model.occupancy.query(x) & (far > near)[:, None]
+        mask = model._early_stop_torch(o, d, t, deltas, occupied)
         s, c = model.field(x.reshape(-1, 3), d[:, None, :].expand(-1, cfg.samples, 3).reshape(-1, 3))
+    assert mask.any() and (mask.sum(-1) == 0).any()  # rays with and without samples
     sigma = torch.where(mask, s.reshape(mask.shape), 0.0)
     rgb = c.reshape(*mask.shape, 3) * mask[..., None]
-    w, _ = render_weights(sigma, (ends - starts) * d.norm(dim=-1, keepdim=True))
+    w, _ = render_weights(sigma, deltas)
     bg = model.background(d)
-    assert torch.allclose(out["rgb"], composite_rgb(w, rgb, bg), atol=1e-5)
-    assert torch.allclose(out["depth"], render_depth(w, t), atol=1e-4)
-    assert torch.allclose(out["opacity"], w.sum(-1), atol=1e-5)
-    assert int(out["num_samples"]) == int(mask.sum())
+    # with gradients (training: packed early stop with the kernel) and without (inference)
+    for grad in (True, False):
+        with torch.set_grad_enabled(grad):
+            out = model.render_rays(o, d)  # bin centres: deterministic
+        assert torch.allclose(out["rgb"], composite_rgb(w, rgb, bg), atol=1e-5)
+        assert torch.allclose(out["depth"], render_depth(w, t), atol=1e-4)
+        assert torch.allclose(out["opacity"], w.sum(-1), atol=1e-5)
+        assert abs(int(out["num_samples"]) - int(mask.sum())) <= 2  # ties at the threshold may differ
 
 
 def test_normals_leave_out_saturated_points_and_keep_their_gradient_bounded():
@@ -180,7 +207,7 @@ def test_normals_leave_out_saturated_points_and_keep_their_gradient_bounded():
         model.field.density = density
         a.grad = None
         weights = torch.ones(2, 1, requires_grad=True)
-        normal = model._normals(model.field, o, d, t, weights, None, None, None)
+        normal = model._normals(model.field, o, d, t, weights, None, None)
         (normal * torch.tensor([0.3, -0.2, 0.5])).sum().backward()
         grads[threshold] = a.grad.abs().item()
         if threshold > 0:

@@ -5,11 +5,13 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 import torch
 
 from mvgnerf.nerf.rendering import (
     accumulate,
     accumulate_packed,
+    composite_packed,
     composite_rgb,
     density_gradient_autograd,
     density_gradient_fd,
@@ -96,6 +98,50 @@ def test_packed_weights_and_sums_match_a_per_ray_loop():
         assert torch.allclose(opacity[r], w_ref.sum(), atol=1e-6)
         start += n
     assert trans[ray == 4][0] == 1.0  # rays after the opaque one start at full transmittance
+
+
+def test_fused_packed_compositing_matches_the_torch_functions_and_their_gradients():
+    """composite_packed (the C++ kernel on the CPU) against render_weights_packed +
+    accumulate_packed: outputs, and the gradients of a loss on all four outputs
+    (weights included, as the normals use them) w.r.t. density and colour."""
+    from mvgnerf.nerf import _ext
+
+    if _ext.load_kernel() is None:
+        pytest.skip("the C++ kernel does not build here")
+    g = torch.Generator().manual_seed(4)
+    lengths = [5, 0, 12, 1, 30, 7, 0, 40]
+    R = len(lengths)
+    ray = torch.cat([torch.full((n,), r, dtype=torch.long) for r, n in enumerate(lengths)])
+    N = ray.numel()
+    sigma0 = torch.rand(N, generator=g) * 20
+    sigma0[20] = 1e4  # an opaque sample
+    rgb0 = torch.rand(N, 3, generator=g)
+    deltas = torch.rand(N, generator=g) * 0.1
+    t = torch.rand(N, generator=g) * 3
+    coef = [torch.randn(*shape, generator=g) for shape in ((R, 3), (R,), (R,), (N,))]
+    outs, grads = [], []
+    for fused in (True, False):
+        sigma, rgb = sigma0.clone().requires_grad_(), rgb0.clone().requires_grad_()
+        if fused:
+            res = composite_packed(sigma, rgb, deltas, t, ray, R)
+        else:
+            w, _ = render_weights_packed(sigma, deltas, ray, R)
+            res = (accumulate_packed(w, rgb, ray, R), accumulate_packed(w, t, ray, R), accumulate_packed(w, None, ray, R), w)
+        sum(((r * c).sum() for r, c in zip(res, coef))).backward()
+        outs.append(res)
+        grads.append((sigma.grad, rgb.grad))
+    for a, b in zip(*outs):
+        assert torch.allclose(a, b, atol=1e-6, rtol=1e-5)
+    for a, b in zip(*grads):
+        assert torch.allclose(a, b, atol=1e-5, rtol=1e-4)
+    assert grads[0][0].abs().max() > 1e-2  # the check is not vacuous
+    # only some outputs used: the others' gradients are zero, not missing
+    sigma = sigma0.clone().requires_grad_()
+    composite_packed(sigma, rgb0, deltas, t, ray, R)[1].sum().backward()
+    w, _ = render_weights_packed(sigma0.clone().requires_grad_(), deltas, ray, R)
+    ref = sigma0.clone().requires_grad_()
+    accumulate_packed(render_weights_packed(ref, deltas, ray, R)[0], t, ray, R).sum().backward()
+    assert torch.allclose(sigma.grad, ref.grad, atol=1e-5, rtol=1e-4)
 
 
 def test_composite_with_background():

@@ -187,17 +187,24 @@ class VanillaField(Field):
 
 
 class _FusedField(torch.autograd.Function):
-    """The C++ kernel as an autograd function (first derivatives only)."""
+    """The C++ kernel as an autograd function (first derivatives only). With
+    ``dens_acts`` (the saved inputs of the density layers at ``x01``, from the early
+    stop) the forward evaluates only the rest of the field (``head_forward``); the
+    backward is the same."""
 
     @staticmethod
-    def forward(ctx, x01, sh, res, table_size, n_dens, n_col, color, table, *params):
+    def forward(ctx, x01, sh, res, table_size, n_dens, n_col, color, dens_acts, table, *params):
         ops = _ext.load_kernel()
         dens_w, dens_b = list(params[0 : 2 * n_dens : 2]), list(params[1 : 2 * n_dens : 2])
         col_w = list(params[2 * n_dens :: 2]) if color else []
         col_b = list(params[2 * n_dens + 1 :: 2]) if color else []
-        save = torch.is_grad_enabled() or any(ctx.needs_input_grad)
-        out = ops.field_forward(x01, sh, table, res, table_size, dens_w, dens_b, col_w, col_b, color, save)
-        sigma, rgb, saved = out[0], out[1], out[2:]
+        if dens_acts is not None:
+            out = ops.head_forward(dens_acts[-1], sh, dens_w[-1], dens_b[-1], col_w, col_b)
+            sigma, rgb, saved = out[0], out[1], [*dens_acts, *out[2:]]
+        else:
+            save = torch.is_grad_enabled() or any(ctx.needs_input_grad)
+            out = ops.field_forward(x01, sh, table, res, table_size, dens_w, dens_b, col_w, col_b, color, save)
+            sigma, rgb, saved = out[0], out[1], out[2:]
         ctx.meta = (table_size, n_dens, n_col, color)
         ctx.save_for_backward(x01, sigma, rgb, res, table, *params, *saved)
         ctx.n_params = len(params)
@@ -221,7 +228,7 @@ class _FusedField(torch.autograd.Function):
         grads = _ext.load_kernel().field_backward(
             x01, g_sigma, g_rgb, sigma, rgb, acts, table, res, table_size, dens_w, dens_b, col_w, col_b, color
         )
-        return (None, None, None, None, None, None, None, *grads)
+        return (None, None, None, None, None, None, None, None, *grads)
 
 
 class FastField(Field):
@@ -294,7 +301,7 @@ class FastField(Field):
                                     dw, db, cw, cb, color, False)
             return out[0], (out[1] if color else None)
         return _FusedField.apply(
-            self._x01(x).contiguous(), sh, self.res, self.table_size, len(dens), len(cols), color, self.table, *params
+            self._x01(x).contiguous(), sh, self.res, self.table_size, len(dens), len(cols), color, None, self.table, *params
         )
 
     def _torch(self, x: torch.Tensor, sh: torch.Tensor | None, color: bool):
@@ -305,17 +312,41 @@ class FastField(Field):
         return sigma, rgb
 
     @torch.no_grad()
-    def early_stop_mask(self, origins, directions, t, deltas, mask, eps: float, width: int) -> torch.Tensor | None:
-        """The C++ version of :meth:`RadianceModel._early_stop_torch` (``[R, S]`` bool), or
-        None where the kernel does not run (it is tested against the torch version)."""
+    def march(self, origins, directions, t, near, far, binary, mask, eps: float, width: int, save: bool):
+        """The fast sampler in one C++ pass (:meth:`RadianceModel._march_torch` is its
+        reference): the samples of ``t [R, S]`` that are occupied (by the grid
+        ``binary``, or where ``mask [R, S]`` says if given) and kept by the early stop,
+        as ``idx [N]`` (flat indices into ``[R, S]``, ascending), their intervals
+        ``delta [N]`` and, with ``save``, the state for :meth:`forward_packed`; None
+        where the kernel does not run."""
         if not self.kernel_active(t):
             return None
         dens = self._linears(self.density_mlp)
-        return _ext.load_kernel().early_stop(
-            origins.contiguous(), directions.contiguous(), t.contiguous(), deltas.contiguous(), mask.contiguous(),
+        dnorm = directions.norm(dim=-1)
+        no_mask = torch.empty(0, dtype=torch.bool)
+        idx, delta, x01, inside, *acts = _ext.load_kernel().march(
+            origins.contiguous(), directions.contiguous(), t.contiguous(), near.contiguous(), far.contiguous(),
+            dnorm.contiguous(), binary.contiguous(), no_mask if mask is None else mask.contiguous(),
             self.aabb.contiguous(), float(eps), int(width), self.table, self.res, self.table_size,
-            [m.weight for m in dens], [m.bias for m in dens],
+            [m.weight for m in dens], [m.bias for m in dens], save,
         )
+        return idx, delta, ((x01, inside, acts) if save else None)
+
+    def forward_packed(self, state, d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``field(x, d)`` at the samples of :meth:`march` (its ``state``), reusing the
+        density activations it computed: only the last density layer and the colour
+        MLP run; the backward is the fused one (the same function of the parameters)."""
+        x01, inside, acts = state
+        sh = spherical_harmonics(d).contiguous()
+        dens, cols = self._linears(self.density_mlp), self._linears(self.color_mlp)
+        if not torch.is_grad_enabled():
+            out = _ext.load_kernel().head_forward(acts[-1], sh, dens[-1].weight, dens[-1].bias,
+                                                  [m.weight for m in cols], [m.bias for m in cols])
+            return out[0] * inside, out[1]
+        params = [p for m in dens + cols for p in (m.weight, m.bias)]
+        sigma, rgb = _FusedField.apply(x01, sh, self.res, self.table_size, len(dens), len(cols), True, acts,
+                                       self.table, *params)
+        return sigma * inside, rgb
 
     def density(self, x: torch.Tensor) -> torch.Tensor:
         if x.shape[0] == 0:

@@ -14,7 +14,9 @@ Samplers:
   A density-only pass without gradients, front to back in rounds, first drops samples
   where the transmittance is below ``early_stop`` (the ray is already opaque); the
   rest are evaluated and composited packed (:func:`~mvgnerf.nerf.rendering.render_weights_packed`),
-  so the cost follows the samples kept, not ``samples`` per ray. During training, rays with an MVS depth ``D`` of confidence ``c`` add ``guided``
+  so the cost follows the samples kept, not ``samples`` per ray. On the CPU one C++
+  pass does the occupancy test, intervals and early stop (:meth:`RadianceModel._march`),
+  and in training the kept samples reuse its density activations. During training, rays with an MVS depth ``D`` of confidence ``c`` add ``guided``
   samples spread uniformly over ``D (1 ± s)`` with ``s = s_min + (1 - c)(s_max - s_min)``
   (NerfingMVS-style), evaluated whatever the grid says; the union renders as one
   sorted sample set. ``mvgnerf train`` leaves this off by default: on the object
@@ -35,7 +37,7 @@ from torch import nn
 
 from mvgnerf.nerf.fields import Background, FastField, OccupancyGrid, VanillaField
 from mvgnerf.nerf.rendering import (
-    accumulate_packed,
+    composite_packed,
     composite_rgb,
     density_gradient_autograd,
     density_gradient_fd,
@@ -44,7 +46,6 @@ from mvgnerf.nerf.rendering import (
     ray_aabb,
     render_depth,
     render_weights,
-    render_weights_packed,
     rotate_to_camera,
     sample_intervals,
     sample_pdf,
@@ -140,13 +141,31 @@ class RadianceModel(nn.Module):
         return s.reshape(R, S), c.reshape(R, S, 3)
 
     @torch.no_grad()
-    def _early_stop(self, o, d, t, deltas, mask):
-        """``[R, S]`` bool: the masked samples whose transmittance exceeds ``early_stop``
-        (:meth:`_early_stop_torch`; the fast field's C++ kernel where it runs)."""
-        keep = None
+    def _march(self, o, d, t, near, far, dnorm, mask, save: bool):
+        """The fast sampler after the candidates ``t [R, S]``: the samples kept, as
+        ``idx [N]`` (flat indices into ``[R, S]``, ascending), their intervals ``delta [N]``
+        and, from the kernel with ``save``, the density pass's state for
+        :meth:`FastField.forward_packed` (else None). The kernel
+        (:meth:`FastField.march`) where it runs, else :meth:`_march_torch`."""
         if isinstance(self.field, FastField):
-            keep = self.field.early_stop_mask(o, d, t, deltas, mask, self.cfg.early_stop, self.cfg.early_stop_round)
-        return keep if keep is not None else self._early_stop_torch(o, d, t, deltas, mask)
+            out = self.field.march(o, d, t, near, far, self.occupancy.binary, mask, self.cfg.early_stop,
+                                   self.cfg.early_stop_round, save)
+            if out is not None:
+                return out
+        return self._march_torch(o, d, t, near, far, dnorm, mask)
+
+    @torch.no_grad()
+    def _march_torch(self, o, d, t, near, far, dnorm, mask):
+        """Reference of the kernel's march: occupied candidates (the grid, or ``mask``),
+        their intervals, then :meth:`_early_stop_torch`."""
+        if mask is None:
+            mask = self.occupancy.query(o[:, None, :] + t[..., None] * d[:, None, :]) & (far > near)[:, None]
+        starts, ends = sample_intervals(t, near, far)
+        deltas = (ends - starts) * dnorm  # [R, S]
+        if self.cfg.early_stop > 0:
+            mask = self._early_stop_torch(o, d, t, deltas, mask)
+        idx = torch.nonzero(mask.reshape(-1)).flatten()
+        return idx, deltas.reshape(-1)[idx], None
 
     @torch.no_grad()
     def _early_stop_torch(self, o, d, t, deltas, mask):
@@ -182,7 +201,7 @@ class RadianceModel(nn.Module):
         _, trans = render_weights(sigma.view(R, S), deltas)
         return evaluated & (trans > self.cfg.early_stop)
 
-    def _normals(self, field, o, d, t, weights, mask, normal_rays, R_cam):
+    def _normals(self, field, o, d, t, weights, normal_rays, R_cam):
         """``N̂ = R Σ w n`` ``[R, 3]`` over each ray's ``normal_samples`` largest weights
         above ``normal_weight_min`` (bounded cost: at most 6 x that many density
         evaluations per ray for the central differences), leaving out points of flat
@@ -191,9 +210,7 @@ class RadianceModel(nn.Module):
         runs diverge (benchmarks/RESULTS.md, "NeRF time to quality")."""
         cfg = self.cfg
         R, S = weights.shape
-        w_sel = weights.detach()
-        if mask is not None:
-            w_sel = torch.where(mask, w_sel, torch.zeros_like(w_sel))
+        w_sel = weights.detach()  # zero off the evaluated samples
         k = min(cfg.normal_samples, S)
         top_w, top_i = torch.topk(w_sel, k, dim=-1)  # [R, k]
         sel = top_w > cfg.normal_weight_min
@@ -249,22 +266,21 @@ class RadianceModel(nn.Module):
             u = torch.sort(torch.rand(R, cfg.fine_samples, device=o.device, generator=generator), -1)[0] if train else None
             t_f = sample_pdf(bins, w_c, cfg.fine_samples, u)
             t, _ = torch.sort(torch.cat([t_c, t_f], dim=-1), dim=-1)
-            mask, field = None, self.field
+            field = self.field
         else:
             t = stratified_samples(near, far, cfg.samples, jitter(cfg.samples))  # [R, S]
-            mask = self.occupancy.query_rays(o, d, t) & (far > near)[:, None]
+            mask = None  # the march tests the occupancy grid itself
             if train and prior_depth is not None and cfg.guided_samples > 0:
                 conf = prior_conf if prior_conf is not None else torch.ones_like(prior_depth)
                 t_g, valid = self._guided(near, far, prior_depth, conf, generator)
+                occupied = self.occupancy.query_rays(o, d, t) & (far > near)[:, None]
                 t, order = torch.sort(torch.cat([t, t_g], dim=-1), dim=-1)
-                mask = torch.cat([mask, valid], dim=-1).gather(-1, order)
+                mask = torch.cat([occupied, valid], dim=-1).gather(-1, order)
             field = self.field
             bg = self.background(d)
-        starts, ends = sample_intervals(t, near, far)
-        deltas = (ends - starts) * dnorm  # [R, S]
-        if mask is not None and cfg.early_stop > 0:
-            mask = self._early_stop(o, d, t, deltas, mask)
-        if mask is None:  # vanilla: dense samples
+        if cfg.field == "vanilla":  # dense samples
+            starts, ends = sample_intervals(t, near, far)
+            deltas = (ends - starts) * dnorm  # [R, S]
             sigma, rgb = self._eval_dense(field, o, d, t)
             weights, _ = render_weights(sigma, deltas)
             out["rgb"] = composite_rgb(weights, rgb, bg)
@@ -273,20 +289,22 @@ class RadianceModel(nn.Module):
             out["num_samples"] = torch.tensor(t.numel())
         else:  # fast: packed samples, only the kept ones
             S = t.shape[1]
-            idx = torch.nonzero(mask.reshape(-1)).flatten()  # [N] sorted: by ray, then along it
+            idx, delta_k, state = self._march(o, d, t, near, far, dnorm, mask, save=torch.is_grad_enabled())
             ray = idx // S
             t_k = t.reshape(-1)[idx]
-            sig_k, rgb_k = field(o[ray] + t_k[:, None] * d[ray], d[ray])
-            w_k, _ = render_weights_packed(sig_k, deltas.reshape(-1)[idx], ray, R)
-            opacity = accumulate_packed(w_k, None, ray, R)
-            out["rgb"] = accumulate_packed(w_k, rgb_k, ray, R) + (1.0 - opacity)[:, None] * bg
-            out["depth"] = accumulate_packed(w_k, t_k, ray, R)
+            if state is not None:  # the march's density pass, reused
+                sig_k, rgb_k = field.forward_packed(state, d[ray])
+            else:
+                sig_k, rgb_k = field(o[ray] + t_k[:, None] * d[ray], d[ray])
+            rgb, depth, opacity, w_k = composite_packed(sig_k, rgb_k, delta_k, t_k, ray, R)
+            out["rgb"] = rgb + (1.0 - opacity)[:, None] * bg
+            out["depth"] = depth
             out["opacity"] = opacity
             out["num_samples"] = torch.tensor(idx.numel())
             if normals:
                 weights = t.new_zeros(R * S).index_put((idx,), w_k).reshape(R, S)
         if normals:
-            out["normal"] = self._normals(field, o, d, t, weights, mask, normal_rays, R_cam)
+            out["normal"] = self._normals(field, o, d, t, weights, normal_rays, R_cam)
         return out
 
     @torch.no_grad()

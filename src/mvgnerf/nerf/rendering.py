@@ -34,6 +34,8 @@ from collections.abc import Callable
 
 import torch
 
+from mvgnerf.nerf import _ext
+
 DensityFn = Callable[[torch.Tensor], torch.Tensor]  # x [N, 3] -> sigma [N]
 
 
@@ -141,6 +143,52 @@ def accumulate_packed(
     if values.dim() == 1:
         return weights.new_zeros(num_rays).index_add(0, ray_indices, weights * values)
     return weights.new_zeros(num_rays, values.shape[1]).index_add(0, ray_indices, weights[:, None] * values)
+
+
+class _CompositePacked(torch.autograd.Function):
+    """The C++ kernel's packed compositing (forward and backward in one pass each)."""
+
+    @staticmethod
+    def forward(ctx, sigma, rgb, deltas, t, ray_indices, num_rays):
+        ops = _ext.load_kernel()
+        C, D, A, w, T = ops.composite_forward(sigma, rgb, deltas, t, ray_indices, num_rays)
+        ctx.save_for_backward(sigma, rgb, deltas, t, ray_indices, w, T)
+        ctx.num_rays = num_rays
+        return C, D, A, w
+
+    @staticmethod
+    def backward(ctx, g_C, g_D, g_A, g_w):
+        sigma, rgb, deltas, t, ray_indices, w, T = ctx.saved_tensors
+        R = ctx.num_rays
+
+        def grad(g, shape):
+            return torch.zeros(shape, dtype=sigma.dtype) if g is None else g.contiguous()
+
+        g_w = torch.empty(0) if g_w is None else g_w.contiguous()
+        g_sigma, g_rgb = _ext.load_kernel().composite_backward(
+            grad(g_C, (R, 3)), grad(g_D, (R,)), grad(g_A, (R,)), g_w, sigma, rgb, deltas, t, ray_indices, w, T, R)
+        return g_sigma, g_rgb, None, None, None, None
+
+
+def composite_packed(
+    sigma: torch.Tensor,  # [N] >= 0
+    rgb: torch.Tensor,  # [N, 3]
+    deltas: torch.Tensor,  # [N]
+    t: torch.Tensor,  # [N]
+    ray_indices: torch.Tensor,  # [N] int64, non-decreasing
+    num_rays: int,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Colour ``Σ w c [R, 3]``, depth ``Σ w t [R]``, opacity ``Σ w [R]`` and the weights
+    ``w [N]`` of packed samples: :func:`render_weights_packed` then
+    :func:`accumulate_packed`, or the C++ kernel's fused version of both (on the CPU,
+    float32; tested against them)."""
+    tensors = (sigma, rgb, deltas, t)
+    if (sigma.device.type == "cpu" and all(x.dtype == torch.float32 for x in tensors)
+            and _ext.load_kernel() is not None):
+        return _CompositePacked.apply(*(x.contiguous() for x in tensors), ray_indices.contiguous(), num_rays)
+    w, _ = render_weights_packed(sigma, deltas, ray_indices, num_rays)
+    return (accumulate_packed(w, rgb, ray_indices, num_rays), accumulate_packed(w, t, ray_indices, num_rays),
+            accumulate_packed(w, None, ray_indices, num_rays), w)
 
 
 def accumulate(

@@ -95,6 +95,8 @@ class TrainConfig:
     """Fast field: log2 of the hash table size per level."""
     occ_update_every: int = 16
     """Fast field: steps between occupancy-grid updates."""
+    occ_update_fraction: float = 0.25
+    """Fast field: fraction of the grid's cells re-evaluated per update (as many at random, plus as many occupied ones)."""
     eval_every: int = 1000
     """Steps between evaluations on the test views (0: only at the end)."""
     eval_views: int = 2
@@ -297,7 +299,7 @@ class _Run:
             group["lr"] = lr_at(self.lr, cfg.lr_final, self.progress())
         if model.occupancy is not None and self.step % cfg.occ_update_every == 0:
             model.occupancy.update(model.field.density, model.occupancy_threshold(), warmup=self.step < 256,
-                                   generator=self.generator)
+                                   generator=self.generator, fraction=cfg.occ_update_fraction)
         idx = torch.randint(0, len(self.bank), (self.batch_rays,), device=self.device, generator=self.generator)
         batch = self.bank.batch(idx)
         conf = None

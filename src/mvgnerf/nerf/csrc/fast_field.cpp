@@ -15,6 +15,7 @@
 #include <ATen/Parallel.h>
 #include <ATen/core/Tensor.h>
 #include <ATen/ops/empty.h>
+#include <ATen/ops/empty_like.h>
 #include <ATen/ops/zeros.h>
 #include <torch/library.h>
 
@@ -547,6 +548,56 @@ std::vector<at::Tensor> field_forward(const at::Tensor& x01, const at::Tensor& s
   return result;
 }
 
+// The field after the density MLP's last hidden layer, for samples whose earlier
+// activations are known (the early stop computed them): h [N, H] is the input of the
+// last density layer. Returns [sigma [N], rgb [N, 3], colour-layer inputs...]: with the
+// density activations they make the saved list of field_backward.
+std::vector<at::Tensor> head_forward(const at::Tensor& h, const at::Tensor& sh, const at::Tensor& w_last,
+                                     const at::Tensor& b_last, const c10::List<at::Tensor>& col_w,
+                                     const c10::List<at::Tensor>& col_b) {
+  TORCH_CHECK(h.dim() == 2 && h.is_contiguous() && h.scalar_type() == at::kFloat, "h must be contiguous float32 [N, H]");
+  const int64_t N = h.size(0);
+  MLP last({w_last}, {b_last});
+  MLP col(check_list(col_w), check_list(col_b));
+  TORCH_CHECK(last.in[0] == h.size(1), "h does not match the last density layer");
+  const int G = last.out[0], gcols = last.outp[0];
+  TORCH_CHECK(sh.dim() == 2 && sh.size(0) == N && sh.is_contiguous() && sh.scalar_type() == at::kFloat, "sh must be float32 [N, D]");
+  TORCH_CHECK(col.in[0] == G + sh.size(1) && col.out.back() == 3, "colour MLP must map G + sh dims to 3");
+  const int64_t SH = sh.size(1);
+  const auto opts = h.options();
+  at::Tensor sigma = at::empty({N}, opts), rgb = at::empty({N, 3}, opts);
+  std::vector<at::Tensor> saved;
+  for (size_t l = 0; l < col.layers(); ++l) saved.push_back(at::empty({N, col.in[l]}, opts));
+  const int W = max_width(last, &col);
+  const int64_t n_blocks = (N + kBlock - 1) / kBlock;
+  const float *hp = h.data_ptr<float>(), *shp = sh.data_ptr<float>();
+  float *sp = sigma.data_ptr<float>(), *rp = rgb.data_ptr<float>();
+  at::parallel_for(0, n_blocks, 1, [&](int64_t begin, int64_t end) {
+    std::vector<float> scratch(static_cast<size_t>(kBlock) * W * 2);
+    float *gbuf = scratch.data(), *rawc = gbuf + static_cast<int64_t>(kBlock) * W;
+    std::vector<float*> cin(col.layers());
+    for (int64_t blk = begin; blk < end; ++blk) {
+      const int64_t n0 = blk * kBlock;
+      const int B = static_cast<int>(std::min<int64_t>(kBlock, N - n0));
+      for (size_t l = 0; l < col.layers(); ++l) cin[l] = saved[l].data_ptr<float>() + n0 * col.in[l];
+      gemm_rows(hp + n0 * last.in[0], B, last.in[0], last.WT[0], gcols, gcols, last.bp[0], gbuf, gcols, false);
+      for (int b = 0; b < B; ++b) sp[n0 + b] = std::exp(std::min(gbuf[b * gcols], kMaxLogSigma));
+      const int CI = col.in[0], R = col.outp.back();
+      for (int b = 0; b < B; ++b) {
+        float* ci = cin[0] + static_cast<int64_t>(b) * CI;
+        for (int k = 0; k < G; ++k) ci[k] = gbuf[b * gcols + k];
+        for (int k = 0; k < SH; ++k) ci[G + k] = shp[(n0 + b) * SH + k];
+      }
+      mlp_fwd(col, B, cin, rawc, R, R);
+      for (int b = 0; b < B; ++b)
+        for (int k = 0; k < 3; ++k) rp[(n0 + b) * 3 + k] = 1.0f / (1.0f + std::exp(-rawc[b * R + k]));
+    }
+  });
+  std::vector<at::Tensor> result{sigma, rgb};
+  for (auto& t : saved) result.push_back(t);
+  return result;
+}
+
 // Returns [grad_table [L*T, F], grads of density layers (W, b)..., grads of colour layers (W, b)...].
 std::vector<at::Tensor> field_backward(const at::Tensor& x01, const at::Tensor& grad_sigma, const at::Tensor& grad_rgb,
                                        const at::Tensor& sigma, const at::Tensor& rgb,
@@ -721,10 +772,20 @@ at::Tensor hash_encode(const at::Tensor& x01, const at::Tensor& table, const at:
 // ------------------------------------------------------------------ sampler ops
 // Mirror OccupancyGrid.query and RadianceModel._early_stop_torch (tested against them).
 
-// x = o + t d without FMA contraction, as torch computes it (cell boundaries must agree).
-__attribute__((optimize("fp-contract=off"))) inline void ray_point(const float* o, const float* d, float t, float* x) {
+// x = o + t d rounded twice, as torch computes it (cell boundaries must agree): the empty
+// asm makes td a value of its own, so the compiler cannot fuse it into an FMA (an
+// optimize("fp-contract=off") attribute is not inherited by lambdas it is inlined into).
+inline void ray_point(const float* o, const float* d, float t, float* x) {
   for (int k = 0; k < 3; ++k) {
-    const float td = t * d[k];
+    float td = t * d[k];
+#if defined(__x86_64__)
+    asm("" : "+x"(td));
+#elif defined(__aarch64__)
+    asm("" : "+w"(td));
+#else
+    volatile float v = td;
+    td = v;
+#endif
     x[k] = o[k] + td;
   }
 }
@@ -738,7 +799,6 @@ void check_rays(const at::Tensor& origins, const at::Tensor& dirs, const at::Ten
 }
 
 // [R, S] bool: sample inside the box and in an occupied cell of the resolution^3 grid.
-__attribute__((optimize("fp-contract=off")))
 at::Tensor occupancy_mask(const at::Tensor& origins, const at::Tensor& dirs, const at::Tensor& t, const at::Tensor& binary,
                           const at::Tensor& aabb) {
   check_rays(origins, dirs, t, aabb);
@@ -770,84 +830,292 @@ at::Tensor occupancy_mask(const at::Tensor& origins, const at::Tensor& dirs, con
   return out;
 }
 
-// Early stop of the fast sampler: the density at each ray's masked samples front to
-// back, in rounds of `width` samples (doubling) over the rays whose transmittance is
-// still above eps; returns [R, S] bool: evaluated and T_i > eps, T_i = exp(-sum_{j<i} sigma_j delta_j).
-at::Tensor early_stop(const at::Tensor& origins, const at::Tensor& dirs, const at::Tensor& t, const at::Tensor& deltas,
-                      const at::Tensor& mask, const at::Tensor& aabb, double eps, int64_t width, const at::Tensor& table,
-                      const at::Tensor& res, int64_t T, const c10::List<at::Tensor>& dens_w,
-                      const c10::List<at::Tensor>& dens_b) {
+// The fast sampler's march: occupancy, intervals and early stop in one pass, on the
+// candidates t [R, S] of each ray's [near, far]. A candidate is occupied when its cell
+// of the resolution^3 grid `binary` is and far > near (or where `mask` [R, S] says so,
+// if given). Intervals as sample_intervals: [start_i, end_i] between the midpoints of
+// neighbouring samples, clamped to [near, far]; delta_i = (end_i - start_i) |d|.
+// The density runs front to back in rounds of `width` occupied samples (doubling) over
+// the rays whose transmittance is still above eps. Kept: evaluated and
+// T_i = exp(-sum_{j<i} sigma_j delta_j) > eps. Occupancy is only tested up to each
+// ray's last round, so candidates behind opaque surfaces cost nothing.
+// Returns the kept samples in flat [R, S] order: [idx [N] int64, delta [N], x01 [N, 3],
+// inside [N] bool, and with save the input of every density layer [N, in_l]...]: the
+// saved density activations of field_forward, for head_forward.
+std::vector<at::Tensor> march(const at::Tensor& origins, const at::Tensor& dirs, const at::Tensor& t,
+                              const at::Tensor& near, const at::Tensor& far, const at::Tensor& dnorm,
+                              const at::Tensor& binary, const at::Tensor& mask, const at::Tensor& aabb, double eps,
+                              int64_t width, const at::Tensor& table, const at::Tensor& res, int64_t T,
+                              const c10::List<at::Tensor>& dens_w, const c10::List<at::Tensor>& dens_b, bool save) {
   check_rays(origins, dirs, t, aabb);
-  TORCH_CHECK(deltas.sizes() == t.sizes() && deltas.is_contiguous() && deltas.scalar_type() == at::kFloat, "deltas must be float32 [R, S]");
-  TORCH_CHECK(mask.sizes() == t.sizes() && mask.is_contiguous() && mask.scalar_type() == at::kBool, "mask must be bool [R, S]");
-  TORCH_CHECK(width > 0, "round width must be positive");
   const int64_t R = t.size(0), S = t.size(1);
+  for (const at::Tensor* a : {&near, &far, &dnorm})
+    TORCH_CHECK(a->is_contiguous() && a->scalar_type() == at::kFloat && a->numel() == R, "near, far, dnorm must be float32 [R]");
+  TORCH_CHECK(binary.scalar_type() == at::kBool && binary.is_contiguous(), "binary must be a contiguous bool grid");
+  const bool given = mask.numel() > 0;
+  if (given) TORCH_CHECK(mask.sizes() == t.sizes() && mask.is_contiguous() && mask.scalar_type() == at::kBool, "mask must be bool [R, S]");
+  TORCH_CHECK(width > 0, "round width must be positive");
+  const int64_t ncell = binary.numel();
+  const int64_t r = std::llround(std::cbrt(static_cast<double>(ncell)));
+  TORCH_CHECK(r * r * r == ncell, "binary must hold resolution^3 cells");
   const float *op = origins.data_ptr<float>(), *dp = dirs.data_ptr<float>(), *tp = t.data_ptr<float>();
-  const float *dl = deltas.data_ptr<float>(), *ab = aabb.data_ptr<float>();
-  const bool* mp = mask.data_ptr<bool>();
+  const float *np = near.data_ptr<float>(), *fp = far.data_ptr<float>(), *nrm = dnorm.data_ptr<float>();
+  const float* ab = aabb.data_ptr<float>();
+  const bool* bp = binary.data_ptr<bool>();
+  const bool* mp = given ? mask.data_ptr<bool>() : nullptr;
   const float ext[3] = {ab[3] - ab[0], ab[4] - ab[1], ab[5] - ab[2]};
-  std::vector<float> sigma(static_cast<size_t>(R * S), 0.0f), optical(R, 0.0f);
+  const float rf = static_cast<float>(r);
+  auto occupied = [&](int64_t ray, int64_t i) -> bool {
+    if (given) return mp[ray * S + i];
+    if (!(fp[ray] > np[ray])) return false;
+    float x[3];
+    ray_point(op + ray * 3, dp + ray * 3, tp[ray * S + i], x);
+    bool inside = true;
+    int64_t ijk[3];
+    for (int k = 0; k < 3; ++k) {
+      inside &= (x[k] >= ab[k]) & (x[k] <= ab[3 + k]);
+      const float u = (x[k] - ab[k]) / ext[k] * rf;
+      ijk[k] = std::clamp<int64_t>(static_cast<int64_t>(u), 0, r - 1);
+    }
+    return inside && bp[(ijk[0] * r + ijk[1]) * r + ijk[2]];
+  };
+  auto delta = [&](int64_t ray, int64_t i) -> float {
+    const float* tr = tp + ray * S;
+    const float lo = np[ray], hi = fp[ray];
+    float a = i == 0 ? lo : 0.5f * (tr[i] + tr[i - 1]);
+    float b = i == S - 1 ? hi : 0.5f * (tr[i + 1] + tr[i]);
+    a = std::min(std::max(a, lo), hi);
+    b = std::min(std::max(b, lo), hi);
+    return (b - a) * nrm[ray];
+  };
+  std::vector<float> sigma(static_cast<size_t>(R * S), 0.0f), dl(static_cast<size_t>(R * S), 0.0f), optical(R, 0.0f);
   std::vector<uint8_t> evaluated(static_cast<size_t>(R * S), 0), active(R, 1);
-  std::vector<int64_t> next(R, 0);  // first sample not yet looked at
-  std::vector<int64_t> where;
+  std::vector<int64_t> next(R, 0), count(R), offset(R + 1);
+  // where each evaluated sample's point and activations are: (round, row)
+  std::vector<int32_t> loc_round(static_cast<size_t>(R * S)), loc_row(static_cast<size_t>(R * S));
+  std::vector<at::Tensor> round_x01, round_inside;
+  std::vector<std::vector<at::Tensor>> round_acts;
+  std::vector<int64_t> buf, where;
   const at::Tensor no_sh = at::empty({0}, t.options());
   const c10::List<at::Tensor> none;
-  const float log_eps = -std::log(static_cast<float>(eps));
-  for (int64_t w = width;; w *= 2) {
-    where.clear();
-    for (int64_t ray = 0; ray < R; ++ray) {
-      if (!active[ray]) continue;
-      int64_t i = next[ray], taken = 0;
-      for (; i < S && taken < w; ++i)
-        if (mp[ray * S + i]) {
-          where.push_back(ray * S + i);
-          ++taken;
-        }
-      next[ray] = i;
-      if (i >= S) active[ray] = 0;  // nothing left after this round
-    }
-    const int64_t M = static_cast<int64_t>(where.size());
-    if (M == 0) break;
-    at::Tensor x01 = at::empty({M, 3}, t.options());
-    std::vector<uint8_t> inside(M);
-    float* xp = x01.data_ptr<float>();
-    at::parallel_for(0, M, 4096, [&](int64_t b, int64_t e) {
-      for (int64_t m = b; m < e; ++m) {
-        const int64_t ray = where[m] / S;
-        float x[3];
-        ray_point(op + ray * 3, dp + ray * 3, tp[where[m]], x);
-        bool in = true;
-        for (int k = 0; k < 3; ++k) {
-          in &= (x[k] >= ab[k]) & (x[k] <= ab[3 + k]);
-          xp[m * 3 + k] = std::clamp((x[k] - ab[k]) / ext[k], 0.0f, 1.0f);
-        }
-        inside[m] = in;
+  const float log_eps = eps > 0 ? -std::log(static_cast<float>(eps)) : INFINITY;
+  for (int64_t w = std::min(width, S);; w = std::min(2 * w, S)) {
+    // this round's occupied samples of each active ray, in order (per ray, in parallel)
+    buf.resize(static_cast<size_t>(R * w));
+    at::parallel_for(0, R, 16, [&](int64_t b, int64_t e) {
+      for (int64_t ray = b; ray < e; ++ray) {
+        count[ray] = 0;
+        if (!active[ray]) continue;
+        int64_t i = next[ray], taken = 0;
+        for (; i < S && taken < w; ++i)
+          if (occupied(ray, i)) buf[ray * w + taken++] = ray * S + i;
+        next[ray] = i;
+        count[ray] = taken;
+        if (i >= S) active[ray] = 0;  // nothing left after this round
       }
     });
-    const at::Tensor s = field_forward(x01, no_sh, table, res, T, dens_w, dens_b, none, none, false, false)[0];
-    const float* sp = s.data_ptr<float>();
-    for (int64_t m = 0; m < M; ++m) {
-      const int64_t k = where[m];
-      sigma[k] = inside[m] ? sp[m] : 0.0f;
-      evaluated[k] = 1;
-      optical[k / S] += sigma[k] * dl[k];
-    }
-    for (int64_t ray = 0; ray < R; ++ray)
-      if (active[ray] && !(optical[ray] < log_eps)) active[ray] = 0;
+    offset[0] = 0;
+    for (int64_t ray = 0; ray < R; ++ray) offset[ray + 1] = offset[ray] + count[ray];
+    const int64_t M = offset[R];
+    if (M == 0) break;
+    where.resize(M);
+    const int32_t round = static_cast<int32_t>(round_x01.size());
+    at::Tensor x01 = at::empty({M, 3}, t.options());
+    at::Tensor inside_t = at::empty({M}, t.options().dtype(at::kBool));
+    bool* inside = inside_t.data_ptr<bool>();
+    float* xp = x01.data_ptr<float>();
+    at::parallel_for(0, R, 16, [&](int64_t b, int64_t e) {
+      for (int64_t ray = b; ray < e; ++ray)
+        for (int64_t j = 0; j < count[ray]; ++j) {
+          const int64_t m = offset[ray] + j, k = buf[ray * w + j];
+          where[m] = k;
+          loc_round[k] = round;
+          loc_row[k] = static_cast<int32_t>(m);
+          float x[3];
+          ray_point(op + ray * 3, dp + ray * 3, tp[k], x);
+          bool in = true;
+          for (int c = 0; c < 3; ++c) {
+            in &= (x[c] >= ab[c]) & (x[c] <= ab[3 + c]);
+            xp[m * 3 + c] = std::clamp((x[c] - ab[c]) / ext[c], 0.0f, 1.0f);
+          }
+          inside[m] = in;
+          dl[k] = delta(ray, k - ray * S);
+        }
+    });
+    std::vector<at::Tensor> fwd = field_forward(x01, no_sh, table, res, T, dens_w, dens_b, none, none, false, save);
+    const float* sp = fwd[0].data_ptr<float>();
+    at::parallel_for(0, R, 64, [&](int64_t b, int64_t e) {
+      for (int64_t ray = b; ray < e; ++ray) {
+        for (int64_t m = offset[ray]; m < offset[ray + 1]; ++m) {
+          const int64_t k = where[m];
+          sigma[k] = inside[m] ? sp[m] : 0.0f;
+          evaluated[k] = 1;
+          optical[ray] += sigma[k] * dl[k];
+        }
+        if (active[ray] && !(optical[ray] < log_eps)) active[ray] = 0;
+      }
+    });
+    round_x01.push_back(x01);
+    round_inside.push_back(inside_t);
+    round_acts.emplace_back(fwd.begin() + 2, fwd.end());
   }
-  at::Tensor keep = at::empty({R, S}, mask.options());
-  bool* kp = keep.data_ptr<bool>();
+  // kept samples: count per ray, offsets, then a parallel gather of their rows
   at::parallel_for(0, R, 64, [&](int64_t b, int64_t e) {
     for (int64_t ray = b; ray < e; ++ray) {
       float acc = 0.0f;  // sum_{j<i} sigma_j delta_j; exp(-acc) > eps in log space
+      int64_t c = 0;
       for (int64_t i = 0; i < S; ++i) {
         const int64_t k = ray * S + i;
-        kp[k] = evaluated[k] && acc < log_eps;
+        const bool kept = evaluated[k] && acc < log_eps;
+        evaluated[k] = kept;
+        c += kept;
         acc += sigma[k] * dl[k];
+      }
+      count[ray] = c;
+    }
+  });
+  offset[0] = 0;
+  for (int64_t ray = 0; ray < R; ++ray) offset[ray + 1] = offset[ray] + count[ray];
+  const int64_t N = offset[R];
+  const size_t nl = save ? dens_w.size() : 0;
+  std::vector<int64_t> width_l(nl);
+  for (size_t l = 0; l < nl; ++l) width_l[l] = l == 0 ? table.size(1) * res.numel() : dens_w.get(l).size(1);
+  at::Tensor idx = at::empty({N}, t.options().dtype(at::kLong)), dk = at::empty({N}, t.options());
+  at::Tensor x01 = at::empty({N, 3}, t.options()), inside = at::empty({N}, t.options().dtype(at::kBool));
+  std::vector<at::Tensor> acts;
+  for (size_t l = 0; l < nl; ++l) acts.push_back(at::empty({N, width_l[l]}, t.options()));
+  int64_t* ip = idx.data_ptr<int64_t>();
+  float *dkp = dk.data_ptr<float>(), *xo = x01.data_ptr<float>();
+  bool* io = inside.data_ptr<bool>();
+  std::vector<float*> ao(nl);
+  for (size_t l = 0; l < nl; ++l) ao[l] = acts[l].data_ptr<float>();
+  at::parallel_for(0, R, 16, [&](int64_t b, int64_t e) {
+    for (int64_t ray = b; ray < e; ++ray) {
+      int64_t n = offset[ray];
+      for (int64_t i = 0; i < S; ++i) {
+        const int64_t k = ray * S + i;
+        if (!evaluated[k]) continue;
+        const int32_t rd = loc_round[k];
+        const int64_t row = loc_row[k];
+        ip[n] = k;
+        dkp[n] = dl[k];
+        const float* xs = round_x01[rd].data_ptr<float>() + row * 3;
+        for (int c = 0; c < 3; ++c) xo[n * 3 + c] = xs[c];
+        io[n] = round_inside[rd].data_ptr<bool>()[row];
+        for (size_t l = 0; l < nl; ++l) {
+          const float* src = round_acts[rd][l].data_ptr<float>() + row * width_l[l];
+          std::copy(src, src + width_l[l], ao[l] + n * width_l[l]);
+        }
+        ++n;
       }
     }
   });
-  return keep;
+  std::vector<at::Tensor> result{idx, dk, x01, inside};
+  for (auto& a : acts) result.push_back(a);
+  return result;
+}
+
+// ------------------------------------------------------------ packed compositing
+// Mirrors rendering.render_weights_packed + accumulate_packed (tested against them).
+// Per ray (samples in order): tau_i = sigma_i delta_i, T_i = exp(-sum_{j<i} tau_j) (the sum
+// in double), alpha_i = 1 - exp(-tau_i), w_i = T_i alpha_i; outputs C = sum w c, D = sum w t,
+// A = sum w. Backward, with a_i = dL/dw_i = g_C.c_i + g_D t_i + g_A + g_w_i:
+// dL/dtau_i = a_i T_{i+1} - sum_{k>i} a_k w_k (T_{i+1} = T_i - w_i), dL/dc_i = w_i g_C.
+
+std::vector<int64_t> ray_offsets(const at::Tensor& ray, int64_t R) {
+  TORCH_CHECK(ray.scalar_type() == at::kLong && ray.is_contiguous() && ray.dim() == 1, "ray indices must be int64 [N]");
+  const int64_t N = ray.numel();
+  const int64_t* rp = ray.data_ptr<int64_t>();
+  std::vector<int64_t> off(R + 1, 0);
+  for (int64_t n = 0; n < N; ++n) {
+    TORCH_CHECK(rp[n] >= 0 && rp[n] < R && (n == 0 || rp[n] >= rp[n - 1]), "ray indices must be sorted and in [0, R)");
+    ++off[rp[n] + 1];
+  }
+  for (int64_t r = 0; r < R; ++r) off[r + 1] += off[r];
+  return off;
+}
+
+void check_packed(const at::Tensor& sigma, const at::Tensor& rgb, const at::Tensor& delta, const at::Tensor& t) {
+  const int64_t N = sigma.numel();
+  for (const at::Tensor* a : {&sigma, &rgb, &delta, &t})
+    TORCH_CHECK(a->device().is_cpu() && a->is_contiguous() && a->scalar_type() == at::kFloat, "packed compositing takes contiguous float32 CPU tensors");
+  TORCH_CHECK(delta.numel() == N && t.numel() == N && rgb.numel() == 3 * N, "sigma, delta, t [N] and rgb [N, 3] must match");
+}
+
+// Returns [C [R, 3], D [R], A [R], w [N], T [N]].
+std::vector<at::Tensor> composite_forward(const at::Tensor& sigma, const at::Tensor& rgb, const at::Tensor& delta,
+                                          const at::Tensor& t, const at::Tensor& ray, int64_t R) {
+  check_packed(sigma, rgb, delta, t);
+  const std::vector<int64_t> off = ray_offsets(ray, R);
+  const auto opts = sigma.options();
+  at::Tensor C = at::zeros({R, 3}, opts), D = at::zeros({R}, opts), A = at::zeros({R}, opts);
+  at::Tensor w = at::empty_like(sigma), Tr = at::empty_like(sigma);
+  const float *sp = sigma.data_ptr<float>(), *cp = rgb.data_ptr<float>(), *dp = delta.data_ptr<float>(), *tp = t.data_ptr<float>();
+  float *Cp = C.data_ptr<float>(), *Dp = D.data_ptr<float>(), *Ap = A.data_ptr<float>(), *wp = w.data_ptr<float>(), *Tp = Tr.data_ptr<float>();
+  at::parallel_for(0, R, 64, [&](int64_t b, int64_t e) {
+    for (int64_t r = b; r < e; ++r) {
+      double acc = 0.0;
+      float c0 = 0.0f, c1 = 0.0f, c2 = 0.0f, dd = 0.0f, aa = 0.0f;
+      for (int64_t i = off[r]; i < off[r + 1]; ++i) {
+        const float tau = sp[i] * dp[i];
+        const float T = std::exp(-static_cast<float>(acc));
+        const float wi = T * (1.0f - std::exp(-tau));
+        Tp[i] = T;
+        wp[i] = wi;
+        c0 += wi * cp[i * 3];
+        c1 += wi * cp[i * 3 + 1];
+        c2 += wi * cp[i * 3 + 2];
+        dd += wi * tp[i];
+        aa += wi;
+        acc += tau;
+      }
+      Cp[r * 3] = c0;
+      Cp[r * 3 + 1] = c1;
+      Cp[r * 3 + 2] = c2;
+      Dp[r] = dd;
+      Ap[r] = aa;
+    }
+  });
+  return {C, D, A, w, Tr};
+}
+
+// Returns [dL/dsigma [N], dL/drgb [N, 3]]; g_w may be empty (no gradient into w).
+std::vector<at::Tensor> composite_backward(const at::Tensor& g_C, const at::Tensor& g_D, const at::Tensor& g_A,
+                                           const at::Tensor& g_w, const at::Tensor& sigma, const at::Tensor& rgb,
+                                           const at::Tensor& delta, const at::Tensor& t, const at::Tensor& ray,
+                                           const at::Tensor& w, const at::Tensor& Tr, int64_t R) {
+  check_packed(sigma, rgb, delta, t);
+  const int64_t N = sigma.numel();
+  for (const at::Tensor* a : {&g_C, &g_D, &g_A, &w, &Tr})
+    TORCH_CHECK(a->is_contiguous() && a->scalar_type() == at::kFloat, "gradients must be contiguous float32");
+  TORCH_CHECK(g_C.numel() == 3 * R && g_D.numel() == R && g_A.numel() == R, "output gradients must be [R, 3], [R], [R]");
+  const bool has_gw = g_w.numel() > 0;
+  if (has_gw) TORCH_CHECK(g_w.is_contiguous() && g_w.scalar_type() == at::kFloat && g_w.numel() == N, "g_w must be [N]");
+  const std::vector<int64_t> off = ray_offsets(ray, R);
+  at::Tensor g_sigma = at::empty_like(sigma), g_rgb = at::empty_like(rgb);
+  const float *sp = sigma.data_ptr<float>(), *cp = rgb.data_ptr<float>(), *dp = delta.data_ptr<float>(), *tp = t.data_ptr<float>();
+  const float *gC = g_C.data_ptr<float>(), *gD = g_D.data_ptr<float>(), *gA = g_A.data_ptr<float>();
+  const float *gw = has_gw ? g_w.data_ptr<float>() : nullptr, *wp = w.data_ptr<float>(), *Tp = Tr.data_ptr<float>();
+  float *gs = g_sigma.data_ptr<float>(), *gc = g_rgb.data_ptr<float>();
+  (void)sp;
+  at::parallel_for(0, R, 64, [&](int64_t b, int64_t e) {
+    for (int64_t r = b; r < e; ++r) {
+      const float c0 = gC[r * 3], c1 = gC[r * 3 + 1], c2 = gC[r * 3 + 2], gd = gD[r], ga = gA[r];
+      double suffix = 0.0;  // sum_{k>i} a_k w_k
+      for (int64_t i = off[r + 1] - 1; i >= off[r]; --i) {
+        const float wi = wp[i];
+        float a = c0 * cp[i * 3] + c1 * cp[i * 3 + 1] + c2 * cp[i * 3 + 2] + gd * tp[i] + ga;
+        if (has_gw) a += gw[i];
+        const float T_next = Tp[i] - wi;
+        gs[i] = (a * T_next - static_cast<float>(suffix)) * dp[i];
+        suffix += static_cast<double>(a) * wi;
+        gc[i * 3] = wi * c0;
+        gc[i * 3 + 1] = wi * c1;
+        gc[i * 3 + 2] = wi * c2;
+      }
+    }
+  });
+  return {g_sigma, g_rgb};
 }
 
 }  // namespace
@@ -857,7 +1125,10 @@ TORCH_LIBRARY(mvgnerf_nerf, m) {
   m.def("field_backward(Tensor x01, Tensor grad_sigma, Tensor grad_rgb, Tensor sigma, Tensor rgb, Tensor[] saved, Tensor table, Tensor res, int T, Tensor[] dens_w, Tensor[] dens_b, Tensor[] col_w, Tensor[] col_b, bool color) -> Tensor[]");
   m.def("hash_encode(Tensor x01, Tensor table, Tensor res, int T) -> Tensor");
   m.def("occupancy_mask(Tensor origins, Tensor dirs, Tensor t, Tensor binary, Tensor aabb) -> Tensor");
-  m.def("early_stop(Tensor origins, Tensor dirs, Tensor t, Tensor deltas, Tensor mask, Tensor aabb, float eps, int width, Tensor table, Tensor res, int T, Tensor[] dens_w, Tensor[] dens_b) -> Tensor");
+  m.def("march(Tensor origins, Tensor dirs, Tensor t, Tensor near, Tensor far, Tensor dnorm, Tensor binary, Tensor mask, Tensor aabb, float eps, int width, Tensor table, Tensor res, int T, Tensor[] dens_w, Tensor[] dens_b, bool save) -> Tensor[]");
+  m.def("composite_forward(Tensor sigma, Tensor rgb, Tensor delta, Tensor t, Tensor ray, int R) -> Tensor[]");
+  m.def("composite_backward(Tensor g_C, Tensor g_D, Tensor g_A, Tensor g_w, Tensor sigma, Tensor rgb, Tensor delta, Tensor t, Tensor ray, Tensor w, Tensor T, int R) -> Tensor[]");
+  m.def("head_forward(Tensor h, Tensor sh, Tensor w_last, Tensor b_last, Tensor[] col_w, Tensor[] col_b) -> Tensor[]");
 }
 
 TORCH_LIBRARY_IMPL(mvgnerf_nerf, CPU, m) {
@@ -865,5 +1136,8 @@ TORCH_LIBRARY_IMPL(mvgnerf_nerf, CPU, m) {
   m.impl("field_backward", &field_backward);
   m.impl("hash_encode", &hash_encode);
   m.impl("occupancy_mask", &occupancy_mask);
-  m.impl("early_stop", &early_stop);
+  m.impl("march", &march);
+  m.impl("head_forward", &head_forward);
+  m.impl("composite_forward", &composite_forward);
+  m.impl("composite_backward", &composite_backward);
 }
