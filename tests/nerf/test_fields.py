@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 import torch
 
@@ -250,3 +252,9 @@ def test_portable_scalar_kernel_matches_torch():
     env = dict(os.environ, MVGNERF_EXT_NO_AVX2="1")
     proc = subprocess.run([sys.executable, "-c", _SCALAR_CHECK], env=env, capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr[-3000:]
+    # the sampler's march and the packed compositing, scalar paths, against their references
+    tests = Path(__file__).resolve().parent
+    proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
+                           str(tests / "test_model.py"), str(tests / "test_rendering.py"), "-k", "march or fused"],
+                          env=env, capture_output=True, text=True)
+    assert proc.returncode == 0 and " passed" in proc.stdout and "skipped" not in proc.stdout, proc.stdout[-3000:]

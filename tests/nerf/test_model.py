@@ -115,7 +115,7 @@ def test_kernel_march_matches_the_torch_reference(given_mask):
     ray = idx // cfg.samples
     x = o[ray] + t.reshape(-1)[idx, None] * d[ray]
     s_ref, c_ref = f(x, d[ray])
-    s, c = f.forward_packed(state, d[ray])
+    s, c = f.forward_packed(state, d, ray)
     assert torch.allclose(s, s_ref, rtol=1e-6, atol=1e-6) and torch.allclose(c, c_ref, atol=1e-6)
     w_s, w_c = torch.randn_like(s), torch.randn_like(c)
     params = list(f.parameters())
@@ -124,7 +124,7 @@ def test_kernel_march_matches_the_torch_reference(given_mask):
     for a, b in zip(g, g_ref):
         assert torch.allclose(a, b, rtol=1e-5, atol=1e-5 * b.abs().max().item())
     with torch.no_grad():
-        s0, c0 = f.forward_packed(state, d[ray])
+        s0, c0 = f.forward_packed(state, d, ray)
     assert torch.allclose(s0, s_ref, rtol=1e-6, atol=1e-6) and torch.allclose(c0, c_ref, atol=1e-6)
 
 

@@ -194,13 +194,15 @@ class _FusedField(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, x01, sh, res, table_size, n_dens, n_col, color, dens_acts, table, *params):
+        # with dens_acts = (ray [N], density-layer inputs...), sh is per ray [R, 16]
         ops = _ext.load_kernel()
         dens_w, dens_b = list(params[0 : 2 * n_dens : 2]), list(params[1 : 2 * n_dens : 2])
         col_w = list(params[2 * n_dens :: 2]) if color else []
         col_b = list(params[2 * n_dens + 1 :: 2]) if color else []
         if dens_acts is not None:
-            out = ops.head_forward(dens_acts[-1], sh, dens_w[-1], dens_b[-1], col_w, col_b)
-            sigma, rgb, saved = out[0], out[1], [*dens_acts, *out[2:]]
+            ray, *acts = dens_acts
+            out = ops.head_forward(acts[-1], sh, ray, dens_w[-1], dens_b[-1], col_w, col_b)
+            sigma, rgb, saved = out[0], out[1], [*acts, *out[2:]]
         else:
             save = torch.is_grad_enabled() or any(ctx.needs_input_grad)
             out = ops.field_forward(x01, sh, table, res, table_size, dens_w, dens_b, col_w, col_b, color, save)
@@ -332,19 +334,21 @@ class FastField(Field):
         )
         return idx, delta, ((x01, inside, acts) if save else None)
 
-    def forward_packed(self, state, d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``field(x, d)`` at the samples of :meth:`march` (its ``state``), reusing the
-        density activations it computed: only the last density layer and the colour
-        MLP run; the backward is the fused one (the same function of the parameters)."""
+    def forward_packed(self, state, directions: torch.Tensor, ray: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``field(x, d)`` at the samples of :meth:`march` (its ``state``) on rays ``ray [N]``
+        with ``directions [R, 3]``, reusing the density activations the march computed:
+        only the last density layer and the colour MLP run, the direction encoding once
+        per ray; the backward is the fused one (the same function of the parameters)."""
         x01, inside, acts = state
-        sh = spherical_harmonics(d).contiguous()
+        sh = spherical_harmonics(directions).contiguous()  # [R, 16]
+        ray = ray.contiguous()
         dens, cols = self._linears(self.density_mlp), self._linears(self.color_mlp)
         if not torch.is_grad_enabled():
-            out = _ext.load_kernel().head_forward(acts[-1], sh, dens[-1].weight, dens[-1].bias,
+            out = _ext.load_kernel().head_forward(acts[-1], sh, ray, dens[-1].weight, dens[-1].bias,
                                                   [m.weight for m in cols], [m.bias for m in cols])
             return out[0] * inside, out[1]
         params = [p for m in dens + cols for p in (m.weight, m.bias)]
-        sigma, rgb = _FusedField.apply(x01, sh, self.res, self.table_size, len(dens), len(cols), True, acts,
+        sigma, rgb = _FusedField.apply(x01, sh, self.res, self.table_size, len(dens), len(cols), True, (ray, *acts),
                                        self.table, *params)
         return sigma * inside, rgb
 

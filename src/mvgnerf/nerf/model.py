@@ -293,7 +293,7 @@ class RadianceModel(nn.Module):
             ray = idx // S
             t_k = t.reshape(-1)[idx]
             if state is not None:  # the march's density pass, reused
-                sig_k, rgb_k = field.forward_packed(state, d[ray])
+                sig_k, rgb_k = field.forward_packed(state, d, ray)
             else:
                 sig_k, rgb_k = field(o[ray] + t_k[:, None] * d[ray], d[ray])
             rgb, depth, opacity, w_k = composite_packed(sig_k, rgb_k, delta_k, t_k, ray, R)

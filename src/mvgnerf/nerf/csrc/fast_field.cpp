@@ -551,18 +551,22 @@ std::vector<at::Tensor> field_forward(const at::Tensor& x01, const at::Tensor& s
 // The field after the density MLP's last hidden layer, for samples whose earlier
 // activations are known (the early stop computed them): h [N, H] is the input of the
 // last density layer. Returns [sigma [N], rgb [N, 3], colour-layer inputs...]: with the
-// density activations they make the saved list of field_backward.
-std::vector<at::Tensor> head_forward(const at::Tensor& h, const at::Tensor& sh, const at::Tensor& w_last,
-                                     const at::Tensor& b_last, const c10::List<at::Tensor>& col_w,
-                                     const c10::List<at::Tensor>& col_b) {
+// density activations they make the saved list of field_backward. The direction
+// encoding is per ray: sh [R, D], sample n on ray ray[n].
+std::vector<at::Tensor> head_forward(const at::Tensor& h, const at::Tensor& sh, const at::Tensor& ray,
+                                     const at::Tensor& w_last, const at::Tensor& b_last,
+                                     const c10::List<at::Tensor>& col_w, const c10::List<at::Tensor>& col_b) {
   TORCH_CHECK(h.dim() == 2 && h.is_contiguous() && h.scalar_type() == at::kFloat, "h must be contiguous float32 [N, H]");
   const int64_t N = h.size(0);
+  TORCH_CHECK(ray.scalar_type() == at::kLong && ray.is_contiguous() && ray.numel() == N, "ray must be int64 [N]");
+  const int64_t* rp_idx = ray.data_ptr<int64_t>();
   MLP last({w_last}, {b_last});
   MLP col(check_list(col_w), check_list(col_b));
   TORCH_CHECK(last.in[0] == h.size(1), "h does not match the last density layer");
   const int G = last.out[0], gcols = last.outp[0];
-  TORCH_CHECK(sh.dim() == 2 && sh.size(0) == N && sh.is_contiguous() && sh.scalar_type() == at::kFloat, "sh must be float32 [N, D]");
+  TORCH_CHECK(sh.dim() == 2 && sh.is_contiguous() && sh.scalar_type() == at::kFloat, "sh must be float32 [R, D]");
   TORCH_CHECK(col.in[0] == G + sh.size(1) && col.out.back() == 3, "colour MLP must map G + sh dims to 3");
+  for (int64_t n = 0; n < N; ++n) TORCH_CHECK(rp_idx[n] >= 0 && rp_idx[n] < sh.size(0), "ray index out of range");
   const int64_t SH = sh.size(1);
   const auto opts = h.options();
   at::Tensor sigma = at::empty({N}, opts), rgb = at::empty({N, 3}, opts);
@@ -586,7 +590,8 @@ std::vector<at::Tensor> head_forward(const at::Tensor& h, const at::Tensor& sh, 
       for (int b = 0; b < B; ++b) {
         float* ci = cin[0] + static_cast<int64_t>(b) * CI;
         for (int k = 0; k < G; ++k) ci[k] = gbuf[b * gcols + k];
-        for (int k = 0; k < SH; ++k) ci[G + k] = shp[(n0 + b) * SH + k];
+        const float* sr = shp + rp_idx[n0 + b] * SH;
+        for (int k = 0; k < SH; ++k) ci[G + k] = sr[k];
       }
       mlp_fwd(col, B, cin, rawc, R, R);
       for (int b = 0; b < B; ++b)
@@ -790,6 +795,33 @@ inline void ray_point(const float* o, const float* d, float t, float* x) {
   }
 }
 
+#ifdef MVG_AVX2
+// Occupancy of the 8 samples t8[0..8) of one ray (bit j: sample j), the arithmetic of
+// march's scalar test lane by lane (x = o + t d as two roundings, then divide, scale).
+inline uint32_t occupied8(const float* o, const float* d, const float* t8, const float* ab, const float* ext, float rf,
+                          int32_t r, const bool* bp) {
+  const __m256 tv = _mm256_loadu_ps(t8);
+  __m256 in = _mm256_castsi256_ps(_mm256_set1_epi32(-1));
+  __m256i idx = _mm256_setzero_si256();
+  const __m256i rv = _mm256_set1_epi32(r), rmax = _mm256_set1_epi32(r - 1), zero = _mm256_setzero_si256();
+  for (int k = 0; k < 3; ++k) {
+    const __m256 x = _mm256_add_ps(_mm256_set1_ps(o[k]), _mm256_mul_ps(tv, _mm256_set1_ps(d[k])));
+    in = _mm256_and_ps(in, _mm256_cmp_ps(x, _mm256_set1_ps(ab[k]), _CMP_GE_OQ));
+    in = _mm256_and_ps(in, _mm256_cmp_ps(x, _mm256_set1_ps(ab[3 + k]), _CMP_LE_OQ));
+    const __m256 u = _mm256_mul_ps(_mm256_div_ps(_mm256_sub_ps(x, _mm256_set1_ps(ab[k])), _mm256_set1_ps(ext[k])),
+                                   _mm256_set1_ps(rf));
+    const __m256i c = _mm256_max_epi32(_mm256_min_epi32(_mm256_cvttps_epi32(u), rmax), zero);
+    idx = _mm256_add_epi32(_mm256_mullo_epi32(idx, rv), c);
+  }
+  const int inside = _mm256_movemask_ps(in);
+  alignas(32) int32_t id[8];
+  _mm256_store_si256(reinterpret_cast<__m256i*>(id), idx);
+  uint32_t bits = 0;
+  for (int j = 0; j < 8; ++j) bits |= static_cast<uint32_t>(((inside >> j) & 1) && bp[id[j]]) << j;
+  return bits;
+}
+#endif
+
 void check_rays(const at::Tensor& origins, const at::Tensor& dirs, const at::Tensor& t, const at::Tensor& aabb) {
   for (const at::Tensor* a : {&origins, &dirs, &t, &aabb})
     TORCH_CHECK(a->device().is_cpu() && a->is_contiguous() && a->scalar_type() == at::kFloat, "sampler ops take contiguous float32 CPU tensors");
@@ -907,6 +939,16 @@ std::vector<at::Tensor> march(const at::Tensor& origins, const at::Tensor& dirs,
         count[ray] = 0;
         if (!active[ray]) continue;
         int64_t i = next[ray], taken = 0;
+#ifdef MVG_AVX2
+        if (!given && fp[ray] > np[ray] && r <= 1024)
+          while (i + 8 <= S && taken < w) {  // eight candidates at a time
+            uint32_t bits = occupied8(op + ray * 3, dp + ray * 3, tp + ray * S + i, ab, ext, rf, static_cast<int32_t>(r), bp);
+            int j = 0;
+            for (; j < 8 && taken < w; ++j)
+              if ((bits >> j) & 1) buf[ray * w + taken++] = ray * S + i + j;
+            i += j;
+          }
+#endif
         for (; i < S && taken < w; ++i)
           if (occupied(ray, i)) buf[ray * w + taken++] = ray * S + i;
         next[ray] = i;
@@ -1128,7 +1170,7 @@ TORCH_LIBRARY(mvgnerf_nerf, m) {
   m.def("march(Tensor origins, Tensor dirs, Tensor t, Tensor near, Tensor far, Tensor dnorm, Tensor binary, Tensor mask, Tensor aabb, float eps, int width, Tensor table, Tensor res, int T, Tensor[] dens_w, Tensor[] dens_b, bool save) -> Tensor[]");
   m.def("composite_forward(Tensor sigma, Tensor rgb, Tensor delta, Tensor t, Tensor ray, int R) -> Tensor[]");
   m.def("composite_backward(Tensor g_C, Tensor g_D, Tensor g_A, Tensor g_w, Tensor sigma, Tensor rgb, Tensor delta, Tensor t, Tensor ray, Tensor w, Tensor T, int R) -> Tensor[]");
-  m.def("head_forward(Tensor h, Tensor sh, Tensor w_last, Tensor b_last, Tensor[] col_w, Tensor[] col_b) -> Tensor[]");
+  m.def("head_forward(Tensor h, Tensor sh, Tensor ray, Tensor w_last, Tensor b_last, Tensor[] col_w, Tensor[] col_b) -> Tensor[]");
 }
 
 TORCH_LIBRARY_IMPL(mvgnerf_nerf, CPU, m) {
