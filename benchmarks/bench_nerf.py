@@ -9,6 +9,10 @@ Modes (``--mode``):
   and for ``--short-minutes`` (5); test PSNR of each at the end, on all test views.
 * ``batch``: mvg-nerf for ``--minutes`` at each ``--targets`` samples per step (the
   adaptive ray batch aims at it); test PSNR, depth and normal errors of each.
+* ``floaters``: test-view PSNR and geometry across training seeds for background
+  models and distortion weights (floaters made seeds differ by 5 dB).
+* ``normals``: how many samples per ray carry the composited normal, and what
+  leaving out the light ones changes in ``N̂``.
 * ``geometry``: nerf, nerf-depth, mvg-nerf (and mvg-nerf without MVS-guided sampling)
   for ``--minutes`` each; depth and normal error of the rendered test views against
   the exact ground truth, and PSNR.
@@ -336,9 +340,83 @@ def mode_geometry(args) -> None:
     (args.ws / "geometry_results.json").write_text(json.dumps(results, indent=2))
 
 
+def mode_floaters(args) -> None:
+    """Test-view quality against the training seed, per background model and distortion
+    weight: ``--configs BACKGROUND:LAMBDA_DIST ...``, ``--seeds``, ``--train-steps``
+    steps each (step budgets: the result does not depend on the machine's load)."""
+    from mvgnerf.nerf import TrainConfig, run_train
+
+    rows, summary = [], {}
+    for spec in args.configs:
+        background, lambda_dist = spec.split(":")
+        for seed in args.seeds:
+            run = f"floaters-{background}-{lambda_dist}-s{seed}"
+            run_train(TrainConfig(args.ws, run_name=run, steps=args.train_steps, eval_every=0, overwrite=True,
+                                  progress=False, threads=args.threads or 1, seed=seed, background=background,
+                                  lambda_dist=float(lambda_dist)))
+            r = evaluate_run(args.ws, run)
+            summary.setdefault(spec, []).append(r["psnr"])
+            rows.append([background, lambda_dist, seed, round(r["psnr"], 2), round(r["depth_mae"], 4),
+                         round(r["depth_within_1pct"], 3), round(r["normal_mean_deg"], 1)])
+    means = table(["background", "lambda_dist", "mean test PSNR", "min", "max"],
+                  [[*k.split(":"), round(float(np.mean(v)), 2), round(min(v), 2), round(max(v), 2)]
+                   for k, v in summary.items()])
+    body = (table(["background", "lambda_dist", "seed", "test PSNR", "depth MAE", "depth <1%", "normal mean deg"], rows)
+            + "\n\n" + means
+            + f"\n\nmvg-nerf, fast field, {args.train_steps} steps each, {args.threads or 1} thread(s), object scene "
+            f"320x240 (27 train / 3 test views), test views rendered at 1/2 resolution. {PRIOR_LABEL}")
+    record("NeRF floaters: background model and distortion loss across seeds", body)
+
+
+def mode_normals(args) -> None:
+    """Which samples carry the normal: N̂ = Σ w n over each ray's ``normal_samples``
+    largest weights above ``normal_weight_min``, against the sum over every sample,
+    on training rays of a model trained ``--warmup`` steps (the cost is 6 density
+    evaluations, forward and backward, per normal point)."""
+    import torch
+
+    from mvgnerf.nerf.losses import ray_confidence
+    from mvgnerf.nerf.train import TrainConfig, _Run
+
+    torch.set_num_threads(1)
+    cfg = TrainConfig(args.ws, method="mvg-nerf", run_name="bench-normals", overwrite=True, progress=False, threads=1)
+    run = _Run(cfg)
+    run.prepare()
+    steps = max(args.warmup)
+    while run.step < steps:
+        run.train_step()
+        run.step += 1
+    model, mcfg = run.model, run.model.cfg
+    idx = torch.randint(0, len(run.bank), (2000,), generator=torch.Generator().manual_seed(0))
+    b = run.bank.batch(idx)
+    conf = ray_confidence(run.method, b["depth"], b["confidence"])
+    normal_rays = (conf > 0) & (b["normal"].norm(dim=-1) > 0.5)
+    settings = [(mcfg.samples, 0.0), (8, 1e-3), (8, 3e-3), (8, 1e-2), (8, 3e-2), (6, 1e-3), (4, 1e-3), (4, 1e-2)]
+    rows, ref = [], None
+    for k, w_min in settings:
+        mcfg.normal_samples, mcfg.normal_weight_min = k, w_min
+        calls = []
+        density = model.field.density
+        model.field.density = lambda x, f=density: (calls.append(x.shape[0]), f(x))[1]
+        with torch.no_grad():
+            n = model.render_rays(b["origins"], b["directions"], normals=True, normal_rays=normal_rays,
+                                  R_cam=b["R_cam"])["normal"][normal_rays]
+        del model.field.density
+        ref = n if ref is None else ref
+        err = (n - ref).norm(dim=-1)
+        rows.append([k, w_min, round(sum(calls) / 6 / int(normal_rays.sum()), 2), round(err.mean().item(), 4),
+                     round(err.quantile(0.95).item(), 4), round(err.max().item(), 3)])
+    body = (table(["normal_samples", "normal_weight_min", "normal points/ray", "mean |N̂ - N̂_all|",
+                   "p95 |N̂ - N̂_all|", "max"], rows)
+            + f"\n\nmvg-nerf, fast field, object scene, after {steps} training steps (1 thread); 2000 training rays, "
+            f"{int(normal_rays.sum())} with an MVS normal; N̂_all sums over every kept sample (mean |N̂_all| "
+            f"{ref.norm(dim=-1).mean().item():.3f}). {PRIOR_LABEL}")
+    record("NeRF normal samples", body)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--mode", choices=["throughput", "quality", "batch", "geometry", "_child"], required=True)
+    p.add_argument("--mode", choices=["throughput", "quality", "batch", "geometry", "normals", "floaters", "_child"], required=True)
     p.add_argument("--ws", type=Path, default=Path("/tmp/nerf_bench_ws"), help="workspace (created if missing)")
     p.add_argument("--minutes", type=float, default=30.0)
     p.add_argument("--short-minutes", type=float, default=5.0)
@@ -351,6 +429,10 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=32, help="throughput: steps timed (32 holds exactly two occupancy updates)")
     p.add_argument("--eval-every", type=int, default=150)
     p.add_argument("--targets", type=int, nargs="+", default=[16384, 32768, 65536, 131072])
+    p.add_argument("--configs", nargs="+", default=["learned:0", "learned:0.002"],
+                   help="floaters: BACKGROUND:LAMBDA_DIST settings compared")
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="floaters: training seeds")
+    p.add_argument("--train-steps", type=int, default=2000, help="floaters: training steps per run")
     p.add_argument("--priors", choices=["mvs", "corrupted-gt"], default="mvs",
                    help="depth/normal/confidence priors of the geometric methods")
     args = p.parse_args()
@@ -358,7 +440,8 @@ def main() -> None:
         print(json.dumps(throughput_child(args.ws, args.field, "mvg-nerf", args.warmup, args.steps, args.threads_list)))
         return
     ensure_scene(args.ws, args.priors)
-    {"throughput": mode_throughput, "quality": mode_quality, "batch": mode_batch, "geometry": mode_geometry}[args.mode](args)
+    {"throughput": mode_throughput, "quality": mode_quality, "batch": mode_batch, "geometry": mode_geometry,
+     "normals": mode_normals, "floaters": mode_floaters}[args.mode](args)
 
 
 if __name__ == "__main__":

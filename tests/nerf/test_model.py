@@ -207,7 +207,7 @@ def test_normals_leave_out_saturated_points_and_keep_their_gradient_bounded():
         model.field.density = density
         a.grad = None
         weights = torch.ones(2, 1, requires_grad=True)
-        normal = model._normals(model.field, o, d, t, weights, None, None)
+        normal = model._normals(model.field, o, d, torch.arange(2), t.reshape(-1), weights.reshape(-1), 2, None, None)
         (normal * torch.tensor([0.3, -0.2, 0.5])).sum().backward()
         grads[threshold] = a.grad.abs().item()
         if threshold > 0:
@@ -215,3 +215,38 @@ def test_normals_leave_out_saturated_points_and_keep_their_gradient_bounded():
             assert torch.allclose(normal[1], torch.tensor([0.0, 0.0, -1.0]), atol=1e-4)  # outward, towards -z
     assert grads[1.0] < 1.0
     assert grads[-1.0] > 1e6
+
+
+def test_normals_use_each_rays_heaviest_samples_above_the_minimum():
+    """The packed selection against a per-ray loop: the ``normal_samples`` largest
+    weights above ``normal_weight_min``, on the rays that need normals."""
+    cfg = ModelConfig(field="fast", bound=1.5, levels=2, log2_table=8, finest_resolution=32, hidden=8, samples=16,
+                      normal_samples=3, normal_weight_min=0.05)
+    model = RadianceModel(cfg)
+    seen = []
+
+    def density(x):  # a slope along x: every point has a normal
+        seen.append(x.detach().clone())
+        return torch.exp(2.0 * x[:, 0])
+
+    model.field.density = density
+    g = torch.Generator().manual_seed(7)
+    lengths = [5, 0, 2, 9, 4]
+    ray = torch.cat([torch.full((n,), r, dtype=torch.long) for r, n in enumerate(lengths)])
+    t = torch.rand(ray.numel(), generator=g) + 1.0
+    w = torch.rand(ray.numel(), generator=g) * 0.3
+    w[3] = 0.05  # exactly the minimum: left out
+    need = torch.tensor([True, True, True, True, False])
+    o, d = torch.zeros(5, 3), torch.tensor([[0.0, 0.0, 1.0]]).expand(5, 3)
+    normal = model._normals(model.field, o, d, ray, t, w, 5, need, None)
+    expected = set()
+    for r in range(5):
+        members = [i for i in range(ray.numel()) if ray[i] == r and w[i] > 0.05 and need[r]]
+        expected |= set(sorted(members, key=lambda i: -w[i].item())[:3])
+    used = {round(v, 5) for v in seen[0][: len(seen[0]) // 6, 2].tolist()}  # the +h e_x offsets keep z = t
+    assert used == {round(t[i].item(), 5) for i in expected}
+    assert torch.all(normal[4] == 0) and torch.all(normal[1] == 0)
+    n_ref = torch.tensor([-1.0, 0.0, 0.0])  # -grad sigma / |grad sigma|
+    for r in (0, 2, 3):
+        w_sum = sum(w[i].item() for i in expected if ray[i] == r)
+        assert torch.allclose(normal[r], w_sum * n_ref, atol=1e-4)

@@ -13,6 +13,7 @@ from mvgnerf.nerf.rendering import (
     accumulate_packed,
     composite_packed,
     composite_rgb,
+    distortion_packed,
     density_gradient_autograd,
     density_gradient_fd,
     flat_density,
@@ -274,3 +275,26 @@ def test_flat_density_flags_saturated_and_flat_points_only():
     assert torch.all(grad[:2] == 0)
     # the log-gradient is 20 on the falloff: a threshold above it flags those too
     assert flat_density(grad, dens, 25.0).all()
+
+
+def test_packed_distortion_matches_the_double_sum_and_prefers_one_surface():
+    g = torch.Generator().manual_seed(5)
+    lengths = [6, 0, 15, 1, 9]
+    R = len(lengths)
+    ray = torch.cat([torch.full((n,), r, dtype=torch.long) for r, n in enumerate(lengths)])
+    w = torch.rand(ray.numel(), generator=g) * 0.3
+    s = torch.cat([torch.sort(torch.rand(n, generator=g) * 4)[0] for n in lengths])
+    delta = torch.rand(ray.numel(), generator=g) * 0.2
+    loss = distortion_packed(w, s, delta, ray, R)
+    start = 0
+    for r, n in enumerate(lengths):
+        wi, si, di = w[start : start + n].double(), s[start : start + n].double(), delta[start : start + n].double()
+        ref = (wi[:, None] * wi[None, :] * (si[:, None] - si[None, :]).abs()).sum() + (wi * wi * di).sum() / 3
+        assert torch.allclose(loss[r].double(), ref, rtol=1e-5, atol=1e-7), (r, loss[r], ref)
+        start += n
+    assert loss[1] == 0
+    # the same total weight: one surface, or split between a floater and the surface
+    s2 = torch.tensor([1.0, 3.0])
+    one = distortion_packed(torch.tensor([0.0, 0.9]), s2, torch.full((2,), 0.05), torch.zeros(2, dtype=torch.long), 1)
+    two = distortion_packed(torch.tensor([0.45, 0.45]), s2, torch.full((2,), 0.05), torch.zeros(2, dtype=torch.long), 1)
+    assert two > 10 * one

@@ -10,6 +10,9 @@
 * ``L_norm = mean_r c(r) Σ_k Huber_δn(N_k(r) - N̂_k(r))``: per-component error of the
   camera-frame normal (unitless), ``N`` the MVS normal, ``N̂ = R Σ w n``.
 * ``Huber_δ(x) = x²/2`` for ``|x| ≤ δ``, ``δ(|x| - δ/2)`` beyond (torch's convention).
+* Beyond the paper, off by default: ``λ_dist L_dist`` with ``L_dist`` mip-NeRF 360's
+  distortion loss averaged over rays (NeRF units of length), against floaters
+  (:func:`~mvgnerf.nerf.rendering.distortion_packed`; the fast field only).
 
 The paper writes sums over the rays of a batch; the means here differ only by the
 constant batch size, which keeps λ_geom independent of it. Rays without an MVS
@@ -91,6 +94,7 @@ def mvg_losses(
     lambda_geom: float = 0.1,
     delta_depth: float = 0.05,
     delta_normal: float = 0.1,
+    lambda_dist: float = 0.0,
 ) -> dict[str, torch.Tensor]:
     """The named loss terms and their weighted ``total`` (see the module docstring).
 
@@ -118,6 +122,9 @@ def mvg_losses(
             losses["normal"] = (cn * huber(err, delta_normal).sum(dim=-1)).mean()
             geom = geom + losses["normal"]
         total = total + lambda_geom * geom
+    if lambda_dist > 0 and "distortion" in pred:
+        losses["distortion"] = pred["distortion"].mean()
+        total = total + lambda_dist * losses["distortion"]
     losses["total"] = total
     return losses
 

@@ -24,7 +24,7 @@ Samplers:
   (benchmarks/RESULTS.md, "NeRF geometry supervision").
 
 Normals ``n = -∇σ/|∇σ|`` are computed only at each ray's ``normal_samples`` samples of
-largest (detached) weight above ``normal_weight_min``: once the density concentrates
+largest (detached) weight above ``normal_weight_min`` (packed samples for both fields): once the density concentrates
 at surfaces they carry nearly all the weight; the sum ``Σ w n`` runs over them.
 """
 
@@ -39,6 +39,7 @@ from mvgnerf.nerf.fields import Background, FastField, OccupancyGrid, VanillaFie
 from mvgnerf.nerf.rendering import (
     composite_packed,
     composite_rgb,
+    distortion_packed,
     density_gradient_autograd,
     density_gradient_fd,
     flat_density,
@@ -81,7 +82,8 @@ class ModelConfig:
     # normals
     normals: str = "finite-difference"
     normal_step: float = 0.01
-    normal_weight_min: float = 1e-3
+    # 1e-2: 28% fewer normal points than 1e-3 for |ΔN̂| ≈ 0.01 (benchmarks/RESULTS.md, "NeRF normal samples")
+    normal_weight_min: float = 1e-2
     normal_min_log_gradient: float = 0.01
     normal_samples: int = 8
 
@@ -201,34 +203,38 @@ class RadianceModel(nn.Module):
         _, trans = render_weights(sigma.view(R, S), deltas)
         return evaluated & (trans > self.cfg.early_stop)
 
-    def _normals(self, field, o, d, t, weights, normal_rays, R_cam):
+    def _normals(self, field, o, d, ray, t, weights, num_rays, normal_rays, R_cam):
         """``N̂ = R Σ w n`` ``[R, 3]`` over each ray's ``normal_samples`` largest weights
-        above ``normal_weight_min`` (bounded cost: at most 6 x that many density
-        evaluations per ray for the central differences), leaving out points of flat
-        or saturated density (:func:`~mvgnerf.nerf.rendering.flat_density`): there the
-        normal is undefined, and its loss gradient grew without bound and made long
-        runs diverge (benchmarks/RESULTS.md, "NeRF time to quality")."""
+        above ``normal_weight_min``, for packed samples (``ray``, ``t``, ``weights``,
+        ``[N]`` each) (bounded cost: at most 6 x that many density evaluations per ray
+        for the central differences), leaving out points of flat or saturated density
+        (:func:`~mvgnerf.nerf.rendering.flat_density`): there the normal is undefined,
+        and its loss gradient grew without bound and made long runs diverge
+        (benchmarks/RESULTS.md, "NeRF time to quality")."""
         cfg = self.cfg
-        R, S = weights.shape
-        w_sel = weights.detach()  # zero off the evaluated samples
-        k = min(cfg.normal_samples, S)
-        top_w, top_i = torch.topk(w_sel, k, dim=-1)  # [R, k]
-        sel = top_w > cfg.normal_weight_min
+        w_det = weights.detach()
+        cand = w_det > cfg.normal_weight_min
         if normal_rays is not None:
-            sel &= normal_rays[:, None]
-        ray = torch.arange(R, device=t.device)[:, None].expand(R, k)[sel]  # [M]
-        flat = ray * S + top_i[sel]  # [M] indices into [R * S]
-        pts = o[ray] + t.reshape(-1)[flat, None] * d[ray]
+            cand &= normal_rays[ray]
+        idx = torch.nonzero(cand).flatten()
+        r = ray[idx]
+        # the heaviest first within each ray: sort by (ray, -w), w in (0, 1]
+        order = torch.argsort(r.double() * 2.0 - w_det[idx].double())
+        idx, r = idx[order], r[order]
+        counts = torch.bincount(r, minlength=num_rays)
+        rank = torch.arange(len(r), device=t.device) - (torch.cumsum(counts, 0) - counts)[r]
+        keep = rank < cfg.normal_samples
+        idx, r = idx[keep], r[keep]
+        pts = o[r] + t[idx, None] * d[r]
         if cfg.normals == "autograd":
             grad, dens = density_gradient_autograd(field.density, pts, create_graph=torch.is_grad_enabled(),
                                                    return_density=True)
         else:
             grad, dens = density_gradient_fd(field.density, pts, cfg.normal_step, return_density=True)
         ok = ~flat_density(grad, dens, cfg.normal_min_log_gradient)
-        ray, flat, grad = ray[ok], flat[ok], grad[ok]
+        idx, r, grad = idx[ok], r[ok], grad[ok]
         n = normals_from_gradient(grad)  # [M, 3]
-        w = weights.reshape(-1)[flat]
-        normal = torch.zeros(R, 3, device=t.device, dtype=t.dtype).index_add(0, ray, w[:, None] * n)
+        normal = torch.zeros(num_rays, 3, device=t.device, dtype=t.dtype).index_add(0, r, weights[idx, None] * n)
         return rotate_to_camera(normal, R_cam) if R_cam is not None else normal
 
     # ------------------------------------------------------------ rendering
@@ -244,6 +250,7 @@ class RadianceModel(nn.Module):
         normals: bool = False,
         normal_rays: torch.Tensor | None = None,  # [R] bool: rays that need normals
         R_cam: torch.Tensor | None = None,  # [R, 3, 3] or [3, 3] cam_from_nerf rotations
+        distortion: bool = False,  # also return the distortion loss per ray (fast field)
     ) -> dict[str, torch.Tensor]:
         cfg = self.cfg
         o, d = origins, directions
@@ -287,6 +294,10 @@ class RadianceModel(nn.Module):
             out["depth"] = render_depth(weights, t)
             out["opacity"] = weights.sum(dim=-1)
             out["num_samples"] = torch.tensor(t.numel())
+            if normals:
+                S = t.shape[1]
+                ray = torch.arange(R, device=o.device).repeat_interleave(S)
+                t_k, w_k = t.reshape(-1), weights.reshape(-1)
         else:  # fast: packed samples, only the kept ones
             S = t.shape[1]
             idx, delta_k, state = self._march(o, d, t, near, far, dnorm, mask, save=torch.is_grad_enabled())
@@ -301,10 +312,10 @@ class RadianceModel(nn.Module):
             out["depth"] = depth
             out["opacity"] = opacity
             out["num_samples"] = torch.tensor(idx.numel())
-            if normals:
-                weights = t.new_zeros(R * S).index_put((idx,), w_k).reshape(R, S)
+            if distortion:
+                out["distortion"] = distortion_packed(w_k, t_k * dnorm[ray, 0], delta_k, ray, R)
         if normals:
-            out["normal"] = self._normals(field, o, d, t, weights, normal_rays, R_cam)
+            out["normal"] = self._normals(field, o, d, ray, t_k, w_k, R, normal_rays, R_cam)
         return out
 
     @torch.no_grad()

@@ -145,6 +145,36 @@ def accumulate_packed(
     return weights.new_zeros(num_rays, values.shape[1]).index_add(0, ray_indices, weights[:, None] * values)
 
 
+def distortion_packed(
+    weights: torch.Tensor,  # [N]
+    s: torch.Tensor,  # [N] sample positions along the ray (Euclidean, non-decreasing per ray)
+    deltas: torch.Tensor,  # [N] Euclidean interval lengths
+    ray_indices: torch.Tensor,  # [N] int64, non-decreasing
+    num_rays: int,
+) -> torch.Tensor:
+    """Mip-NeRF 360's distortion loss per ray ``[R]`` on packed samples:
+
+    ``L = Σ_{i,j} w_i w_j |s_i - s_j| + (1/3) Σ_i w_i² δ_i``
+
+    small when the weight concentrates in one short stretch of the ray (a surface),
+    large when it splits between a floater and the surface. The double sum is
+    ``2 Σ_i w_i (s_i W_i - U_i)`` with the exclusive per-ray sums ``W_i = Σ_{j<i} w_j``
+    and ``U_i = Σ_{j<i} w_j s_j`` (samples in order along each ray), in float64 as in
+    :func:`render_weights_packed`. ``s`` is taken at the samples, not at the interval
+    midpoints; units: length along the ray (NeRF units).
+    """
+    counts = torch.bincount(ray_indices, minlength=num_rays)
+    first = (torch.cumsum(counts, dim=0) - counts)[ray_indices]  # [N] each sample's ray start
+
+    def exclusive(v):  # [N] -> Σ_{j<i, same ray} v_j
+        c = torch.cumsum(v.double(), dim=0) - v.double()
+        return (c - c[first]).to(v.dtype)
+
+    W, U = exclusive(weights), exclusive(weights * s)
+    per_sample = 2.0 * weights * (s * W - U) + weights * weights * deltas / 3.0
+    return weights.new_zeros(num_rays).index_add(0, ray_indices, per_sample)
+
+
 class _CompositePacked(torch.autograd.Function):
     """The C++ kernel's packed compositing (forward and backward in one pass each)."""
 

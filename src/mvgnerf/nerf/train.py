@@ -73,6 +73,8 @@ class TrainConfig:
     """Learning rate at the end of the run, as a fraction of --lr (exponential decay)."""
     lambda_geom: float = 0.1
     """λ_geom: weight of L_depth + L_norm (paper: 0.1)."""
+    lambda_dist: float = 0.0
+    """Weight of mip-NeRF 360's distortion loss against floaters (beyond the paper; 0: off; fast field only)."""
     huber_delta_depth: float = 0.05
     """Huber δ of the depth term, in NeRF units (the scene box has half-size 1)."""
     huber_delta_normal: float = 0.1
@@ -310,9 +312,10 @@ class _Run:
         out = model.render_rays(
             batch["origins"], batch["directions"], train=True, generator=self.generator,
             prior_depth=batch["depth"] if method.geometric else None, prior_conf=conf,
-            normals=method.normal, normal_rays=normal_rays, R_cam=batch["R_cam"],
+            normals=method.normal, normal_rays=normal_rays, R_cam=batch["R_cam"], distortion=cfg.lambda_dist > 0,
         )
-        losses = mvg_losses(out, batch, method, cfg.lambda_geom, cfg.huber_delta_depth, cfg.huber_delta_normal)
+        losses = mvg_losses(out, batch, method, cfg.lambda_geom, cfg.huber_delta_depth, cfg.huber_delta_normal,
+                            cfg.lambda_dist)
         total = losses["total"]
         if not torch.isfinite(total):
             self._non_finite(f"the loss is {total.item()} ({', '.join(f'{k}={v.item():.4g}' for k, v in losses.items())})")
