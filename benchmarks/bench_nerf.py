@@ -200,10 +200,11 @@ def train(ws_root: Path, run: str, minutes: float, threads: int, **kw) -> None:
 
 
 def throughput_child(ws_root: Path, field: str, method: str, warmups: list[int], steps: int,
-                     threads_list: list[int]) -> list[dict]:
-    """Train (1 thread) up to each step of ``warmups``, then time ``steps`` steps per
-    thread count there: wall time and process CPU time (CPU time is what this process
-    got when the machine is shared). Later steps sample fewer points per ray."""
+                     threads_list: list[int], repeats: int = 1) -> list[dict]:
+    """Train (1 thread) up to each step of ``warmups``, then time ``repeats`` blocks of
+    ``steps`` steps per thread count there, and keep the fastest block (the median is
+    reported too): wall time and process CPU time (CPU time is what this process got
+    when the machine is shared). Later steps sample fewer points per ray."""
     import torch
 
     from mvgnerf.nerf.train import TrainConfig, _Run
@@ -222,17 +223,22 @@ def throughput_child(ws_root: Path, field: str, method: str, warmups: list[int],
             torch.set_num_threads(threads)
             run.train_step()  # settle the thread pool
             run.step += 1
-            rays = samples = 0
-            t0, c0 = time.perf_counter(), time.process_time()
-            for _ in range(steps):
-                r = run.train_step()
-                run.step += 1
-                rays += r["rays"]
-                samples += r["samples"]
-            dt, dc = time.perf_counter() - t0, time.process_time() - c0
-            out.append({"field": field, "method": method, "threads": threads, "rays_per_s": rays / dt,
-                        "samples_per_s": samples / dt, "rays_per_cpu_s": rays / dc, "samples_per_cpu_s": samples / dc,
-                        "cpu_share": dc / dt, "samples_per_ray": samples / max(rays, 1), "step_s": dt / steps,
+            blocks = []
+            for _ in range(repeats):  # the best block is the one least disturbed by other jobs
+                rays = samples = 0
+                t0, c0 = time.perf_counter(), time.process_time()
+                for _ in range(steps):
+                    r = run.train_step()
+                    run.step += 1
+                    rays += r["rays"]
+                    samples += r["samples"]
+                dt, dc = time.perf_counter() - t0, time.process_time() - c0
+                blocks.append({"rays_per_s": rays / dt, "samples_per_s": samples / dt, "rays_per_cpu_s": rays / dc,
+                               "samples_per_cpu_s": samples / dc, "cpu_share": dc / dt,
+                               "samples_per_ray": samples / max(rays, 1), "step_s": dt / steps})
+            best = max(blocks, key=lambda b: b["samples_per_s"])
+            out.append({"field": field, "method": method, "threads": threads, **best,
+                        "median_samples_per_s": float(np.median([b["samples_per_s"] for b in blocks])),
                         "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
                         "load": os.getloadavg()[0], "after_steps": run.step})
     return out
@@ -240,28 +246,32 @@ def throughput_child(ws_root: Path, field: str, method: str, warmups: list[int],
 
 def mode_throughput(args) -> None:
     rows = []
-    for field, warmups, steps in (("fast", args.warmup, args.steps), ("vanilla", [1], 2)):
+    for field, warmups, steps, repeats in (("fast", args.warmup, args.steps, args.repeats), ("vanilla", [1], 2, 1)):
         cmd = [sys.executable, __file__, "--mode", "_child", "--ws", str(args.ws), "--field", field,
-               "--warmup", *map(str, warmups), "--steps", str(steps), "--threads-list", *map(str, args.threads_list)]
+               "--warmup", *map(str, warmups), "--steps", str(steps), "--threads-list", *map(str, args.threads_list),
+               "--repeats", str(repeats)]
         out = subprocess.run(cmd, capture_output=True, text=True)
         if out.returncode != 0:
             print(out.stderr[-3000:], file=sys.stderr)
             continue
         for r in json.loads(out.stdout.strip().splitlines()[-1]):
             rows.append([field, r["threads"], round(r["rays_per_s"]), round(r["samples_per_s"]),
+                         round(r["median_samples_per_s"]),
                          round(r["rays_per_cpu_s"]), round(r["samples_per_cpu_s"]), round(r["cpu_share"], 2),
                          round(r["samples_per_ray"], 1), round(r["step_s"], 3), round(r["peak_rss_mib"]),
                          round(r["load"], 1), r["after_steps"]])
     body = (
-        table(["field", "threads", "rays/s (wall)", "samples/s (wall)", "rays per CPU-s", "samples per CPU-s",
+        table(["field", "threads", "rays/s (wall)", "samples/s (wall)", "median samples/s", "rays per CPU-s",
+               "samples per CPU-s",
                "CPU share", "samples/ray", "s/step (wall)", "peak RSS MiB", "load", "step"], rows)
         + f"\n\nFull mvg-nerf training steps (ray batch, occupancy-filtered sampling with early stop, "
         f"field forward + backward, packed volume rendering, loss with finite-difference normals, Adam, and the "
         f"occupancy-grid updates every 16 steps) on the object scene 320x240, {args.steps} steps timed after "
-        f"{', '.join(map(str, sorted(args.warmup)))} training steps (fast; vanilla: after 1 step, 256 rays/step). "
+        f"{', '.join(map(str, sorted(args.warmup)))} training steps, the fastest of {args.repeats} such blocks "
+        f"(fast; vanilla: one block after 1 step, 256 rays/step). "
         f"samples/s counts field samples evaluated with gradients (not the density-only early-stop pass nor the "
         f"normal offsets). 'CPU share' = process CPU time / wall time: below the thread count, other jobs held the "
-        f"cores. {PRIOR_LABEL}"
+        f"cores. {PRIOR_LABEL}" + (f"\n\n{args.note}" if args.note else "")
     )
     record("NeRF training throughput", body)
 
@@ -427,6 +437,9 @@ def main() -> None:
     p.add_argument("--warmup", type=int, nargs="+", default=[150, 800],
                    help="throughput: training steps before each timing (early steps sample more points per ray)")
     p.add_argument("--steps", type=int, default=32, help="throughput: steps timed (32 holds exactly two occupancy updates)")
+    p.add_argument("--note", default="", help="a line added to the recorded result (e.g. which code was measured)")
+    p.add_argument("--repeats", type=int, default=3,
+                   help="throughput: timed blocks per stage and thread count (the fastest is kept: the machine is shared)")
     p.add_argument("--eval-every", type=int, default=150)
     p.add_argument("--targets", type=int, nargs="+", default=[16384, 32768, 65536, 131072])
     p.add_argument("--configs", nargs="+", default=["learned:0", "learned:0.002"],
@@ -437,7 +450,8 @@ def main() -> None:
                    help="depth/normal/confidence priors of the geometric methods")
     args = p.parse_args()
     if args.mode == "_child":
-        print(json.dumps(throughput_child(args.ws, args.field, "mvg-nerf", args.warmup, args.steps, args.threads_list)))
+        print(json.dumps(throughput_child(args.ws, args.field, "mvg-nerf", args.warmup, args.steps, args.threads_list,
+                                          args.repeats)))
         return
     ensure_scene(args.ws, args.priors)
     {"throughput": mode_throughput, "quality": mode_quality, "batch": mode_batch, "geometry": mode_geometry,
