@@ -11,6 +11,7 @@ Modes (``--mode``):
   adaptive ray batch aims at it); test PSNR, depth and normal errors of each.
 * ``floaters``: test-view PSNR and geometry across training seeds for background
   models and distortion weights (floaters made seeds differ by 5 dB).
+* ``occupancy``: how stale the occupancy grid gets with smaller update fractions.
 * ``normals``: how many samples per ray carry the composited normal, and what
   leaving out the light ones changes in ``N̂``.
 * ``geometry``: nerf, nerf-depth, mvg-nerf (and mvg-nerf without MVS-guided sampling)
@@ -378,6 +379,49 @@ def mode_floaters(args) -> None:
     record("NeRF floaters: background model and distortion loss across seeds", body)
 
 
+def mode_occupancy(args) -> None:
+    """How stale the occupancy grid is, per update fraction (``--fractions``): at a few
+    training steps, 3000 fixed training rays rendered with the grid against every seen
+    cell occupied (mean colour and opacity difference: what the grid wrongly skips),
+    samples per ray with the grid, and the training PSNR of those rays."""
+    import torch
+
+    from mvgnerf.nerf.train import TrainConfig, _Run
+
+    torch.set_num_threads(1)
+    checkpoints = [100, 250, 500, 1000, 1600]
+    rows = []
+    for fraction in args.fractions:
+        cfg = TrainConfig(args.ws, method="mvg-nerf", run_name=f"bench-occ-{fraction:g}", overwrite=True,
+                          progress=False, threads=1, occ_update_fraction=fraction)
+        run = _Run(cfg)
+        run.prepare()
+        model = run.model
+        b = run.bank.batch(torch.randint(0, len(run.bank), (3000,), generator=torch.Generator().manual_seed(123)))
+        while run.step < checkpoints[-1]:
+            run.train_step()
+            run.step += 1
+            if run.step not in checkpoints:
+                continue
+            with torch.no_grad():
+                grid = model.render_rays(b["origins"], b["directions"])
+                kept = model.occupancy.binary
+                model.occupancy.binary = model.occupancy.occs >= 0
+                full = model.render_rays(b["origins"], b["directions"])
+                model.occupancy.binary = kept
+            rows.append([fraction, run.step, int(kept.sum()), round(int(grid["num_samples"]) / 3000, 1),
+                         round(int(full["num_samples"]) / 3000, 1),
+                         round((grid["rgb"] - full["rgb"]).abs().mean().item(), 4),
+                         round((full["opacity"] - grid["opacity"]).abs().mean().item(), 4),
+                         round(-10 * torch.log10(((grid["rgb"] - b["rgb"]) ** 2).mean()).item(), 2)])
+    body = (table(["update fraction", "step", "occupied cells", "samples/ray", "samples/ray, all seen cells",
+                   "mean |rgb - rgb_all|", "mean |opacity - opacity_all|", "train-ray PSNR"], rows)
+            + f"\n\nmvg-nerf, fast field, 1 thread, occupancy grid {model.cfg.occ_resolution}^3 updated every "
+            f"{cfg.occ_update_every} steps (a fraction of the cells at random plus as many occupied ones); renders "
+            f"without jitter. {PRIOR_LABEL}")
+    record("NeRF occupancy-grid update fraction", body)
+
+
 def mode_normals(args) -> None:
     """Which samples carry the normal: N̂ = Σ w n over each ray's ``normal_samples``
     largest weights above ``normal_weight_min``, against the sum over every sample,
@@ -426,7 +470,7 @@ def mode_normals(args) -> None:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--mode", choices=["throughput", "quality", "batch", "geometry", "normals", "floaters", "_child"], required=True)
+    p.add_argument("--mode", choices=["throughput", "quality", "batch", "geometry", "normals", "floaters", "occupancy", "_child"], required=True)
     p.add_argument("--ws", type=Path, default=Path("/tmp/nerf_bench_ws"), help="workspace (created if missing)")
     p.add_argument("--minutes", type=float, default=30.0)
     p.add_argument("--short-minutes", type=float, default=5.0)
@@ -446,6 +490,8 @@ def main() -> None:
                    help="floaters: BACKGROUND:LAMBDA_DIST settings compared")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="floaters: training seeds")
     p.add_argument("--train-steps", type=int, default=2000, help="floaters: training steps per run")
+    p.add_argument("--fractions", type=float, nargs="+", default=[0.25, 0.0625],
+                   help="occupancy: update fractions compared")
     p.add_argument("--priors", choices=["mvs", "corrupted-gt"], default="mvs",
                    help="depth/normal/confidence priors of the geometric methods")
     args = p.parse_args()
@@ -455,7 +501,7 @@ def main() -> None:
         return
     ensure_scene(args.ws, args.priors)
     {"throughput": mode_throughput, "quality": mode_quality, "batch": mode_batch, "geometry": mode_geometry,
-     "normals": mode_normals, "floaters": mode_floaters}[args.mode](args)
+     "normals": mode_normals, "floaters": mode_floaters, "occupancy": mode_occupancy}[args.mode](args)
 
 
 if __name__ == "__main__":
