@@ -74,7 +74,7 @@ class TrainConfig:
     lambda_geom: float = 0.1
     """λ_geom: weight of L_depth + L_norm (paper: 0.1)."""
     lambda_dist: float = 0.0
-    """Weight of mip-NeRF 360's distortion loss against floaters (beyond the paper; 0: off; fast field only)."""
+    """Weight of mip-NeRF 360's distortion loss against floaters (beyond the paper, so 0: off; fast field only). 0.002 raised the object scene's test PSNR from 19.8 to 24.9 dB over 3 seeds (benchmarks/RESULTS.md, "NeRF floaters")."""
     huber_delta_depth: float = 0.05
     """Huber δ of the depth term, in NeRF units (the scene box has half-size 1)."""
     huber_delta_normal: float = 0.1
