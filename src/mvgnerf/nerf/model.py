@@ -44,6 +44,7 @@ from mvgnerf.nerf.rendering import (
     density_gradient_fd,
     flat_density,
     normals_from_gradient,
+    packed_ray_starts,
     ray_aabb,
     render_depth,
     render_weights,
@@ -221,8 +222,7 @@ class RadianceModel(nn.Module):
         # the heaviest first within each ray: sort by (ray, -w), w in (0, 1]
         order = torch.argsort(r.double() * 2.0 - w_det[idx].double())
         idx, r = idx[order], r[order]
-        counts = torch.bincount(r, minlength=num_rays)
-        rank = torch.arange(len(r), device=t.device) - (torch.cumsum(counts, 0) - counts)[r]
+        rank = torch.arange(len(r), device=t.device) - packed_ray_starts(r, num_rays)
         keep = rank < cfg.normal_samples
         idx, r = idx[keep], r[keep]
         pts = o[r] + t[idx, None] * d[r]

@@ -109,24 +109,32 @@ def render_weights(
     return trans * alpha, trans
 
 
+def packed_ray_starts(ray_indices: torch.Tensor, num_rays: int) -> torch.Tensor:
+    """``[N]``: the index of each packed sample's ray's first sample (``ray_indices [N]``
+    non-decreasing)."""
+    counts = torch.bincount(ray_indices, minlength=num_rays)  # [R]
+    return (torch.cumsum(counts, dim=0) - counts)[ray_indices]
+
+
+def exclusive_sum_packed(values: torch.Tensor, ray_indices: torch.Tensor, num_rays: int) -> torch.Tensor:
+    """``Σ_{j<i} v_j`` within each ray of packed samples ``[N]``: a cumulative sum over the
+    whole pack minus its value at the ray's first sample, in float64: the pack's total
+    grows with every ray before, and float32 would lose the small sums after it."""
+    v = values.double()
+    excl = torch.cumsum(v, dim=0) - v  # Σ over all earlier samples of the pack
+    return (excl - excl[packed_ray_starts(ray_indices, num_rays)]).to(values.dtype)
+
+
 def render_weights_packed(
     sigma: torch.Tensor,  # [N] >= 0
     deltas: torch.Tensor,  # [N] Euclidean interval lengths
     ray_indices: torch.Tensor,  # [N] int64, non-decreasing
     num_rays: int,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """:func:`render_weights` on packed samples: ``weights [N]``, ``transmittance [N]``.
-
-    The exclusive sum ``Σ_{j<i} σ_j δ_j`` within each ray is a cumulative sum over the
-    whole pack minus its value at the ray's first sample, in float64: the pack's total
-    grows with every opaque ray before, and float32 would lose the small sums after it.
-    """
+    """:func:`render_weights` on packed samples: ``weights [N]``, ``transmittance [N]``
+    (the exclusive sums of ``σ δ`` by :func:`exclusive_sum_packed`)."""
     tau = sigma * deltas  # [N]
-    excl = torch.cumsum(tau.double(), dim=0) - tau.double()  # Σ over all earlier samples of the pack
-    counts = torch.bincount(ray_indices, minlength=num_rays)  # [R]
-    first = torch.cumsum(counts, dim=0) - counts  # [R] index of each ray's first sample
-    tau_excl = (excl - excl[first[ray_indices]]).to(sigma.dtype)
-    trans = torch.exp(-tau_excl)
+    trans = torch.exp(-exclusive_sum_packed(tau, ray_indices, num_rays))
     alpha = 1.0 - torch.exp(-tau)
     return trans * alpha, trans
 
@@ -159,18 +167,12 @@ def distortion_packed(
     small when the weight concentrates in one short stretch of the ray (a surface),
     large when it splits between a floater and the surface. The double sum is
     ``2 Σ_i w_i (s_i W_i - U_i)`` with the exclusive per-ray sums ``W_i = Σ_{j<i} w_j``
-    and ``U_i = Σ_{j<i} w_j s_j`` (samples in order along each ray), in float64 as in
-    :func:`render_weights_packed`. ``s`` is taken at the samples, not at the interval
+    and ``U_i = Σ_{j<i} w_j s_j`` (samples in order along each ray,
+    :func:`exclusive_sum_packed`). ``s`` is taken at the samples, not at the interval
     midpoints; units: length along the ray (NeRF units).
     """
-    counts = torch.bincount(ray_indices, minlength=num_rays)
-    first = (torch.cumsum(counts, dim=0) - counts)[ray_indices]  # [N] each sample's ray start
-
-    def exclusive(v):  # [N] -> Σ_{j<i, same ray} v_j
-        c = torch.cumsum(v.double(), dim=0) - v.double()
-        return (c - c[first]).to(v.dtype)
-
-    W, U = exclusive(weights), exclusive(weights * s)
+    W = exclusive_sum_packed(weights, ray_indices, num_rays)
+    U = exclusive_sum_packed(weights * s, ray_indices, num_rays)
     per_sample = 2.0 * weights * (s * W - U) + weights * weights * deltas / 3.0
     return weights.new_zeros(num_rays).index_add(0, ray_indices, per_sample)
 

@@ -795,6 +795,22 @@ inline void ray_point(const float* o, const float* d, float t, float* x) {
   }
 }
 
+// Whether o + t d lies in the box ab and in an occupied cell of the r^3 grid bp
+// (ext: the box's extent, rf = r): OccupancyGrid.query's arithmetic.
+inline bool cell_occupied(const float* o, const float* d, float t, const float* ab, const float* ext, float rf,
+                          int64_t r, const bool* bp) {
+  float x[3];
+  ray_point(o, d, t, x);
+  bool inside = true;
+  int64_t ijk[3];
+  for (int k = 0; k < 3; ++k) {
+    inside &= (x[k] >= ab[k]) & (x[k] <= ab[3 + k]);
+    const float u = (x[k] - ab[k]) / ext[k] * rf;
+    ijk[k] = std::clamp<int64_t>(static_cast<int64_t>(u), 0, r - 1);
+  }
+  return inside && bp[(ijk[0] * r + ijk[1]) * r + ijk[2]];
+}
+
 #ifdef MVG_AVX2
 // Occupancy of the 8 samples t8[0..8) of one ray (bit j: sample j), the arithmetic of
 // march's scalar test lane by lane (x = o + t d as two roundings, then divide, scale).
@@ -846,18 +862,8 @@ at::Tensor occupancy_mask(const at::Tensor& origins, const at::Tensor& dirs, con
   const float rf = static_cast<float>(r);
   at::parallel_for(0, R, 64, [&](int64_t b, int64_t e) {
     for (int64_t ray = b; ray < e; ++ray)
-      for (int64_t i = 0; i < S; ++i) {
-        float x[3];
-        ray_point(op + ray * 3, dp + ray * 3, tp[ray * S + i], x);
-        bool inside = true;
-        int64_t ijk[3];
-        for (int k = 0; k < 3; ++k) {
-          inside &= (x[k] >= ab[k]) & (x[k] <= ab[3 + k]);
-          const float u = (x[k] - ab[k]) / ext[k] * rf;
-          ijk[k] = std::clamp<int64_t>(static_cast<int64_t>(u), 0, r - 1);
-        }
-        mp[ray * S + i] = inside && bp[(ijk[0] * r + ijk[1]) * r + ijk[2]];
-      }
+      for (int64_t i = 0; i < S; ++i)
+        mp[ray * S + i] = cell_occupied(op + ray * 3, dp + ray * 3, tp[ray * S + i], ab, ext, rf, r, bp);
   });
   return out;
 }
@@ -899,17 +905,7 @@ std::vector<at::Tensor> march(const at::Tensor& origins, const at::Tensor& dirs,
   const float rf = static_cast<float>(r);
   auto occupied = [&](int64_t ray, int64_t i) -> bool {
     if (given) return mp[ray * S + i];
-    if (!(fp[ray] > np[ray])) return false;
-    float x[3];
-    ray_point(op + ray * 3, dp + ray * 3, tp[ray * S + i], x);
-    bool inside = true;
-    int64_t ijk[3];
-    for (int k = 0; k < 3; ++k) {
-      inside &= (x[k] >= ab[k]) & (x[k] <= ab[3 + k]);
-      const float u = (x[k] - ab[k]) / ext[k] * rf;
-      ijk[k] = std::clamp<int64_t>(static_cast<int64_t>(u), 0, r - 1);
-    }
-    return inside && bp[(ijk[0] * r + ijk[1]) * r + ijk[2]];
+    return fp[ray] > np[ray] && cell_occupied(op + ray * 3, dp + ray * 3, tp[ray * S + i], ab, ext, rf, r, bp);
   };
   auto delta = [&](int64_t ray, int64_t i) -> float {
     const float* tr = tp + ray * S;
@@ -1135,11 +1131,10 @@ std::vector<at::Tensor> composite_backward(const at::Tensor& g_C, const at::Tens
   if (has_gw) TORCH_CHECK(g_w.is_contiguous() && g_w.scalar_type() == at::kFloat && g_w.numel() == N, "g_w must be [N]");
   const std::vector<int64_t> off = ray_offsets(ray, R);
   at::Tensor g_sigma = at::empty_like(sigma), g_rgb = at::empty_like(rgb);
-  const float *sp = sigma.data_ptr<float>(), *cp = rgb.data_ptr<float>(), *dp = delta.data_ptr<float>(), *tp = t.data_ptr<float>();
+  const float *cp = rgb.data_ptr<float>(), *dp = delta.data_ptr<float>(), *tp = t.data_ptr<float>();
   const float *gC = g_C.data_ptr<float>(), *gD = g_D.data_ptr<float>(), *gA = g_A.data_ptr<float>();
   const float *gw = has_gw ? g_w.data_ptr<float>() : nullptr, *wp = w.data_ptr<float>(), *Tp = Tr.data_ptr<float>();
   float *gs = g_sigma.data_ptr<float>(), *gc = g_rgb.data_ptr<float>();
-  (void)sp;
   at::parallel_for(0, R, 64, [&](int64_t b, int64_t e) {
     for (int64_t r = b; r < e; ++r) {
       const float c0 = gC[r * 3], c1 = gC[r * 3 + 1], c2 = gC[r * 3 + 2], gd = gD[r], ga = gA[r];
