@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import pytest
@@ -100,9 +101,13 @@ def test_fused_density_only_path_matches_torch():
         f.zero_grad()
         s = f.density(x)
         (s * torch.linspace(0, 1, len(x))).sum().backward()
-        out[use_kernel] = (s.detach(), f.table.grad.clone(), f.density_mlp[0].weight.grad.clone())
+        # every density parameter: the kernel's last layer backward only takes σ's row
+        out[use_kernel] = (s.detach(), f.table.grad.clone(),
+                           *[p.grad.clone() for p in f.density_mlp.parameters()])
     for a, b in zip(out[True], out[False]):
-        assert (a - b).abs().max() / b.abs().max() < 1e-4
+        assert (a - b).abs().max() / b.abs().max().clamp_min(1e-12) < 1e-4
+    last_w = out[True][-2]
+    assert torch.all(last_w[1:] == 0) and last_w[0].abs().max() > 0  # only g_0 = log σ has a gradient
     assert torch.all(out[True][0][~f.inside(x)] == 0)
 
 
@@ -214,6 +219,82 @@ def test_occupancy_update_is_a_max_ema_over_the_visited_cells():
     assert torch.allclose(grid.occs, ref, atol=1e-6)
     mean = ref[ref >= 0].mean()
     assert torch.equal(grid.binary, (ref > mean) & (ref >= 0))
+
+
+def _random_grid(resolution: int, seed: int) -> OccupancyGrid:
+    grid = OccupancyGrid(torch.tensor([[-1.0, -2.0, -1.0], [1.0, 2.0, 3.0]]), resolution=resolution)
+    g = torch.Generator().manual_seed(seed)
+    grid.occs.uniform_(0.0, 6.0, generator=g)
+    grid.occs[torch.rand(resolution**3, generator=g) < 0.2] = -1.0  # unseen
+    grid.binary = grid.occs > 2.5
+    return grid
+
+
+def test_occupancy_update_skips_cells_that_stay_occupied():
+    """A visited cell whose decayed value is above the threshold is not evaluated and
+    only decays (it is occupied whatever its density); the rest follow the max-EMA.
+    Checked cell by cell against the values before, with the per-cell visit rates of
+    draws with replacement."""
+    grid = _random_grid(16, 0)
+    before, occupied_before = grid.occs.clone(), grid.binary.clone()
+    seen = []
+
+    def field(x):
+        seen.append(x.clone())
+        return (x * 5).sin().abs().sum(-1) * 2
+
+    thr, decay = 2.0, 0.8
+    grid.update(field, threshold=thr, decay=decay, generator=torch.Generator().manual_seed(1), fraction=0.25)
+    x = torch.cat(seen)
+    evaluated = grid.cell_index(x)
+    assert len(set(evaluated.tolist())) == len(evaluated)
+    assert torch.all(before[evaluated] >= 0) and torch.all(before[evaluated] * decay <= thr)
+    assert torch.all(grid.occs[evaluated] == torch.maximum(before[evaluated] * decay, field(x)))
+    rest = torch.ones_like(grid.binary)
+    rest[evaluated] = False
+    changed = rest & (grid.occs != before)
+    skipped = changed & (before * decay > thr)
+    assert torch.equal(changed, skipped)  # any other visited cell was evaluated
+    assert skipped.sum() > 100 and len(evaluated) > 100
+    assert torch.allclose(grid.occs[skipped], before[skipped] * decay) and torch.all(grid.binary[skipped])
+    assert torch.all(grid.occs[before < 0] == -1) and not grid.binary[before < 0].any()
+    # visit rates: 1 - exp(-1/4) of all seen cells, more of the occupied ones
+    visited = changed.clone()
+    visited[evaluated] = True
+    free = (before >= 0) & ~occupied_before & (before * decay <= thr)
+    rate_free = visited[free].float().mean().item()
+    assert abs(rate_free - (1 - math.exp(-0.25))) < 0.03
+    n_occ, m = int(occupied_before.sum()), int(16**3 * 0.25)
+    p_occ = 1 - math.exp(-m / n_occ)
+    rate_occ = visited[occupied_before & (before >= 0)].float().mean().item()
+    expected = 1 - (1 - (1 - math.exp(-0.25))) * (1 - p_occ)
+    assert abs(rate_occ - expected) < 0.03
+    mean = grid.occs[grid.occs >= 0].double().mean().item()
+    assert torch.equal(grid.binary, (grid.occs > min(mean, thr)) & (grid.occs >= 0))
+
+
+@needs_kernel
+@pytest.mark.parametrize("warmup", [False, True])
+def test_occupancy_update_kernel_matches_torch(monkeypatch, warmup):
+    """The kernel's select and finish against the torch path: the same cells, points,
+    values and binary grid, bit for bit."""
+    results = []
+    for kernel in (True, False):
+        grid = _random_grid(24, 3)
+        seen = []
+
+        def field(x):
+            seen.append(x.clone())
+            return (x * 3).cos().abs().sum(-1) * 2
+
+        if not kernel:
+            monkeypatch.setattr(_ext, "load_kernel", lambda: None)
+        for step in range(3):
+            grid.update(field, threshold=2.0, decay=0.9, warmup=warmup, generator=torch.Generator().manual_seed(step))
+        results.append((torch.cat(seen), grid.occs.clone(), grid.binary.clone()))
+    (x1, o1, b1), (x0, o0, b0) = results
+    assert len(x1) > 1000
+    assert torch.equal(x1, x0) and torch.equal(o1, o0) and torch.equal(b1, b0)
 
 
 _SCALAR_CHECK = """

@@ -30,6 +30,23 @@ from mvgnerf.nerf import _ext
 
 HASH_PRIMES = (1, 2654435761, 805459861)
 MAX_LOG_SIGMA = 15.0
+_M32 = 0xFFFFFFFF
+
+
+def _mul32(h: torch.Tensor, k: int) -> torch.Tensor:
+    """``h * k mod 2^32`` for ``h < 2^32`` in int64 without overflow (16-bit halves of k)."""
+    return (h * (k & 0xFFFF) + (((h * (k >> 16)) & 0xFFFF) << 16)) & _M32
+
+
+def cell_hash(cells: torch.Tensor, seed: int, k: int) -> torch.Tensor:
+    """The ``k``-th 32-bit draw of each cell (int64 in ``[0, 2^32)``): murmur3's
+    finaliser of ``(5 cell + k) xor seed``, as the kernel computes it."""
+    h = ((cells * 5 + k) & _M32) ^ (seed & _M32)
+    h = h ^ (h >> 16)
+    h = _mul32(h, 0x85EBCA6B)
+    h = h ^ (h >> 13)
+    h = _mul32(h, 0xC2B2AE35)
+    return h ^ (h >> 16)
 
 
 # ------------------------------------------------------------------- encodings
@@ -450,33 +467,62 @@ class OccupancyGrid(nn.Module):
             self.occs[idx[~seen]] = -1.0
         self.binary &= self.occs >= 0
 
+    def visit_thresholds(self, fraction: float, warmup: bool) -> tuple[int, int]:
+        """24-bit thresholds of the per-cell draws that pick the visited cells: all
+        during warm-up (grids up to 64^3); else each cell with the probability of being
+        among ``n * fraction`` draws with replacement, ``1 - exp(-fraction)``, and each
+        occupied cell also with that of being among as many draws from the occupied
+        cells (all of them when they are fewer)."""
+        n = self.resolution**3
+        if warmup and n <= 1 << 18:
+            return 1 << 24, 1 << 24
+        m = max(int(n * fraction), 1)
+        n_occ = int(self.binary.sum())
+        p_occ = 1.0 if n_occ <= m else 1.0 - math.exp(-m / n_occ)
+        return int((1.0 - math.exp(-fraction)) * (1 << 24)), int(p_occ * (1 << 24))
+
     @torch.no_grad()
     def update(self, density_fn, threshold: float, decay: float = 0.95, warmup: bool = False,
                generator: torch.Generator | None = None, chunk: int = 1 << 18, fraction: float = 0.25) -> None:
-        """One EMA update ``occ <- max(decay * occ, σ(x))`` of the visited cells: all of
-        them during warm-up (grids up to 64^3), else ``fraction`` of the cells at random
-        plus as many occupied ones, each at a random point inside the cell."""
-        n = self.resolution**3
-        dev = self.occs.device
-        if warmup and n <= 1 << 18:
-            idx = torch.arange(n, device=dev)
+        """One EMA update ``occ <- max(decay * occ, σ(x))`` of the visited cells
+        (:meth:`visit_thresholds`), each at a random point inside the cell. A visited
+        cell with ``decay * occ > threshold`` only decays: it stays occupied whatever its
+        new density (the level is ``min(mean, threshold)``), and is evaluated once its
+        value falls below; mid-training that skips most occupied cells (the unseen
+        insides of things). Then a cell is occupied when its value exceeds
+        ``min(mean over seen cells, threshold)``. The draws are hashes of (seed, cell), so
+        the C++ kernel (CPU) and the torch path pick the same cells."""
+        p_uniform, p_occupied = self.visit_thresholds(fraction, warmup)
+        seed = int(torch.randint(0, 1 << 31, (1,), device=self.occs.device, generator=generator))
+        ops = _ext.load_kernel() if self.occs.device.type == "cpu" and self.occs.dtype == torch.float32 else None
+        if ops is not None:
+            idx, x = ops.occupancy_select(self.occs, self.binary, self.aabb.contiguous(), p_uniform, p_occupied, seed,
+                                          decay, threshold)
         else:
-            m = max(int(n * fraction), 1)
-            uniform = torch.randint(0, n, (m,), device=dev, generator=generator)
-            occupied = torch.nonzero(self.binary).flatten()
-            if len(occupied) > m:
-                pick = torch.randint(0, len(occupied), (m,), device=dev, generator=generator)
-                occupied = occupied[pick]
-            visit = torch.zeros(n, dtype=torch.bool, device=dev)
-            visit[uniform] = True
-            visit[occupied] = True
-            # deduplicated and sorted (cache-friendly lookups) without a sort
-            idx = torch.nonzero(visit).flatten()
-        idx = idx[self.occs[idx] >= 0]
-        jitter = torch.rand(len(idx), 3, device=dev, generator=generator)
-        new = torch.cat([density_fn(self.cell_centers(idx[s : s + chunk], jitter[s : s + chunk]))
-                         for s in range(0, len(idx), chunk)]) if len(idx) else self.occs.new_zeros(0)
-        self.occs[idx] = torch.maximum(self.occs[idx] * decay, new)
+            idx, x = self._select_torch(p_uniform, p_occupied, seed, decay, threshold)
+        new = torch.cat([density_fn(x[s : s + chunk]) for s in range(0, len(idx), chunk)]) if len(idx) else x[:, 0]
+        if ops is not None:
+            self.binary = ops.occupancy_finish(self.occs, idx, new.contiguous(), threshold)
+        else:
+            self.binary = self._finish_torch(idx, new, threshold)
+
+    def _select_torch(self, p_uniform: int, p_occupied: int, seed: int, decay: float, threshold: float):
+        """Reference of the kernel's ``occupancy_select``: decays the visited seen cells
+        in place; returns those at or below ``threshold`` (``idx [E]``, ascending) and a
+        random point in each ``[E, 3]``."""
+        cells = torch.arange(self.resolution**3, device=self.occs.device)
+        visit = (cell_hash(cells, seed, 0) >> 8 < p_uniform) | (self.binary & (cell_hash(cells, seed, 1) >> 8 < p_occupied))
+        idx = torch.nonzero(visit & (self.occs >= 0)).flatten()
+        decayed = self.occs[idx] * decay
+        self.occs[idx] = decayed
+        idx = idx[decayed <= threshold]
+        jitter = torch.stack([cell_hash(idx, seed, k) >> 8 for k in (2, 3, 4)], dim=-1).to(self.occs.dtype) * 2.0**-24
+        return idx, self.cell_centers(idx, jitter)
+
+    def _finish_torch(self, idx: torch.Tensor, new: torch.Tensor, threshold: float) -> torch.Tensor:
+        """Reference of the kernel's ``occupancy_finish``: ``occs[idx] = max(occs[idx],
+        σ)`` and the new binary grid."""
+        self.occs[idx] = torch.maximum(self.occs[idx], new)
         valid = self.occs >= 0
-        mean = self.occs[valid].mean() if valid.any() else self.occs.new_tensor(0.0)
-        self.binary = (self.occs > torch.clamp(mean, max=threshold)) & valid
+        mean = self.occs[valid].double().mean().item() if valid.any() else 0.0
+        return (self.occs > torch.tensor(min(mean, threshold), dtype=self.occs.dtype)) & valid

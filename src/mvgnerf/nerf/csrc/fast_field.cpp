@@ -412,12 +412,13 @@ inline void mlp_fwd(const MLP& m, int B, std::vector<float*>& inputs, float* out
   }
 }
 
-// Backward through an MLP on a block: dout [B, out_last] (w.r.t. the raw output),
+// Backward through an MLP on a block: dout [B, out_last] (w.r.t. the raw output; with
+// last_out >= 0 only the first last_out outputs have a gradient and dout is [B, last_out]),
 // grads accumulated into g (laid out layer by layer: W then b); d_in [B, d_in_cols]
 // receives the gradient w.r.t. the first d_in_cols MLP inputs (if not null).
 // scratch holds 2 * B * max_width floats.
 inline void mlp_bwd(const MLP& m, int B, const std::vector<const float*>& inputs, const float* dout, float* g,
-                    float* d_in, int d_in_cols, float* scratch, int max_width) {
+                    float* d_in, int d_in_cols, float* scratch, int max_width, int last_out = -1) {
   int64_t offset[16];
   TORCH_CHECK(m.layers() <= 16, "at most 16 layers");
   int64_t off = 0;
@@ -431,7 +432,8 @@ inline void mlp_bwd(const MLP& m, int B, const std::vector<const float*>& inputs
     float* dW = g + offset[l];
     float* db = dW + static_cast<int64_t>(m.out[l]) * m.in[l];
     float* dx = l == 0 ? d_in : bufs[l & 1];
-    linear_bwd(inputs[l], dy, B, m.in[l], m.out[l], m.W[l], dW, db, dx, l == 0 ? d_in_cols : m.in[l]);
+    const int out = l + 1 == static_cast<int>(m.layers()) && last_out >= 0 ? last_out : m.out[l];
+    linear_bwd(inputs[l], dy, B, m.in[l], out, m.W[l], dW, db, dx, l == 0 ? d_in_cols : m.in[l]);
     if (l > 0) {
       // through the ReLU that produced inputs[l]
       const float* act = inputs[l];
@@ -652,7 +654,9 @@ std::vector<at::Tensor> field_backward(const at::Tensor& x01, const at::Tensor& 
       std::vector<const float*> din(nd), cin(nc);
       for (size_t l = 0; l < nd; ++l) din[l] = saved[l].data_ptr<float>() + n0 * dens.in[l];
       for (size_t l = 0; l < nc; ++l) cin[l] = saved[nd + l].data_ptr<float>() + n0 * col->in[l];
-      for (int64_t k = 0; k < static_cast<int64_t>(B) * G; ++k) d_g[k] = 0.0f;
+      // without colour only g[:, 0] (sigma) has a gradient: d_g is [B, 1]
+      const int GL = color ? G : 1;
+      for (int64_t k = 0; k < static_cast<int64_t>(B) * GL; ++k) d_g[k] = 0.0f;
       if (color) {
         for (int b = 0; b < B; ++b)
           for (int k = 0; k < 3; ++k) {
@@ -665,9 +669,9 @@ std::vector<at::Tensor> field_backward(const at::Tensor& x01, const at::Tensor& 
       }
       for (int b = 0; b < B; ++b) {
         // trunc_exp: the gradient is exp(min(g0, 15)) = sigma
-        d_g[b * G] += gs[n0 + b] * sp[n0 + b];
+        d_g[b * GL] += gs[n0 + b] * sp[n0 + b];
       }
-      mlp_bwd(dens, B, din, d_g, g, d_blk, static_cast<int>(LF), mlp_scratch, W);
+      mlp_bwd(dens, B, din, d_g, g, d_blk, static_cast<int>(LF), mlp_scratch, W, GL);
       for (int64_t l = 0; l < grid.L; ++l)
         for (int b = 0; b < B; ++b)
           for (int64_t f = 0; f < grid.F; ++f) dep[(l * N + n0 + b) * grid.F + f] = d_blk[b * LF + l * grid.F + f];
@@ -873,7 +877,7 @@ at::Tensor occupancy_mask(const at::Tensor& origins, const at::Tensor& dirs, con
 // of the resolution^3 grid `binary` is and far > near (or where `mask` [R, S] says so,
 // if given). Intervals as sample_intervals: [start_i, end_i] between the midpoints of
 // neighbouring samples, clamped to [near, far]; delta_i = (end_i - start_i) |d|.
-// The density runs front to back in rounds of `width` occupied samples (doubling) over
+// The density runs front to back in rounds of `width` occupied samples over
 // the rays whose transmittance is still above eps. Kept: evaluated and
 // T_i = exp(-sum_{j<i} sigma_j delta_j) > eps. Occupancy is only tested up to each
 // ray's last round, so candidates behind opaque surfaces cost nothing.
@@ -927,7 +931,8 @@ std::vector<at::Tensor> march(const at::Tensor& origins, const at::Tensor& dirs,
   const at::Tensor no_sh = at::empty({0}, t.options());
   const c10::List<at::Tensor> none;
   const float log_eps = eps > 0 ? -std::log(static_cast<float>(eps)) : INFINITY;
-  for (int64_t w = std::min(width, S);; w = std::min(2 * w, S)) {
+  const int64_t w = std::min(width, S);
+  for (;;) {
     // this round's occupied samples of each active ray, in order (per ray, in parallel)
     buf.resize(static_cast<size_t>(R * w));
     at::parallel_for(0, R, 16, [&](int64_t b, int64_t e) {
@@ -1053,6 +1058,144 @@ std::vector<at::Tensor> march(const at::Tensor& origins, const at::Tensor& dirs,
   return result;
 }
 
+// ------------------------------------------------------------ occupancy-grid update
+// Mirror OccupancyGrid._select_torch and _finish_torch (tested against them).
+
+// murmur3's 32-bit finaliser of (cell * 5 + k) ^ seed: the k-th uniform draw of a cell,
+// the same for any thread count and in the torch reference (see cell_hash in fields.py).
+inline uint32_t cell_hash(int64_t cell, uint32_t seed, int k) {
+  uint32_t h = static_cast<uint32_t>(cell * 5 + k) ^ seed;
+  h ^= h >> 16;
+  h *= 0x85ebca6bu;
+  h ^= h >> 13;
+  h *= 0xc2b2ae35u;
+  h ^= h >> 16;
+  return h;
+}
+
+// A float the compiler cannot fuse into a following multiply-add (see ray_point).
+inline float opaque(float v) {
+#if defined(__x86_64__)
+  asm("" : "+x"(v));
+#elif defined(__aarch64__)
+  asm("" : "+w"(v));
+#else
+  volatile float w = v;
+  v = w;
+#endif
+  return v;
+}
+
+constexpr int64_t kCellBlock = 4096;
+
+// Visits cell c when draw 0 < p_uniform or (c occupied and draw 1 < p_occupied) (24-bit
+// integer thresholds); a visited seen cell decays in place (occs *= decay), and those
+// whose decayed value is <= threshold are returned, ascending, with a random point in
+// each (draws 2..4 as the jitter): [idx [E] int64, x [E, 3]].
+std::vector<at::Tensor> occupancy_select(at::Tensor occs, const at::Tensor& binary, const at::Tensor& aabb,
+                                         int64_t p_uniform, int64_t p_occupied, int64_t seed, double decay,
+                                         double threshold) {
+  TORCH_CHECK(occs.device().is_cpu() && occs.is_contiguous() && occs.scalar_type() == at::kFloat, "occs must be contiguous float32");
+  TORCH_CHECK(binary.is_contiguous() && binary.scalar_type() == at::kBool && binary.numel() == occs.numel(), "binary must match occs");
+  TORCH_CHECK(aabb.is_contiguous() && aabb.scalar_type() == at::kFloat && aabb.numel() == 6, "aabb must be float32 [2, 3]");
+  const int64_t n = occs.numel();
+  const int64_t r = std::llround(std::cbrt(static_cast<double>(n)));
+  TORCH_CHECK(r * r * r == n && n * 5 < (int64_t{1} << 32), "occs must hold resolution^3 cells (resolution <= 953)");
+  float* op = occs.data_ptr<float>();
+  const bool* bp = binary.data_ptr<bool>();
+  const float* ab = aabb.data_ptr<float>();
+  const uint32_t sd = static_cast<uint32_t>(seed);
+  const float dec = static_cast<float>(decay), thr = static_cast<float>(threshold);
+  auto visited = [&](int64_t c) {
+    return static_cast<int64_t>(cell_hash(c, sd, 0) >> 8) < p_uniform ||
+           (bp[c] && static_cast<int64_t>(cell_hash(c, sd, 1) >> 8) < p_occupied);
+  };
+  const int64_t n_blocks = (n + kCellBlock - 1) / kCellBlock;
+  std::vector<int64_t> count(n_blocks + 1, 0);
+  at::parallel_for(0, n_blocks, 1, [&](int64_t b0, int64_t b1) {
+    for (int64_t blk = b0; blk < b1; ++blk) {
+      int64_t k = 0;
+      for (int64_t c = blk * kCellBlock, e = std::min(n, c + kCellBlock); c < e; ++c) {
+        if (!(op[c] >= 0.0f) || !visited(c)) continue;
+        op[c] *= dec;
+        k += op[c] <= thr;
+      }
+      count[blk + 1] = k;
+    }
+  });
+  for (int64_t blk = 0; blk < n_blocks; ++blk) count[blk + 1] += count[blk];
+  const int64_t E = count[n_blocks];
+  at::Tensor idx = at::empty({E}, occs.options().dtype(at::kLong));
+  at::Tensor x = at::empty({E, 3}, occs.options());
+  int64_t* ip = idx.data_ptr<int64_t>();
+  float* xp = x.data_ptr<float>();
+  const float ext[3] = {ab[3] - ab[0], ab[4] - ab[1], ab[5] - ab[2]};
+  const float rf = static_cast<float>(r);
+  at::parallel_for(0, n_blocks, 1, [&](int64_t b0, int64_t b1) {
+    for (int64_t blk = b0; blk < b1; ++blk) {
+      int64_t m = count[blk];
+      for (int64_t c = blk * kCellBlock, e = std::min(n, c + kCellBlock); c < e; ++c) {
+        if (!(op[c] >= 0.0f) || !(op[c] <= thr) || !visited(c)) continue;
+        ip[m] = c;
+        const int64_t ijk[3] = {c / (r * r), (c / r) % r, c % r};
+        for (int k = 0; k < 3; ++k) {
+          const float jitter = static_cast<float>(cell_hash(c, sd, 2 + k) >> 8) * 0x1p-24f;
+          // aabb0 + (ijk + jitter) / r * ext, rounded step by step as torch does
+          const float u = opaque(opaque(static_cast<float>(ijk[k]) + jitter) / rf);
+          xp[m * 3 + k] = ab[k] + opaque(u * ext[k]);
+        }
+        ++m;
+      }
+    }
+  });
+  return {idx, x};
+}
+
+// occs[idx] = max(occs[idx], sigma); returns occs > min(mean of the seen cells, threshold)
+// for seen cells (occs >= 0), the mean summed in double over fixed blocks in order.
+at::Tensor occupancy_finish(at::Tensor occs, const at::Tensor& idx, const at::Tensor& sigma, double threshold) {
+  TORCH_CHECK(occs.device().is_cpu() && occs.is_contiguous() && occs.scalar_type() == at::kFloat, "occs must be contiguous float32");
+  TORCH_CHECK(idx.is_contiguous() && idx.scalar_type() == at::kLong, "idx must be int64");
+  TORCH_CHECK(sigma.is_contiguous() && sigma.scalar_type() == at::kFloat && sigma.numel() == idx.numel(), "sigma must be float32 like idx");
+  const int64_t n = occs.numel(), E = idx.numel();
+  float* op = occs.data_ptr<float>();
+  const int64_t* ip = idx.data_ptr<int64_t>();
+  const float* sp = sigma.data_ptr<float>();
+  for (int64_t m = 0; m < E; ++m) TORCH_CHECK(ip[m] >= 0 && ip[m] < n, "cell index out of range");
+  at::parallel_for(0, E, 4096, [&](int64_t b, int64_t e) {
+    for (int64_t m = b; m < e; ++m) op[ip[m]] = std::max(op[ip[m]], sp[m]);  // idx is duplicate-free
+  });
+  const int64_t n_blocks = (n + kCellBlock - 1) / kCellBlock;
+  std::vector<double> sums(n_blocks, 0.0);
+  std::vector<int64_t> counts(n_blocks, 0);
+  at::parallel_for(0, n_blocks, 1, [&](int64_t b0, int64_t b1) {
+    for (int64_t blk = b0; blk < b1; ++blk) {
+      double s = 0.0;
+      int64_t k = 0;
+      for (int64_t c = blk * kCellBlock, e = std::min(n, c + kCellBlock); c < e; ++c)
+        if (op[c] >= 0.0f) {
+          s += op[c];
+          ++k;
+        }
+      sums[blk] = s;
+      counts[blk] = k;
+    }
+  });
+  double total = 0.0;
+  int64_t seen = 0;
+  for (int64_t blk = 0; blk < n_blocks; ++blk) {
+    total += sums[blk];
+    seen += counts[blk];
+  }
+  const float level = static_cast<float>(std::min(seen > 0 ? total / static_cast<double>(seen) : 0.0, threshold));
+  at::Tensor binary = at::empty({n}, occs.options().dtype(at::kBool));
+  bool* bp = binary.data_ptr<bool>();
+  at::parallel_for(0, n, 1 << 14, [&](int64_t b, int64_t e) {
+    for (int64_t c = b; c < e; ++c) bp[c] = op[c] >= 0.0f && op[c] > level;
+  });
+  return binary;
+}
+
 // ------------------------------------------------------------ packed compositing
 // Mirrors rendering.render_weights_packed + accumulate_packed (tested against them).
 // Per ray (samples in order): tau_i = sigma_i delta_i, T_i = exp(-sum_{j<i} tau_j) (the sum
@@ -1165,6 +1308,8 @@ TORCH_LIBRARY(mvgnerf_nerf, m) {
   m.def("march(Tensor origins, Tensor dirs, Tensor t, Tensor near, Tensor far, Tensor dnorm, Tensor binary, Tensor mask, Tensor aabb, float eps, int width, Tensor table, Tensor res, int T, Tensor[] dens_w, Tensor[] dens_b, bool save) -> Tensor[]");
   m.def("composite_forward(Tensor sigma, Tensor rgb, Tensor delta, Tensor t, Tensor ray, int R) -> Tensor[]");
   m.def("composite_backward(Tensor g_C, Tensor g_D, Tensor g_A, Tensor g_w, Tensor sigma, Tensor rgb, Tensor delta, Tensor t, Tensor ray, Tensor w, Tensor T, int R) -> Tensor[]");
+  m.def("occupancy_select(Tensor(a!) occs, Tensor binary, Tensor aabb, int p_uniform, int p_occupied, int seed, float decay, float threshold) -> Tensor[]");
+  m.def("occupancy_finish(Tensor(a!) occs, Tensor idx, Tensor sigma, float threshold) -> Tensor");
   m.def("head_forward(Tensor h, Tensor sh, Tensor ray, Tensor w_last, Tensor b_last, Tensor[] col_w, Tensor[] col_b) -> Tensor[]");
 }
 
@@ -1175,6 +1320,8 @@ TORCH_LIBRARY_IMPL(mvgnerf_nerf, CPU, m) {
   m.impl("occupancy_mask", &occupancy_mask);
   m.impl("march", &march);
   m.impl("head_forward", &head_forward);
+  m.impl("occupancy_select", &occupancy_select);
+  m.impl("occupancy_finish", &occupancy_finish);
   m.impl("composite_forward", &composite_forward);
   m.impl("composite_backward", &composite_backward);
 }
