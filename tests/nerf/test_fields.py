@@ -112,6 +112,34 @@ def test_fused_density_only_path_matches_torch():
 
 
 @needs_kernel
+def test_fused_central_differences_match_the_generic_function():
+    """FastField.density_gradient_fd (six points made in C++, one fused call) against
+    rendering.density_gradient_fd on the field's density: gradient, mean density and
+    every parameter gradient of a loss on both, with points near the box's faces
+    (offsets leaving the box have zero density); and without gradients."""
+    from mvgnerf.nerf.rendering import density_gradient_fd
+
+    f = _small_field()
+    x, _ = _points(400)
+    x = x.clamp(-1.52, 1.52)  # some within h of a face, some just outside
+    h = 0.03
+    g = torch.Generator().manual_seed(9)
+    wg, wm = torch.randn(len(x), 3, generator=g), torch.randn(len(x), generator=g)
+    out = {}
+    for fused in (True, False):
+        f.zero_grad()
+        grad, mean = f.density_gradient_fd(x, h) if fused else density_gradient_fd(f.density, x, h, return_density=True)
+        ((grad * wg).sum() + (mean * wm).sum()).backward()
+        out[fused] = (grad.detach(), mean.detach(), *[p.grad.clone() for p in (f.table, *f.density_mlp.parameters())])
+    for a, b in zip(out[True], out[False]):
+        assert (a - b).abs().max() <= 1e-4 * b.abs().max().clamp_min(1e-6)
+    assert out[True][0].abs().max() > 0 and (out[True][1] == 0).any()  # some points fully outside
+    with torch.no_grad():
+        grad, mean = f.density_gradient_fd(x, h)
+    assert torch.allclose(grad, out[True][0], rtol=1e-5, atol=1e-6) and torch.allclose(mean, out[True][1], rtol=1e-5, atol=1e-6)
+
+
+@needs_kernel
 @pytest.mark.parametrize("color_layers", [1, 2])
 def test_fused_inference_paths_match_torch(color_layers):
     """Under no_grad the kernel saves nothing and computes only what is returned (density

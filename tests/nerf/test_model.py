@@ -205,6 +205,7 @@ def test_normals_leave_out_saturated_points_and_keep_their_gradient_bounded():
                           samples=16, normal_min_log_gradient=threshold)
         model = RadianceModel(cfg)
         model.field.density = density
+        model.field.use_kernel = False  # the generic central differences, through density
         a.grad = None
         weights = torch.ones(2, 1, requires_grad=True)
         normal = model._normals(model.field, o, d, torch.arange(2), t.reshape(-1), weights.reshape(-1), 2, None, None)
@@ -230,6 +231,7 @@ def test_normals_use_each_rays_heaviest_samples_above_the_minimum():
         return torch.exp(2.0 * x[:, 0])
 
     model.field.density = density
+    model.field.use_kernel = False  # the generic central differences, through density
     g = torch.Generator().manual_seed(7)
     lengths = [5, 0, 2, 9, 4]
     ray = torch.cat([torch.full((n,), r, dtype=torch.long) for r, n in enumerate(lengths)])

@@ -26,6 +26,8 @@ from mvgnerf.nerf.rendering import (
     sample_intervals,
     sample_pdf,
     stratified_samples,
+    stratified_samples_drawn,
+    top_weights_packed,
 )
 
 
@@ -99,6 +101,59 @@ def test_packed_weights_and_sums_match_a_per_ray_loop():
         assert torch.allclose(opacity[r], w_ref.sum(), atol=1e-6)
         start += n
     assert trans[ray == 4][0] == 1.0  # rays after the opaque one start at full transmittance
+
+
+def test_drawn_stratified_samples_kernel_matches_torch_and_stays_in_its_bins(monkeypatch):
+    """The C++ op against stratified_samples with the torch draws, bit for bit; one
+    sample per bin, uniform within it, and a new seed moves every sample."""
+    from mvgnerf.nerf import _ext
+
+    g = torch.Generator().manual_seed(2)
+    near = torch.rand(300, generator=g) * 2
+    far = near + torch.rand(300, generator=g) * 5
+    near[7] = far[7]  # an empty interval
+    S = 64
+    t = stratified_samples_drawn(near, far, S, seed=99)
+    if _ext.load_kernel() is not None:
+        monkeypatch.setattr(_ext, "load_kernel", lambda: None)
+        assert torch.equal(t, stratified_samples_drawn(near, far, S, seed=99))
+        monkeypatch.undo()
+    width = ((far - near) / S)[:, None]
+    u = (t - near[:, None] - torch.arange(S) * width) / width.clamp_min(1e-12)
+    ok = far > near
+    assert torch.all(u[ok] > -1e-4) and torch.all(u[ok] < 1 + 1e-4)
+    assert abs(u[ok].mean().item() - 0.5) < 0.01 and abs(u[ok].var().item() - 1 / 12) < 0.005
+    assert torch.all(t[7] == near[7])
+    other = stratified_samples_drawn(near, far, S, seed=100)
+    assert (other[ok] != t[ok]).float().mean() > 0.99
+
+
+def test_top_weights_packed_matches_a_per_ray_loop(monkeypatch):
+    """Each ray's k heaviest samples above the minimum, heaviest first, on the rays in
+    use: the kernel and the sort against a loop over the rays."""
+    from mvgnerf.nerf import _ext
+
+    g = torch.Generator().manual_seed(11)
+    lengths = torch.randint(0, 25, (300,), generator=g)
+    lengths[:3] = torch.tensor([0, 1, 40])
+    R = len(lengths)
+    ray = torch.repeat_interleave(torch.arange(R), lengths)
+    w = torch.rand(len(ray), generator=g) ** 3
+    w[5] = 0.01  # exactly the minimum: left out
+    use = torch.rand(R, generator=g) < 0.8
+    for k, u in ((8, use), (3, None)):
+        ref = []
+        for r in range(R):
+            if u is not None and not u[r]:
+                continue
+            members = [i for i in torch.nonzero(ray == r).flatten().tolist() if w[i] > 0.01]
+            ref += sorted(members, key=lambda i: -w[i].item())[:k]
+        got = [top_weights_packed(w, ray, R, k, 0.01, u).tolist()]
+        if _ext.load_kernel() is not None:
+            monkeypatch.setattr(_ext, "load_kernel", lambda: None)
+            got.append(top_weights_packed(w, ray, R, k, 0.01, u).tolist())
+            monkeypatch.undo()
+        assert len(ref) > 500 and all(x == ref for x in got)
 
 
 def test_fused_packed_compositing_matches_the_torch_functions_and_their_gradients():

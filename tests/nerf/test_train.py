@@ -114,6 +114,40 @@ def test_nan_loss_stops_with_a_message_and_a_checkpoint(scene_copy, monkeypatch)
     assert all(torch.isfinite(v).all() for v in state["model"].values() if v.is_floating_point())
 
 
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), "overflow"])
+def test_non_finite_gradient_stops_with_a_checkpoint(scene_copy, monkeypatch, bad):
+    """A NaN or inf in one element of one gradient (the loss still finite) stops the run
+    before the optimiser step; finite gradients whose sum overflows do not."""
+    real = train_mod.make_optimizer
+    calls = {"n": 0}
+
+    def hooked(model, *args, **kwargs):
+        def hook(g):
+            calls["n"] += 1
+            if calls["n"] != 3:
+                return g
+            g = g.clone()
+            if bad == "overflow":
+                g[:2] = 3e38  # finite, but their sum is inf
+            else:
+                g.view(-1)[7] = bad
+            return g
+
+        model.field.table.register_hook(hook)
+        return real(model, *args, **kwargs)
+
+    monkeypatch.setattr(train_mod, "make_optimizer", hooked)
+    if bad == "overflow":
+        assert run_train(tiny(scene_copy, steps=4, checkpoint_every=0)) == 0
+        assert calls["n"] >= 4
+        return
+    with pytest.raises(MvgnerfError, match="diverged at step 2: a gradient is not finite"):
+        run_train(tiny(scene_copy, steps=6, checkpoint_every=0))
+    state = read_checkpoint(scene_copy / "nerf" / "mvg-nerf-fast" / CHECKPOINT_NAME)
+    assert state["step"] == 2
+    assert all(torch.isfinite(v).all() for v in state["model"].values() if v.is_floating_point())
+
+
 def test_ctrl_c_saves_a_checkpoint(scene_copy, monkeypatch):
     real = train_mod._Run.train_step
     calls = {"n": 0}

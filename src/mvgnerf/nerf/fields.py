@@ -27,26 +27,11 @@ import torch
 from torch import nn
 
 from mvgnerf.nerf import _ext
+from mvgnerf.nerf.draws import hash32, new_seed, uniform
+from mvgnerf.nerf.rendering import density_gradient_fd
 
 HASH_PRIMES = (1, 2654435761, 805459861)
 MAX_LOG_SIGMA = 15.0
-_M32 = 0xFFFFFFFF
-
-
-def _mul32(h: torch.Tensor, k: int) -> torch.Tensor:
-    """``h * k mod 2^32`` for ``h < 2^32`` in int64 without overflow (16-bit halves of k)."""
-    return (h * (k & 0xFFFF) + (((h * (k >> 16)) & 0xFFFF) << 16)) & _M32
-
-
-def cell_hash(cells: torch.Tensor, seed: int, k: int) -> torch.Tensor:
-    """The ``k``-th 32-bit draw of each cell (int64 in ``[0, 2^32)``): murmur3's
-    finaliser of ``(5 cell + k) xor seed``, as the kernel computes it."""
-    h = ((cells * 5 + k) & _M32) ^ (seed & _M32)
-    h = h ^ (h >> 16)
-    h = _mul32(h, 0x85EBCA6B)
-    h = h ^ (h >> 13)
-    h = _mul32(h, 0xC2B2AE35)
-    return h ^ (h >> 16)
 
 
 # ------------------------------------------------------------------- encodings
@@ -369,6 +354,25 @@ class FastField(Field):
                                        self.table, *params)
         return sigma * inside, rgb
 
+    def density_gradient_fd(self, x: torch.Tensor, h: float) -> tuple[torch.Tensor, torch.Tensor]:
+        """:func:`~mvgnerf.nerf.rendering.density_gradient_fd` with ``return_density``
+        (``∇σ [P, 3]`` by central differences, the mean of the six densities ``[P]``):
+        on the CPU the six points of each ``x`` are made in C++ and evaluated in one
+        fused call, point-major; else the generic function."""
+        if x.shape[0] == 0 or not self.kernel_active(x):
+            return density_gradient_fd(self.density, x, h, return_density=True)
+        x01, inside = _ext.load_kernel().fd_points(x.contiguous(), float(h), self.aabb.contiguous())
+        dens = self._linears(self.density_mlp)
+        params = [p for m in dens for p in (m.weight, m.bias)]
+        if torch.is_grad_enabled():
+            sigma, _ = _FusedField.apply(x01, torch.empty(0), self.res, self.table_size, len(dens), 0, False, None,
+                                         self.table, *params)
+        else:
+            sigma = _ext.load_kernel().field_forward(x01, torch.empty(0), self.table, self.res, self.table_size,
+                                                     params[0::2], params[1::2], [], [], False, False)[0]
+        sig = (sigma * inside).view(-1, 6)  # [P, 6]: +x, +y, +z, -x, -y, -z
+        return (sig[:, :3] - sig[:, 3:]) / (2.0 * h), sig.mean(dim=1)
+
     def density(self, x: torch.Tensor) -> torch.Tensor:
         if x.shape[0] == 0:
             return x.new_zeros(0)
@@ -490,10 +494,10 @@ class OccupancyGrid(nn.Module):
         new density (the level is ``min(mean, threshold)``), and is evaluated once its
         value falls below; mid-training that skips most occupied cells (the unseen
         insides of things). Then a cell is occupied when its value exceeds
-        ``min(mean over seen cells, threshold)``. The draws are hashes of (seed, cell), so
-        the C++ kernel (CPU) and the torch path pick the same cells."""
+        ``min(mean over seen cells, threshold)``. The draws are :mod:`~mvgnerf.nerf.draws`
+        of the cell index, so the C++ kernel (CPU) and the torch path pick the same cells."""
         p_uniform, p_occupied = self.visit_thresholds(fraction, warmup)
-        seed = int(torch.randint(0, 1 << 31, (1,), device=self.occs.device, generator=generator))
+        seed = new_seed(generator, self.occs.device)
         ops = _ext.load_kernel() if self.occs.device.type == "cpu" and self.occs.dtype == torch.float32 else None
         if ops is not None:
             idx, x = ops.occupancy_select(self.occs, self.binary, self.aabb.contiguous(), p_uniform, p_occupied, seed,
@@ -511,12 +515,12 @@ class OccupancyGrid(nn.Module):
         in place; returns those at or below ``threshold`` (``idx [E]``, ascending) and a
         random point in each ``[E, 3]``."""
         cells = torch.arange(self.resolution**3, device=self.occs.device)
-        visit = (cell_hash(cells, seed, 0) >> 8 < p_uniform) | (self.binary & (cell_hash(cells, seed, 1) >> 8 < p_occupied))
+        visit = (hash32(cells, seed, 0) >> 8 < p_uniform) | (self.binary & (hash32(cells, seed, 1) >> 8 < p_occupied))
         idx = torch.nonzero(visit & (self.occs >= 0)).flatten()
         decayed = self.occs[idx] * decay
         self.occs[idx] = decayed
         idx = idx[decayed <= threshold]
-        jitter = torch.stack([cell_hash(idx, seed, k) >> 8 for k in (2, 3, 4)], dim=-1).to(self.occs.dtype) * 2.0**-24
+        jitter = torch.stack([uniform(idx, seed, k, self.occs.dtype) for k in (2, 3, 4)], dim=-1)
         return idx, self.cell_centers(idx, jitter)
 
     def _finish_torch(self, idx: torch.Tensor, new: torch.Tensor, threshold: float) -> torch.Tensor:

@@ -35,6 +35,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from mvgnerf.nerf.draws import new_seed
 from mvgnerf.nerf.fields import Background, FastField, OccupancyGrid, VanillaField
 from mvgnerf.nerf.rendering import (
     composite_packed,
@@ -44,7 +45,6 @@ from mvgnerf.nerf.rendering import (
     density_gradient_fd,
     flat_density,
     normals_from_gradient,
-    packed_ray_starts,
     ray_aabb,
     render_depth,
     render_weights,
@@ -52,6 +52,8 @@ from mvgnerf.nerf.rendering import (
     sample_intervals,
     sample_pdf,
     stratified_samples,
+    stratified_samples_drawn,
+    top_weights_packed,
 )
 
 
@@ -213,22 +215,15 @@ class RadianceModel(nn.Module):
         and its loss gradient grew without bound and made long runs diverge
         (benchmarks/RESULTS.md, "NeRF time to quality")."""
         cfg = self.cfg
-        w_det = weights.detach()
-        cand = w_det > cfg.normal_weight_min
-        if normal_rays is not None:
-            cand &= normal_rays[ray]
-        idx = torch.nonzero(cand).flatten()
+        idx = top_weights_packed(weights.detach(), ray, num_rays, cfg.normal_samples, cfg.normal_weight_min,
+                                 normal_rays)
         r = ray[idx]
-        # the heaviest first within each ray: sort by (ray, -w), w in (0, 1]
-        order = torch.argsort(r.double() * 2.0 - w_det[idx].double())
-        idx, r = idx[order], r[order]
-        rank = torch.arange(len(r), device=t.device) - packed_ray_starts(r, num_rays)
-        keep = rank < cfg.normal_samples
-        idx, r = idx[keep], r[keep]
         pts = o[r] + t[idx, None] * d[r]
         if cfg.normals == "autograd":
             grad, dens = density_gradient_autograd(field.density, pts, create_graph=torch.is_grad_enabled(),
                                                    return_density=True)
+        elif isinstance(field, FastField):
+            grad, dens = field.density_gradient_fd(pts, cfg.normal_step)
         else:
             grad, dens = density_gradient_fd(field.density, pts, cfg.normal_step, return_density=True)
         ok = ~flat_density(grad, dens, cfg.normal_min_log_gradient)
@@ -275,7 +270,8 @@ class RadianceModel(nn.Module):
             t, _ = torch.sort(torch.cat([t_c, t_f], dim=-1), dim=-1)
             field = self.field
         else:
-            t = stratified_samples(near, far, cfg.samples, jitter(cfg.samples))  # [R, S]
+            t = (stratified_samples_drawn(near, far, cfg.samples, new_seed(generator, o.device)) if train
+                 else stratified_samples(near, far, cfg.samples))  # [R, S]
             mask = None  # the march tests the occupancy grid itself
             if train and prior_depth is not None and cfg.guided_samples > 0:
                 conf = prior_conf if prior_conf is not None else torch.ones_like(prior_depth)

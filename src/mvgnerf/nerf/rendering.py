@@ -35,6 +35,7 @@ from collections.abc import Callable
 import torch
 
 from mvgnerf.nerf import _ext
+from mvgnerf.nerf.draws import uniform
 
 DensityFn = Callable[[torch.Tensor], torch.Tensor]  # x [N, 3] -> sigma [N]
 
@@ -77,6 +78,23 @@ def stratified_samples(
     return near[:, None] + (k + u) * ((far - near) / num)[:, None]  # [R, S]
 
 
+def stratified_samples_drawn(
+    near: torch.Tensor,  # [R]
+    far: torch.Tensor,  # [R]
+    num: int,
+    seed: int,
+) -> torch.Tensor:
+    """:func:`stratified_samples` with ``u[r, k]`` the uniform of counter ``r num + k``
+    under ``seed`` (:mod:`~mvgnerf.nerf.draws`): ``t [R, num]``. The C++ kernel on the
+    CPU (no ``[R, num]`` random tensor: 4x faster than torch's generator), else torch."""
+    ops = _ext.load_kernel() if near.device.type == "cpu" and near.dtype == torch.float32 else None
+    if ops is not None:
+        return ops.stratified(near.contiguous(), far.contiguous(), num, seed)
+    R = near.shape[0]
+    u = uniform(torch.arange(R * num, device=near.device), seed, 0, near.dtype).view(R, num)
+    return stratified_samples(near, far, num, u)
+
+
 def sample_intervals(
     t: torch.Tensor,  # [R, S] sorted
     near: torch.Tensor,  # [R]
@@ -114,6 +132,34 @@ def packed_ray_starts(ray_indices: torch.Tensor, num_rays: int) -> torch.Tensor:
     non-decreasing)."""
     counts = torch.bincount(ray_indices, minlength=num_rays)  # [R]
     return (torch.cumsum(counts, dim=0) - counts)[ray_indices]
+
+
+def top_weights_packed(
+    weights: torch.Tensor,  # [N] packed, by ray
+    ray_indices: torch.Tensor,  # [N] non-decreasing
+    num_rays: int,
+    k: int,
+    w_min: float,
+    use: torch.Tensor | None = None,  # [R] bool: rays to select on (None: all)
+) -> torch.Tensor:
+    """Indices ``[M]`` of each ray's ``k`` largest weights above ``w_min`` (on the rays
+    with ``use``), by ray, heaviest first: the points whose normals enter ``N̂``. The C++
+    kernel on the CPU (ties: the earlier sample), else a sort by ``(ray, -w)``."""
+    ops = _ext.load_kernel() if weights.device.type == "cpu" and weights.dtype == torch.float32 else None
+    if ops is not None:
+        no_use = torch.empty(0, dtype=torch.bool)
+        return ops.top_weights(weights.contiguous(), ray_indices.contiguous(), num_rays,
+                               no_use if use is None else use.contiguous(), float(w_min), int(k))
+    cand = weights > w_min
+    if use is not None:
+        cand &= use[ray_indices]
+    idx = torch.nonzero(cand).flatten()
+    r = ray_indices[idx]
+    # sort by (ray, -w): w in (0, 1], so r * 2 - w orders both (float64 keeps the rays apart)
+    order = torch.argsort(r.double() * 2.0 - weights[idx].double())
+    idx, r = idx[order], r[order]
+    rank = torch.arange(len(r), device=weights.device) - packed_ray_starts(r, num_rays)
+    return idx[rank < k]
 
 
 def exclusive_sum_packed(values: torch.Tensor, ray_indices: torch.Tensor, num_rays: int) -> torch.Tensor:

@@ -322,8 +322,11 @@ class _Run:
         self.optimizer.zero_grad(set_to_none=True)
         total.backward()
         grads = [p.grad for p in model.parameters() if p.grad is not None]
-        if grads and not torch.isfinite(torch.stack([g.abs().max() for g in grads])).all():
-            self._non_finite("a gradient is not finite")
+        # a NaN or inf anywhere makes the sum non-finite (one pass, no temporaries); an
+        # overflowing sum of finite values is told apart by the exact test
+        if grads and not torch.isfinite(torch.stack([g.sum() for g in grads]).sum()):
+            if not all(torch.isfinite(g).all() for g in grads):
+                self._non_finite("a gradient is not finite")
         self.optimizer.step()
         n_samples = int(out["num_samples"])
         if model.cfg.field == "fast":

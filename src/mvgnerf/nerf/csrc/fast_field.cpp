@@ -25,6 +25,7 @@
 #include <cstdlib>
 #include <cmath>
 #include <cstdint>
+#include <memory>
 #include <vector>
 
 #if defined(__AVX2__) && defined(__FMA__)
@@ -890,6 +891,15 @@ std::vector<at::Tensor> march(const at::Tensor& origins, const at::Tensor& dirs,
                               int64_t width, const at::Tensor& table, const at::Tensor& res, int64_t T,
                               const c10::List<at::Tensor>& dens_w, const c10::List<at::Tensor>& dens_b, bool save) {
   check_rays(origins, dirs, t, aabb);
+  const bool prof = std::getenv("MVGNERF_PROFILE") != nullptr;
+  double ms[6] = {0, 0, 0, 0, 0, 0};  // alloc, collect, points, density, accumulate, keep
+  auto clock = std::chrono::steady_clock::now();
+  auto tick = [&](int k) {
+    if (!prof) return;
+    const auto now = std::chrono::steady_clock::now();
+    ms[k] += std::chrono::duration<double, std::milli>(now - clock).count();
+    clock = now;
+  };
   const int64_t R = t.size(0), S = t.size(1);
   for (const at::Tensor* a : {&near, &far, &dnorm})
     TORCH_CHECK(a->is_contiguous() && a->scalar_type() == at::kFloat && a->numel() == R, "near, far, dnorm must be float32 [R]");
@@ -920,11 +930,13 @@ std::vector<at::Tensor> march(const at::Tensor& origins, const at::Tensor& dirs,
     b = std::min(std::max(b, lo), hi);
     return (b - a) * nrm[ray];
   };
-  std::vector<float> sigma(static_cast<size_t>(R * S), 0.0f), dl(static_cast<size_t>(R * S), 0.0f), optical(R, 0.0f);
+  // per candidate; sigma, dl and the locations are only read where evaluated (uninitialised)
+  std::unique_ptr<float[]> sigma(new float[R * S]), dl(new float[R * S]);
+  std::vector<float> optical(R, 0.0f);
   std::vector<uint8_t> evaluated(static_cast<size_t>(R * S), 0), active(R, 1);
   std::vector<int64_t> next(R, 0), count(R), offset(R + 1);
   // where each evaluated sample's point and activations are: (round, row)
-  std::vector<int32_t> loc_round(static_cast<size_t>(R * S)), loc_row(static_cast<size_t>(R * S));
+  std::unique_ptr<int32_t[]> loc_round(new int32_t[R * S]), loc_row(new int32_t[R * S]);
   std::vector<at::Tensor> round_x01, round_inside;
   std::vector<std::vector<at::Tensor>> round_acts;
   std::vector<int64_t> buf, where;
@@ -932,6 +944,7 @@ std::vector<at::Tensor> march(const at::Tensor& origins, const at::Tensor& dirs,
   const c10::List<at::Tensor> none;
   const float log_eps = eps > 0 ? -std::log(static_cast<float>(eps)) : INFINITY;
   const int64_t w = std::min(width, S);
+  tick(0);
   for (;;) {
     // this round's occupied samples of each active ray, in order (per ray, in parallel)
     buf.resize(static_cast<size_t>(R * w));
@@ -960,6 +973,7 @@ std::vector<at::Tensor> march(const at::Tensor& origins, const at::Tensor& dirs,
     offset[0] = 0;
     for (int64_t ray = 0; ray < R; ++ray) offset[ray + 1] = offset[ray] + count[ray];
     const int64_t M = offset[R];
+    tick(1);
     if (M == 0) break;
     where.resize(M);
     const int32_t round = static_cast<int32_t>(round_x01.size());
@@ -985,7 +999,9 @@ std::vector<at::Tensor> march(const at::Tensor& origins, const at::Tensor& dirs,
           dl[k] = delta(ray, k - ray * S);
         }
     });
+    tick(2);
     std::vector<at::Tensor> fwd = field_forward(x01, no_sh, table, res, T, dens_w, dens_b, none, none, false, save);
+    tick(3);
     const float* sp = fwd[0].data_ptr<float>();
     at::parallel_for(0, R, 64, [&](int64_t b, int64_t e) {
       for (int64_t ray = b; ray < e; ++ray) {
@@ -998,6 +1014,7 @@ std::vector<at::Tensor> march(const at::Tensor& origins, const at::Tensor& dirs,
         if (active[ray] && !(optical[ray] < log_eps)) active[ray] = 0;
       }
     });
+    tick(4);
     round_x01.push_back(x01);
     round_inside.push_back(inside_t);
     round_acts.emplace_back(fwd.begin() + 2, fwd.end());
@@ -1007,9 +1024,10 @@ std::vector<at::Tensor> march(const at::Tensor& origins, const at::Tensor& dirs,
     for (int64_t ray = b; ray < e; ++ray) {
       float acc = 0.0f;  // sum_{j<i} sigma_j delta_j; exp(-acc) > eps in log space
       int64_t c = 0;
-      for (int64_t i = 0; i < S; ++i) {
+      for (int64_t i = 0; i < next[ray]; ++i) {  // the evaluated samples all lie before next
         const int64_t k = ray * S + i;
-        const bool kept = evaluated[k] && acc < log_eps;
+        if (!evaluated[k]) continue;
+        const bool kept = acc < log_eps;
         evaluated[k] = kept;
         c += kept;
         acc += sigma[k] * dl[k];
@@ -1035,7 +1053,7 @@ std::vector<at::Tensor> march(const at::Tensor& origins, const at::Tensor& dirs,
   at::parallel_for(0, R, 16, [&](int64_t b, int64_t e) {
     for (int64_t ray = b; ray < e; ++ray) {
       int64_t n = offset[ray];
-      for (int64_t i = 0; i < S; ++i) {
+      for (int64_t i = 0; i < next[ray]; ++i) {
         const int64_t k = ray * S + i;
         if (!evaluated[k]) continue;
         const int32_t rd = loc_round[k];
@@ -1053,18 +1071,53 @@ std::vector<at::Tensor> march(const at::Tensor& origins, const at::Tensor& dirs,
       }
     }
   });
+  tick(5);
+  if (prof)
+    std::fprintf(stderr, "march: alloc %.1f collect %.1f points %.1f density %.1f accumulate %.1f keep %.1f ms\n", ms[0], ms[1],
+                 ms[2], ms[3], ms[4], ms[5]);
   std::vector<at::Tensor> result{idx, dk, x01, inside};
   for (auto& a : acts) result.push_back(a);
   return result;
 }
 
+// ------------------------------------------------------------ central differences
+// The six points x +- h e_k of each x [P, 3], point-major (row 6 p + j; j = 0..2: +h e_j,
+// 3..5: -h e_j), as FastField._x01 maps them: [x01 [6P, 3] clamped to [0, 1], inside
+// [6P] bool (in the box)]. Mirrors rendering.density_gradient_fd's points.
+std::vector<at::Tensor> fd_points(const at::Tensor& x, double h, const at::Tensor& aabb) {
+  TORCH_CHECK(x.device().is_cpu() && x.is_contiguous() && x.scalar_type() == at::kFloat && x.dim() == 2 && x.size(1) == 3, "x must be contiguous float32 [P, 3]");
+  TORCH_CHECK(aabb.is_contiguous() && aabb.scalar_type() == at::kFloat && aabb.numel() == 6, "aabb must be float32 [2, 3]");
+  const int64_t P = x.size(0);
+  at::Tensor x01 = at::empty({6 * P, 3}, x.options());
+  at::Tensor inside = at::empty({6 * P}, x.options().dtype(at::kBool));
+  const float* xp = x.data_ptr<float>();
+  const float* ab = aabb.data_ptr<float>();
+  float* op = x01.data_ptr<float>();
+  bool* ip = inside.data_ptr<bool>();
+  const float hf = static_cast<float>(h);
+  const float ext[3] = {ab[3] - ab[0], ab[4] - ab[1], ab[5] - ab[2]};
+  at::parallel_for(0, P, 1024, [&](int64_t b, int64_t e) {
+    for (int64_t p = b; p < e; ++p)
+      for (int j = 0; j < 6; ++j) {
+        bool in = true;
+        for (int c = 0; c < 3; ++c) {
+          const float v = xp[p * 3 + c] + (c == j % 3 ? (j < 3 ? hf : -hf) : 0.0f);
+          in &= (v >= ab[c]) & (v <= ab[3 + c]);
+          op[(p * 6 + j) * 3 + c] = std::clamp((v - ab[c]) / ext[c], 0.0f, 1.0f);
+        }
+        ip[p * 6 + j] = in;
+      }
+  });
+  return {x01, inside};
+}
+
 // ------------------------------------------------------------ occupancy-grid update
 // Mirror OccupancyGrid._select_torch and _finish_torch (tested against them).
 
-// murmur3's 32-bit finaliser of (cell * 5 + k) ^ seed: the k-th uniform draw of a cell,
-// the same for any thread count and in the torch reference (see cell_hash in fields.py).
-inline uint32_t cell_hash(int64_t cell, uint32_t seed, int k) {
-  uint32_t h = static_cast<uint32_t>(cell * 5 + k) ^ seed;
+// Draw k of a counter (a cell, a sample): murmur3's 32-bit finaliser of (5 c + k) ^ seed,
+// the same for any thread count and in torch (mvgnerf/nerf/draws.py).
+inline uint32_t draw32(int64_t counter, uint32_t seed, int k) {
+  uint32_t h = static_cast<uint32_t>(counter * 5 + k) ^ seed;
   h ^= h >> 16;
   h *= 0x85ebca6bu;
   h ^= h >> 13;
@@ -1084,6 +1137,30 @@ inline float opaque(float v) {
   v = w;
 #endif
   return v;
+}
+
+// t [R, S]: rendering.stratified_samples(near, far, S, u) with u[ray, i] the draw 0 of
+// counter ray * S + i, rounded as torch does: near + (i + u) * ((far - near) / S).
+at::Tensor stratified(const at::Tensor& near, const at::Tensor& far, int64_t S, int64_t seed) {
+  for (const at::Tensor* a : {&near, &far})
+    TORCH_CHECK(a->device().is_cpu() && a->is_contiguous() && a->scalar_type() == at::kFloat && a->dim() == 1, "near, far must be float32 [R]");
+  TORCH_CHECK(far.numel() == near.numel() && S > 0, "near and far must match, S > 0");
+  const int64_t R = near.numel();
+  at::Tensor t = at::empty({R, S}, near.options());
+  const float *np = near.data_ptr<float>(), *fp = far.data_ptr<float>();
+  float* tp = t.data_ptr<float>();
+  const uint32_t sd = static_cast<uint32_t>(seed);
+  const float sf = static_cast<float>(S);
+  at::parallel_for(0, R, 64, [&](int64_t b, int64_t e) {
+    for (int64_t ray = b; ray < e; ++ray) {
+      const float step = (fp[ray] - np[ray]) / sf;
+      for (int64_t i = 0; i < S; ++i) {
+        const float u = static_cast<float>(draw32(ray * S + i, sd, 0) >> 8) * 0x1p-24f;
+        tp[ray * S + i] = np[ray] + opaque(opaque(static_cast<float>(i) + u) * step);
+      }
+    }
+  });
+  return t;
 }
 
 constexpr int64_t kCellBlock = 4096;
@@ -1107,8 +1184,8 @@ std::vector<at::Tensor> occupancy_select(at::Tensor occs, const at::Tensor& bina
   const uint32_t sd = static_cast<uint32_t>(seed);
   const float dec = static_cast<float>(decay), thr = static_cast<float>(threshold);
   auto visited = [&](int64_t c) {
-    return static_cast<int64_t>(cell_hash(c, sd, 0) >> 8) < p_uniform ||
-           (bp[c] && static_cast<int64_t>(cell_hash(c, sd, 1) >> 8) < p_occupied);
+    return static_cast<int64_t>(draw32(c, sd, 0) >> 8) < p_uniform ||
+           (bp[c] && static_cast<int64_t>(draw32(c, sd, 1) >> 8) < p_occupied);
   };
   const int64_t n_blocks = (n + kCellBlock - 1) / kCellBlock;
   std::vector<int64_t> count(n_blocks + 1, 0);
@@ -1139,7 +1216,7 @@ std::vector<at::Tensor> occupancy_select(at::Tensor occs, const at::Tensor& bina
         ip[m] = c;
         const int64_t ijk[3] = {c / (r * r), (c / r) % r, c % r};
         for (int k = 0; k < 3; ++k) {
-          const float jitter = static_cast<float>(cell_hash(c, sd, 2 + k) >> 8) * 0x1p-24f;
+          const float jitter = static_cast<float>(draw32(c, sd, 2 + k) >> 8) * 0x1p-24f;
           // aabb0 + (ijk + jitter) / r * ext, rounded step by step as torch does
           const float u = opaque(opaque(static_cast<float>(ijk[k]) + jitter) / rf);
           xp[m * 3 + k] = ab[k] + opaque(u * ext[k]);
@@ -1298,6 +1375,45 @@ std::vector<at::Tensor> composite_backward(const at::Tensor& g_C, const at::Tens
   return {g_sigma, g_rgb};
 }
 
+// The packed samples whose normals the loss uses: per ray (ray [N] sorted), those with
+// weight w > w_min (on rays with use[ray], if use is given), the k heaviest, heaviest
+// first (ties: the earlier sample). Returns their indices [M], by ray. Mirrors the
+// sort-based selection of RadianceModel._normals (tested against a per-ray loop).
+at::Tensor top_weights(const at::Tensor& w, const at::Tensor& ray, int64_t R, const at::Tensor& use, double w_min,
+                       int64_t k) {
+  TORCH_CHECK(w.is_contiguous() && w.scalar_type() == at::kFloat && w.dim() == 1 && w.numel() == ray.numel(), "w must be float32 [N] like ray");
+  const bool given = use.numel() > 0;
+  if (given) TORCH_CHECK(use.is_contiguous() && use.scalar_type() == at::kBool && use.numel() == R, "use must be bool [R]");
+  TORCH_CHECK(k >= 0, "k must be >= 0");
+  const std::vector<int64_t> off = ray_offsets(ray, R);
+  const float* wp = w.data_ptr<float>();
+  const bool* up = given ? use.data_ptr<bool>() : nullptr;
+  const float wm = static_cast<float>(w_min);
+  std::vector<int64_t> count(R + 1, 0);
+  std::vector<std::vector<int64_t>> picks(R);
+  at::parallel_for(0, R, 64, [&](int64_t b, int64_t e) {
+    std::vector<int64_t> cand;
+    for (int64_t r = b; r < e; ++r) {
+      cand.clear();
+      if (given && !up[r]) continue;
+      for (int64_t n = off[r]; n < off[r + 1]; ++n)
+        if (wp[n] > wm) cand.push_back(n);
+      const auto heavier = [&](int64_t a, int64_t c) { return wp[a] > wp[c] || (wp[a] == wp[c] && a < c); };
+      const size_t m = std::min<size_t>(cand.size(), static_cast<size_t>(k));
+      std::partial_sort(cand.begin(), cand.begin() + m, cand.end(), heavier);
+      picks[r].assign(cand.begin(), cand.begin() + m);
+      count[r + 1] = static_cast<int64_t>(m);
+    }
+  });
+  for (int64_t r = 0; r < R; ++r) count[r + 1] += count[r];
+  at::Tensor idx = at::empty({count[R]}, ray.options());
+  int64_t* ip = idx.data_ptr<int64_t>();
+  at::parallel_for(0, R, 256, [&](int64_t b, int64_t e) {
+    for (int64_t r = b; r < e; ++r) std::copy(picks[r].begin(), picks[r].end(), ip + count[r]);
+  });
+  return idx;
+}
+
 }  // namespace
 
 TORCH_LIBRARY(mvgnerf_nerf, m) {
@@ -1308,6 +1424,9 @@ TORCH_LIBRARY(mvgnerf_nerf, m) {
   m.def("march(Tensor origins, Tensor dirs, Tensor t, Tensor near, Tensor far, Tensor dnorm, Tensor binary, Tensor mask, Tensor aabb, float eps, int width, Tensor table, Tensor res, int T, Tensor[] dens_w, Tensor[] dens_b, bool save) -> Tensor[]");
   m.def("composite_forward(Tensor sigma, Tensor rgb, Tensor delta, Tensor t, Tensor ray, int R) -> Tensor[]");
   m.def("composite_backward(Tensor g_C, Tensor g_D, Tensor g_A, Tensor g_w, Tensor sigma, Tensor rgb, Tensor delta, Tensor t, Tensor ray, Tensor w, Tensor T, int R) -> Tensor[]");
+  m.def("top_weights(Tensor w, Tensor ray, int R, Tensor use, float w_min, int k) -> Tensor");
+  m.def("fd_points(Tensor x, float h, Tensor aabb) -> Tensor[]");
+  m.def("stratified(Tensor near, Tensor far, int S, int seed) -> Tensor");
   m.def("occupancy_select(Tensor(a!) occs, Tensor binary, Tensor aabb, int p_uniform, int p_occupied, int seed, float decay, float threshold) -> Tensor[]");
   m.def("occupancy_finish(Tensor(a!) occs, Tensor idx, Tensor sigma, float threshold) -> Tensor");
   m.def("head_forward(Tensor h, Tensor sh, Tensor ray, Tensor w_last, Tensor b_last, Tensor[] col_w, Tensor[] col_b) -> Tensor[]");
@@ -1320,6 +1439,9 @@ TORCH_LIBRARY_IMPL(mvgnerf_nerf, CPU, m) {
   m.impl("occupancy_mask", &occupancy_mask);
   m.impl("march", &march);
   m.impl("head_forward", &head_forward);
+  m.impl("stratified", &stratified);
+  m.impl("fd_points", &fd_points);
+  m.impl("top_weights", &top_weights);
   m.impl("occupancy_select", &occupancy_select);
   m.impl("occupancy_finish", &occupancy_finish);
   m.impl("composite_forward", &composite_forward);
