@@ -87,13 +87,15 @@ def _dense_model(samples: int) -> RadianceModel:
 
 
 @needs_kernel
-@pytest.mark.parametrize("given_mask", [False, True])
-def test_kernel_march_matches_the_torch_reference(given_mask):
+@pytest.mark.parametrize("given_mask,round_width", [(False, 16), (True, 16), (False, 4)])
+def test_kernel_march_matches_the_torch_reference(given_mask, round_width):
     """The C++ march (occupancy, intervals, early stop in one pass) keeps the samples of
-    the torch reference, with the same intervals; its saved density pass gives the full
-    fused field's values and parameter gradients at them."""
+    the torch reference, with the same intervals; its saved density pass (rows of a store
+    of every evaluated sample, grown as needed) gives the full fused field's values and
+    parameter gradients at them."""
     model = _dense_model(128)
     cfg, f = model.cfg, model.field
+    cfg.early_stop_round = round_width
     gen = torch.Generator().manual_seed(1)
     model.occupancy.binary = torch.rand(model.occupancy.binary.shape, generator=gen) > 0.3
     o, d = _rays(300, gen)
@@ -112,6 +114,10 @@ def test_kernel_march_matches_the_torch_reference(given_mask):
     idx2, delta2, none = f.march(o, d, t, near, far, model.occupancy.binary, mask, cfg.early_stop,
                                  cfg.early_stop_round, save=False)
     assert torch.equal(idx2, idx) and torch.equal(delta2, delta) and none is None
+    rows, stores = state[2], state[3]
+    assert stores[0].shape[0] > rows.numel() and not torch.equal(rows, torch.arange(rows.numel()))
+    if round_width == 4:  # more evaluated samples than the store's first capacity (2 rounds' worth)
+        assert stores[0].shape[0] > 2 * 300 * round_width
     ray = idx // cfg.samples
     x = o[ray] + t.reshape(-1)[idx, None] * d[ray]
     s_ref, c_ref = f(x, d[ray])

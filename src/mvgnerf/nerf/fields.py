@@ -190,9 +190,9 @@ class VanillaField(Field):
 
 class _FusedField(torch.autograd.Function):
     """The C++ kernel as an autograd function (first derivatives only). With
-    ``dens_acts`` (the saved inputs of the density layers at ``x01``, from the early
-    stop) the forward evaluates only the rest of the field (``head_forward``); the
-    backward is the same."""
+    ``dens_acts = (ray, rows, *stores)`` (the early stop's saved inputs of the density
+    layers, sample n's in row ``rows[n]`` of each store) the forward evaluates only the
+    rest of the field (``head_forward``); the backward is the same."""
 
     @staticmethod
     def forward(ctx, x01, sh, res, table_size, n_dens, n_col, color, dens_acts, table, *params):
@@ -201,16 +201,17 @@ class _FusedField(torch.autograd.Function):
         dens_w, dens_b = list(params[0 : 2 * n_dens : 2]), list(params[1 : 2 * n_dens : 2])
         col_w = list(params[2 * n_dens :: 2]) if color else []
         col_b = list(params[2 * n_dens + 1 :: 2]) if color else []
+        rows = torch.empty(0, dtype=torch.long)
         if dens_acts is not None:
-            ray, *acts = dens_acts
-            out = ops.head_forward(acts[-1], sh, ray, dens_w[-1], dens_b[-1], col_w, col_b)
+            ray, rows, *acts = dens_acts
+            out = ops.head_forward(acts[-1], sh, ray, rows, dens_w[-1], dens_b[-1], col_w, col_b)
             sigma, rgb, saved = out[0], out[1], [*acts, *out[2:]]
         else:
             save = torch.is_grad_enabled() or any(ctx.needs_input_grad)
             out = ops.field_forward(x01, sh, table, res, table_size, dens_w, dens_b, col_w, col_b, color, save)
             sigma, rgb, saved = out[0], out[1], out[2:]
         ctx.meta = (table_size, n_dens, n_col, color)
-        ctx.save_for_backward(x01, sigma, rgb, res, table, *params, *saved)
+        ctx.save_for_backward(x01, sigma, rgb, res, table, rows, *params, *saved)
         ctx.n_params = len(params)
         return sigma, rgb
 
@@ -218,9 +219,9 @@ class _FusedField(torch.autograd.Function):
     def backward(ctx, g_sigma, g_rgb):
         table_size, n_dens, n_col, color = ctx.meta
         saved = ctx.saved_tensors
-        x01, sigma, rgb, res, table = saved[:5]
-        params = saved[5 : 5 + ctx.n_params]
-        acts = list(saved[5 + ctx.n_params :])
+        x01, sigma, rgb, res, table, rows = saved[:6]
+        params = saved[6 : 6 + ctx.n_params]
+        acts = list(saved[6 + ctx.n_params :])
         dens_w, dens_b = list(params[0 : 2 * n_dens : 2]), list(params[1 : 2 * n_dens : 2])
         col_w = list(params[2 * n_dens :: 2]) if color else []
         col_b = list(params[2 * n_dens + 1 :: 2]) if color else []
@@ -230,7 +231,7 @@ class _FusedField(torch.autograd.Function):
         else:
             g_rgb = torch.empty(0)
         grads = _ext.load_kernel().field_backward(
-            x01, g_sigma, g_rgb, sigma, rgb, acts, table, res, table_size, dens_w, dens_b, col_w, col_b, color
+            x01, g_sigma, g_rgb, sigma, rgb, acts, rows, table, res, table_size, dens_w, dens_b, col_w, col_b, color
         )
         return (None, None, None, None, None, None, None, None, *grads)
 
@@ -321,36 +322,40 @@ class FastField(Field):
         reference): the samples of ``t [R, S]`` that are occupied (by the grid
         ``binary``, or where ``mask [R, S]`` says if given) and kept by the early stop,
         as ``idx [N]`` (flat indices into ``[R, S]``, ascending), their intervals
-        ``delta [N]`` and, with ``save``, the state for :meth:`forward_packed`; None
+        ``delta [N]`` and, with ``save``, the state for :meth:`forward_packed` (the kept
+        points, and the density pass's layer inputs of every evaluated sample with the
+        row of each kept one: pointing at rows costs less than copying them out); None
         where the kernel does not run."""
         if not self.kernel_active(t):
             return None
         dens = self._linears(self.density_mlp)
         dnorm = directions.norm(dim=-1)
         no_mask = torch.empty(0, dtype=torch.bool)
-        idx, delta, x01, inside, *acts = _ext.load_kernel().march(
+        idx, delta, x01, inside, rows, *stores = _ext.load_kernel().march(
             origins.contiguous(), directions.contiguous(), t.contiguous(), near.contiguous(), far.contiguous(),
             dnorm.contiguous(), binary.contiguous(), no_mask if mask is None else mask.contiguous(),
             self.aabb.contiguous(), float(eps), int(width), self.table, self.res, self.table_size,
             [m.weight for m in dens], [m.bias for m in dens], save,
         )
-        return idx, delta, ((x01, inside, acts) if save else None)
+        return idx, delta, ((x01, inside, rows, stores) if save else None)
 
-    def forward_packed(self, state, directions: torch.Tensor, ray: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward_packed(self, state, directions: torch.Tensor, ray: torch.Tensor,
+                       sh: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """``field(x, d)`` at the samples of :meth:`march` (its ``state``) on rays ``ray [N]``
         with ``directions [R, 3]``, reusing the density activations the march computed:
         only the last density layer and the colour MLP run, the direction encoding once
-        per ray; the backward is the fused one (the same function of the parameters)."""
-        x01, inside, acts = state
-        sh = spherical_harmonics(directions).contiguous()  # [R, 16]
+        per ray (``sh [R, 16]`` if the caller has it); the backward is the fused one (the
+        same function of the parameters)."""
+        x01, inside, rows, stores = state
+        sh = (spherical_harmonics(directions) if sh is None else sh).contiguous()  # [R, 16]
         ray = ray.contiguous()
         dens, cols = self._linears(self.density_mlp), self._linears(self.color_mlp)
         if not torch.is_grad_enabled():
-            out = _ext.load_kernel().head_forward(acts[-1], sh, ray, dens[-1].weight, dens[-1].bias,
+            out = _ext.load_kernel().head_forward(stores[-1], sh, ray, rows, dens[-1].weight, dens[-1].bias,
                                                   [m.weight for m in cols], [m.bias for m in cols])
             return out[0] * inside, out[1]
         params = [p for m in dens + cols for p in (m.weight, m.bias)]
-        sigma, rgb = _FusedField.apply(x01, sh, self.res, self.table_size, len(dens), len(cols), True, (ray, *acts),
+        sigma, rgb = _FusedField.apply(x01, sh, self.res, self.table_size, len(dens), len(cols), True, (ray, rows, *stores),
                                        self.table, *params)
         return sigma * inside, rgb
 
@@ -400,9 +405,10 @@ class Background(nn.Module):
         elif kind not in ("white", "black"):
             raise ValueError(f"unknown background {kind!r}")
 
-    def forward(self, d: torch.Tensor) -> torch.Tensor:  # [R, 3] -> [R, 3]
+    def forward(self, d: torch.Tensor, sh: torch.Tensor | None = None) -> torch.Tensor:  # [R, 3] -> [R, 3]
+        """``sh``: ``spherical_harmonics(d)`` if the caller has it."""
         if self.kind == "learned":
-            return torch.sigmoid(self.mlp(spherical_harmonics(d)))
+            return torch.sigmoid(self.mlp(spherical_harmonics(d) if sh is None else sh))
         value = 1.0 if self.kind == "white" else 0.0
         return torch.full_like(d, value)
 

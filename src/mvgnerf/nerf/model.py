@@ -9,14 +9,16 @@ Samplers:
 
 * ``vanilla``: 64 stratified samples through the coarse network, then 128 samples by
   inverse-CDF of the coarse weights; the fine network renders the sorted union (192).
-* ``fast``: ``samples`` stratified candidates in the field's box, of which only those
-  in occupied cells of the :class:`~mvgnerf.nerf.fields.OccupancyGrid` are evaluated.
-  A density-only pass without gradients, front to back in rounds, first drops samples
-  where the transmittance is below ``early_stop`` (the ray is already opaque); the
-  rest are evaluated and composited packed (:func:`~mvgnerf.nerf.rendering.render_weights_packed`),
-  so the cost follows the samples kept, not ``samples`` per ray. On the CPU one C++
-  pass does the occupancy test, intervals and early stop (:meth:`RadianceModel._march`),
-  and in training the kept samples reuse its density activations. During training, rays with an MVS depth ``D`` of confidence ``c`` add ``guided``
+* ``fast``: ``samples`` stratified candidates in the field's box (in training jittered
+  by :mod:`~mvgnerf.nerf.draws`, drawn in C++ on the CPU), of which only those in
+  occupied cells of the :class:`~mvgnerf.nerf.fields.OccupancyGrid` are evaluated.
+  A density-only pass without gradients, front to back in rounds of
+  ``early_stop_round`` samples per ray, first drops samples where the transmittance
+  is below ``early_stop`` (the ray is already opaque); the rest are evaluated and
+  composited packed (:func:`~mvgnerf.nerf.rendering.render_weights_packed`), so the
+  cost follows the samples kept, not ``samples`` per ray. On the CPU one C++ pass does
+  the occupancy test, intervals and early stop (:meth:`RadianceModel._march`), and in
+  training the kept samples reuse its density activations. During training, rays with an MVS depth ``D`` of confidence ``c`` add ``guided``
   samples spread uniformly over ``D (1 ± s)`` with ``s = s_min + (1 - c)(s_max - s_min)``
   (NerfingMVS-style), evaluated whatever the grid says; the union renders as one
   sorted sample set. ``mvgnerf train`` leaves this off by default: on the object
@@ -24,8 +26,9 @@ Samplers:
   (benchmarks/RESULTS.md, "NeRF geometry supervision").
 
 Normals ``n = -∇σ/|∇σ|`` are computed only at each ray's ``normal_samples`` samples of
-largest (detached) weight above ``normal_weight_min`` (packed samples for both fields): once the density concentrates
-at surfaces they carry nearly all the weight; the sum ``Σ w n`` runs over them.
+largest (detached) weight above ``normal_weight_min`` (packed samples for both fields;
+:func:`~mvgnerf.nerf.rendering.top_weights_packed`): once the density concentrates at
+surfaces they carry nearly all the weight; the sum ``Σ w n`` runs over them.
 """
 
 from __future__ import annotations
@@ -36,7 +39,7 @@ import torch
 from torch import nn
 
 from mvgnerf.nerf.draws import new_seed
-from mvgnerf.nerf.fields import Background, FastField, OccupancyGrid, VanillaField
+from mvgnerf.nerf.fields import Background, FastField, OccupancyGrid, VanillaField, spherical_harmonics
 from mvgnerf.nerf.rendering import (
     composite_packed,
     composite_rgb,
@@ -280,7 +283,8 @@ class RadianceModel(nn.Module):
                 t, order = torch.sort(torch.cat([t, t_g], dim=-1), dim=-1)
                 mask = torch.cat([occupied, valid], dim=-1).gather(-1, order)
             field = self.field
-            bg = self.background(d)
+            sh = spherical_harmonics(d)  # [R, 16]: the background's and the colour MLP's
+            bg = self.background(d, sh)
         if cfg.field == "vanilla":  # dense samples
             starts, ends = sample_intervals(t, near, far)
             deltas = (ends - starts) * dnorm  # [R, S]
@@ -300,7 +304,7 @@ class RadianceModel(nn.Module):
             ray = idx // S
             t_k = t.reshape(-1)[idx]
             if state is not None:  # the march's density pass, reused
-                sig_k, rgb_k = field.forward_packed(state, d, ray)
+                sig_k, rgb_k = field.forward_packed(state, d, ray, sh)
             else:
                 sig_k, rgb_k = field(o[ray] + t_k[:, None] * d[ray], d[ray])
             rgb, depth, opacity, w_k = composite_packed(sig_k, rgb_k, delta_k, t_k, ray, R)

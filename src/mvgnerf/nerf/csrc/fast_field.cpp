@@ -451,13 +451,31 @@ std::vector<at::Tensor> check_list(const c10::List<at::Tensor>& list) {
   return v;
 }
 
-void check_grid(const at::Tensor& x01, const at::Tensor& table, const at::Tensor& res, int64_t T) {
-  TORCH_CHECK(x01.device().is_cpu() && table.device().is_cpu(), "the fused field kernel runs on the CPU");
-  TORCH_CHECK(x01.dim() == 2 && x01.size(1) == 3 && x01.is_contiguous() && x01.scalar_type() == at::kFloat, "x01 must be contiguous float32 [N, 3]");
+void check_table(const at::Tensor& table, const at::Tensor& res, int64_t T) {
+  TORCH_CHECK(table.device().is_cpu(), "the fused field kernel runs on the CPU");
   TORCH_CHECK(table.dim() == 2 && table.is_contiguous() && table.scalar_type() == at::kFloat, "table must be contiguous float32 [L*T, F]");
   TORCH_CHECK(res.scalar_type() == at::kLong && res.is_contiguous(), "res must be int64");
   TORCH_CHECK((T & (T - 1)) == 0, "hash table size must be a power of two");
   TORCH_CHECK(table.size(0) == res.numel() * T, "table rows must be L * T");
+}
+
+void check_grid(const at::Tensor& x01, const at::Tensor& table, const at::Tensor& res, int64_t T) {
+  TORCH_CHECK(x01.device().is_cpu(), "the fused field kernel runs on the CPU");
+  TORCH_CHECK(x01.dim() == 2 && x01.size(1) == 3 && x01.is_contiguous() && x01.scalar_type() == at::kFloat, "x01 must be contiguous float32 [N, 3]");
+  check_table(table, res, T);
+}
+
+// rows [N] int64, each in [0, E): the row of each sample in a store of E rows.
+const int64_t* check_rows(const at::Tensor& rows, int64_t E) {
+  TORCH_CHECK(rows.scalar_type() == at::kLong && rows.is_contiguous() && rows.dim() == 1, "rows must be int64 [N]");
+  const int64_t* rp = rows.data_ptr<int64_t>();
+  for (int64_t n = 0; n < rows.numel(); ++n) TORCH_CHECK(rp[n] >= 0 && rp[n] < E, "row index out of range");
+  return rp;
+}
+
+// out[b, :] = src[rows[b], :] for b < B (width cols).
+inline void gather_rows(const float* src, int64_t cols, const int64_t* rows, int B, float* out) {
+  for (int b = 0; b < B; ++b) std::copy(src + rows[b] * cols, src + (rows[b] + 1) * cols, out + b * cols);
 }
 
 int max_width(const MLP& a, const MLP* b) {
@@ -469,6 +487,56 @@ int max_width(const MLP& a, const MLP* b) {
     for (int v : b->outp) w = std::max(w, v);
   }
   return w;
+}
+
+// field_forward's work on N points x01 (xp [N, 3]) into sigma sp [N] and (with col)
+// rgb rp [N, 3]; with save_ptrs (one base pointer per density, then colour, layer) the
+// inputs of every layer are kept there, row-major [N, in_l], else only in scratch.
+void field_forward_into(const Grid& grid, const MLP& dens, const MLP* col, const float* xp, int64_t N,
+                        const float* shp, int64_t SH, float* sp, float* rp, const std::vector<float*>& save_ptrs) {
+  const int W = max_width(dens, col);
+  const bool color = col != nullptr, save = !save_ptrs.empty();
+  const int G = dens.out.back();
+  const int64_t LF = grid.L * grid.F;
+  const int64_t n_blocks = (N + kBlock - 1) / kBlock;
+
+  at::parallel_for(0, n_blocks, 1, [&](int64_t begin, int64_t end) {
+    const size_t nd = dens.layers(), nc = color ? col->layers() : 0;
+    std::vector<float> scratch(static_cast<size_t>(kBlock) * W * (nd + nc + 2));
+    for (int64_t blk = begin; blk < end; ++blk) {
+      const int64_t n0 = blk * kBlock;
+      const int B = static_cast<int>(std::min<int64_t>(kBlock, N - n0));
+      std::vector<float*> din(nd), cin(nc);
+      float* s = scratch.data();
+      for (size_t l = 0; l < nd; ++l) {
+        din[l] = save ? save_ptrs[l] + n0 * dens.in[l] : s;
+        s += static_cast<int64_t>(kBlock) * W;
+      }
+      for (size_t l = 0; l < nc; ++l) {
+        cin[l] = save ? save_ptrs[nd + l] + n0 * col->in[l] : s;
+        s += static_cast<int64_t>(kBlock) * W;
+      }
+      float* gbuf = s;
+      s += static_cast<int64_t>(kBlock) * W;
+      float* rawc = s;
+      encode_block(grid, xp + n0 * 3, B, din[0], LF);
+      // without colour only g[:, 0] is needed: the first 8 output columns
+      const int gcols = color ? dens.outp.back() : 8;
+      mlp_fwd(dens, B, din, gbuf, gcols, gcols);
+      for (int b = 0; b < B; ++b) sp[n0 + b] = std::exp(std::min(gbuf[b * gcols], kMaxLogSigma));
+      if (color) {
+        const int CI = col->in[0], R = col->outp.back();
+        for (int b = 0; b < B; ++b) {
+          float* ci = cin[0] + static_cast<int64_t>(b) * CI;
+          for (int k = 0; k < G; ++k) ci[k] = gbuf[b * gcols + k];
+          for (int k = 0; k < SH; ++k) ci[G + k] = shp[(n0 + b) * SH + k];
+        }
+        mlp_fwd(*col, B, cin, rawc, R, R);
+        for (int b = 0; b < B; ++b)
+          for (int k = 0; k < 3; ++k) rp[(n0 + b) * 3 + k] = 1.0f / (1.0f + std::exp(-rawc[b * R + k]));
+      }
+    }
+  });
 }
 
 // Returns [sigma [N], rgb [N, 3] (or empty), saved activations...]. With save=false
@@ -502,65 +570,28 @@ std::vector<at::Tensor> field_forward(const at::Tensor& x01, const at::Tensor& s
     if (color)
       for (size_t l = 0; l < col->layers(); ++l) saved.push_back(at::empty({N, col->in[l]}, opts));
   }
-  const int W = max_width(dens, col.get());
-  const int64_t n_blocks = (N + kBlock - 1) / kBlock;
-  const float* xp = x01.data_ptr<float>();
-  const float* shp = color ? sh.data_ptr<float>() : nullptr;
-  float* sp = sigma.data_ptr<float>();
-  float* rp = color ? rgb.data_ptr<float>() : nullptr;
-
-  at::parallel_for(0, n_blocks, 1, [&](int64_t begin, int64_t end) {
-    const size_t nd = dens.layers(), nc = color ? col->layers() : 0;
-    std::vector<float> scratch(static_cast<size_t>(kBlock) * W * (nd + nc + 2));
-    for (int64_t blk = begin; blk < end; ++blk) {
-      const int64_t n0 = blk * kBlock;
-      const int B = static_cast<int>(std::min<int64_t>(kBlock, N - n0));
-      std::vector<float*> din(nd), cin(nc);
-      float* s = scratch.data();
-      for (size_t l = 0; l < nd; ++l) {
-        din[l] = save ? saved[l].data_ptr<float>() + n0 * dens.in[l] : s;
-        s += static_cast<int64_t>(kBlock) * W;
-      }
-      for (size_t l = 0; l < nc; ++l) {
-        cin[l] = save ? saved[nd + l].data_ptr<float>() + n0 * col->in[l] : s;
-        s += static_cast<int64_t>(kBlock) * W;
-      }
-      float* gbuf = s;
-      s += static_cast<int64_t>(kBlock) * W;
-      float* rawc = s;
-      encode_block(grid, xp + n0 * 3, B, din[0], LF);
-      // without colour only g[:, 0] is needed: the first 8 output columns
-      const int gcols = color ? dens.outp.back() : 8;
-      mlp_fwd(dens, B, din, gbuf, gcols, gcols);
-      for (int b = 0; b < B; ++b) sp[n0 + b] = std::exp(std::min(gbuf[b * gcols], kMaxLogSigma));
-      if (color) {
-        const int CI = col->in[0], R = col->outp.back();
-        for (int b = 0; b < B; ++b) {
-          float* ci = cin[0] + static_cast<int64_t>(b) * CI;
-          for (int k = 0; k < G; ++k) ci[k] = gbuf[b * gcols + k];
-          for (int k = 0; k < SH; ++k) ci[G + k] = shp[(n0 + b) * SH + k];
-        }
-        mlp_fwd(*col, B, cin, rawc, R, R);
-        for (int b = 0; b < B; ++b)
-          for (int k = 0; k < 3; ++k) rp[(n0 + b) * 3 + k] = 1.0f / (1.0f + std::exp(-rawc[b * R + k]));
-      }
-    }
-  });
+  std::vector<float*> ptrs;
+  for (auto& t : saved) ptrs.push_back(t.data_ptr<float>());
+  field_forward_into(grid, dens, col.get(), x01.data_ptr<float>(), N, color ? sh.data_ptr<float>() : nullptr, SH,
+                     sigma.data_ptr<float>(), color ? rgb.data_ptr<float>() : nullptr, ptrs);
   std::vector<at::Tensor> result{sigma, rgb};
   for (auto& t : saved) result.push_back(t);
   return result;
 }
 
 // The field after the density MLP's last hidden layer, for samples whose earlier
-// activations are known (the early stop computed them): h [N, H] is the input of the
-// last density layer. Returns [sigma [N], rgb [N, 3], colour-layer inputs...]: with the
-// density activations they make the saved list of field_backward. The direction
-// encoding is per ray: sh [R, D], sample n on ray ray[n].
+// activations are known (the early stop computed them): h [E, H] holds inputs of the
+// last density layer, sample n's in row rows[n] (rows [N]; empty: row n, E = N).
+// Returns [sigma [N], rgb [N, 3], colour-layer inputs...]: with the density activations
+// they make the saved list of field_backward. The direction encoding is per ray:
+// sh [R, D], sample n on ray ray[n].
 std::vector<at::Tensor> head_forward(const at::Tensor& h, const at::Tensor& sh, const at::Tensor& ray,
-                                     const at::Tensor& w_last, const at::Tensor& b_last,
+                                     const at::Tensor& rows, const at::Tensor& w_last, const at::Tensor& b_last,
                                      const c10::List<at::Tensor>& col_w, const c10::List<at::Tensor>& col_b) {
-  TORCH_CHECK(h.dim() == 2 && h.is_contiguous() && h.scalar_type() == at::kFloat, "h must be contiguous float32 [N, H]");
-  const int64_t N = h.size(0);
+  TORCH_CHECK(h.dim() == 2 && h.is_contiguous() && h.scalar_type() == at::kFloat, "h must be contiguous float32 [E, H]");
+  const bool mapped = rows.numel() > 0 || h.size(0) != ray.numel();
+  const int64_t N = mapped ? rows.numel() : h.size(0);
+  const int64_t* rowp = mapped ? check_rows(rows, h.size(0)) : nullptr;
   TORCH_CHECK(ray.scalar_type() == at::kLong && ray.is_contiguous() && ray.numel() == N, "ray must be int64 [N]");
   const int64_t* rp_idx = ray.data_ptr<int64_t>();
   MLP last({w_last}, {b_last});
@@ -579,15 +610,21 @@ std::vector<at::Tensor> head_forward(const at::Tensor& h, const at::Tensor& sh, 
   const int64_t n_blocks = (N + kBlock - 1) / kBlock;
   const float *hp = h.data_ptr<float>(), *shp = sh.data_ptr<float>();
   float *sp = sigma.data_ptr<float>(), *rp = rgb.data_ptr<float>();
+  const int64_t H = last.in[0];
   at::parallel_for(0, n_blocks, 1, [&](int64_t begin, int64_t end) {
-    std::vector<float> scratch(static_cast<size_t>(kBlock) * W * 2);
-    float *gbuf = scratch.data(), *rawc = gbuf + static_cast<int64_t>(kBlock) * W;
+    std::vector<float> scratch(static_cast<size_t>(kBlock) * (W * 2 + H));
+    float *gbuf = scratch.data(), *rawc = gbuf + static_cast<int64_t>(kBlock) * W, *hblk = rawc + static_cast<int64_t>(kBlock) * W;
     std::vector<float*> cin(col.layers());
     for (int64_t blk = begin; blk < end; ++blk) {
       const int64_t n0 = blk * kBlock;
       const int B = static_cast<int>(std::min<int64_t>(kBlock, N - n0));
       for (size_t l = 0; l < col.layers(); ++l) cin[l] = saved[l].data_ptr<float>() + n0 * col.in[l];
-      gemm_rows(hp + n0 * last.in[0], B, last.in[0], last.WT[0], gcols, gcols, last.bp[0], gbuf, gcols, false);
+      const float* hb = hp + n0 * H;
+      if (mapped) {
+        gather_rows(hp, H, rowp + n0, B, hblk);
+        hb = hblk;
+      }
+      gemm_rows(hb, B, H, last.WT[0], gcols, gcols, last.bp[0], gbuf, gcols, false);
       for (int b = 0; b < B; ++b) sp[n0 + b] = std::exp(std::min(gbuf[b * gcols], kMaxLogSigma));
       const int CI = col.in[0], R = col.outp.back();
       for (int b = 0; b < B; ++b) {
@@ -607,9 +644,12 @@ std::vector<at::Tensor> head_forward(const at::Tensor& h, const at::Tensor& sh, 
 }
 
 // Returns [grad_table [L*T, F], grads of density layers (W, b)..., grads of colour layers (W, b)...].
+// With rows [N] (not empty) sample n's density-layer inputs are in row rows[n] of
+// saved[l] (a march's store); the colour-layer inputs are always row n.
 std::vector<at::Tensor> field_backward(const at::Tensor& x01, const at::Tensor& grad_sigma, const at::Tensor& grad_rgb,
                                        const at::Tensor& sigma, const at::Tensor& rgb,
-                                       const c10::List<at::Tensor>& saved_list, const at::Tensor& table,
+                                       const c10::List<at::Tensor>& saved_list, const at::Tensor& rows,
+                                       const at::Tensor& table,
                                        const at::Tensor& res, int64_t T, const c10::List<at::Tensor>& dens_w,
                                        const c10::List<at::Tensor>& dens_b, const c10::List<at::Tensor>& col_w,
                                        const c10::List<at::Tensor>& col_b, bool color) {
@@ -625,6 +665,14 @@ std::vector<at::Tensor> field_backward(const at::Tensor& x01, const at::Tensor& 
   std::vector<at::Tensor> saved = check_list(saved_list);
   const size_t nd = dens.layers(), nc = color ? col->layers() : 0;
   TORCH_CHECK(saved.size() == nd + nc, "saved activations do not match the MLPs");
+  const bool mapped = rows.numel() > 0;
+  if (mapped) TORCH_CHECK(rows.numel() == N, "rows must be [N]");
+  const int64_t* rowp = mapped ? check_rows(rows, saved[0].size(0)) : nullptr;
+  int64_t dens_cols = 0;
+  for (size_t l = 0; l < nd; ++l) {
+    TORCH_CHECK(saved[l].is_contiguous() && saved[l].size(0) == saved[0].size(0) && saved[l].size(1) == dens.in[l] && (mapped || saved[l].size(0) == N), "saved density inputs do not match");
+    dens_cols += dens.in[l];
+  }
   TORCH_CHECK(grad_sigma.is_contiguous() && grad_sigma.numel() == N, "grad_sigma must be [N]");
   if (color) TORCH_CHECK(grad_rgb.is_contiguous() && grad_rgb.numel() == 3 * N, "grad_rgb must be [N, 3]");
   const int W = max_width(dens, col.get());
@@ -643,7 +691,9 @@ std::vector<at::Tensor> field_backward(const at::Tensor& x01, const at::Tensor& 
   at::parallel_for(0, n_blocks, 1, [&](int64_t begin, int64_t end) {
     const int tid = at::get_thread_num();
     float* g = acc[tid].data();
-    std::vector<float> scratch(static_cast<size_t>(kBlock) * W * 5 + static_cast<size_t>(kBlock) * LF);
+    std::vector<float> scratch(static_cast<size_t>(kBlock) * W * 5 + static_cast<size_t>(kBlock) * LF +
+                               (mapped ? static_cast<size_t>(kBlock) * dens_cols : 0));
+    float* gathered = scratch.data() + static_cast<int64_t>(kBlock) * (W * 5 + LF);  // mapped density inputs
     float* d_blk = scratch.data() + static_cast<int64_t>(5) * kBlock * W;  // B * LF
     float* mlp_scratch = scratch.data();                            // 2 * B * W
     float* d_g = scratch.data() + static_cast<int64_t>(2) * kBlock * W;  // B * W
@@ -653,7 +703,14 @@ std::vector<at::Tensor> field_backward(const at::Tensor& x01, const at::Tensor& 
       const int64_t n0 = blk * kBlock;
       const int B = static_cast<int>(std::min<int64_t>(kBlock, N - n0));
       std::vector<const float*> din(nd), cin(nc);
-      for (size_t l = 0; l < nd; ++l) din[l] = saved[l].data_ptr<float>() + n0 * dens.in[l];
+      for (size_t l = 0, off = 0; l < nd; off += static_cast<size_t>(kBlock) * dens.in[l], ++l) {
+        if (mapped) {
+          gather_rows(saved[l].data_ptr<float>(), dens.in[l], rowp + n0, B, gathered + off);
+          din[l] = gathered + off;
+        } else {
+          din[l] = saved[l].data_ptr<float>() + n0 * dens.in[l];
+        }
+      }
       for (size_t l = 0; l < nc; ++l) cin[l] = saved[nd + l].data_ptr<float>() + n0 * col->in[l];
       // without colour only g[:, 0] (sigma) has a gradient: d_g is [B, 1]
       const int GL = color ? G : 1;
@@ -883,8 +940,9 @@ at::Tensor occupancy_mask(const at::Tensor& origins, const at::Tensor& dirs, con
 // T_i = exp(-sum_{j<i} sigma_j delta_j) > eps. Occupancy is only tested up to each
 // ray's last round, so candidates behind opaque surfaces cost nothing.
 // Returns the kept samples in flat [R, S] order: [idx [N] int64, delta [N], x01 [N, 3],
-// inside [N] bool, and with save the input of every density layer [N, in_l]...]: the
-// saved density activations of field_forward, for head_forward.
+// inside [N] bool, rows [N] int64 (with save; else empty), and with save the input of
+// every density layer of every evaluated sample [E, in_l]...]: the saved density
+// activations of field_forward, kept sample n's in row rows[n], for head_forward.
 std::vector<at::Tensor> march(const at::Tensor& origins, const at::Tensor& dirs, const at::Tensor& t,
                               const at::Tensor& near, const at::Tensor& far, const at::Tensor& dnorm,
                               const at::Tensor& binary, const at::Tensor& mask, const at::Tensor& aabb, double eps,
@@ -938,10 +996,27 @@ std::vector<at::Tensor> march(const at::Tensor& origins, const at::Tensor& dirs,
   // where each evaluated sample's point and activations are: (round, row)
   std::unique_ptr<int32_t[]> loc_round(new int32_t[R * S]), loc_row(new int32_t[R * S]);
   std::vector<at::Tensor> round_x01, round_inside;
-  std::vector<std::vector<at::Tensor>> round_acts;
+  std::vector<int64_t> round_base;  // first row of each round in the activation store
   std::vector<int64_t> buf, where;
-  const at::Tensor no_sh = at::empty({0}, t.options());
-  const c10::List<at::Tensor> none;
+  check_table(table, res, T);
+  const Grid grid = make_grid(table, res, T);
+  const MLP dens(check_list(dens_w), check_list(dens_b));
+  TORCH_CHECK(dens.in[0] == grid.L * grid.F, "density MLP input must be L*F");
+  // with save, every round's density-layer inputs go to one store per layer, grown as
+  // needed: the kept samples then point at their rows instead of being copied out
+  const size_t nl = save ? dens.layers() : 0;
+  std::vector<at::Tensor> store(nl);
+  int64_t used = 0, cap = 0;
+  auto reserve = [&](int64_t need) {
+    if (need <= cap) return;
+    const int64_t grown = std::max({need, 2 * cap, R * std::min(width, S) * 2});
+    for (size_t l = 0; l < nl; ++l) {
+      at::Tensor bigger = at::empty({grown, dens.in[l]}, t.options());
+      if (used > 0) bigger.narrow(0, 0, used).copy_(store[l].narrow(0, 0, used));
+      store[l] = bigger;
+    }
+    cap = grown;
+  };
   const float log_eps = eps > 0 ? -std::log(static_cast<float>(eps)) : INFINITY;
   const int64_t w = std::min(width, S);
   tick(0);
@@ -1000,9 +1075,15 @@ std::vector<at::Tensor> march(const at::Tensor& origins, const at::Tensor& dirs,
         }
     });
     tick(2);
-    std::vector<at::Tensor> fwd = field_forward(x01, no_sh, table, res, T, dens_w, dens_b, none, none, false, save);
+    at::Tensor sigma_r = at::empty({M}, t.options());
+    std::vector<float*> ptrs;
+    if (save) {
+      reserve(used + M);
+      for (size_t l = 0; l < nl; ++l) ptrs.push_back(store[l].data_ptr<float>() + used * dens.in[l]);
+    }
+    field_forward_into(grid, dens, nullptr, xp, M, nullptr, 0, sigma_r.data_ptr<float>(), nullptr, ptrs);
     tick(3);
-    const float* sp = fwd[0].data_ptr<float>();
+    const float* sp = sigma_r.data_ptr<float>();
     at::parallel_for(0, R, 64, [&](int64_t b, int64_t e) {
       for (int64_t ray = b; ray < e; ++ray) {
         for (int64_t m = offset[ray]; m < offset[ray + 1]; ++m) {
@@ -1017,7 +1098,8 @@ std::vector<at::Tensor> march(const at::Tensor& origins, const at::Tensor& dirs,
     tick(4);
     round_x01.push_back(x01);
     round_inside.push_back(inside_t);
-    round_acts.emplace_back(fwd.begin() + 2, fwd.end());
+    round_base.push_back(used);
+    if (save) used += M;
   }
   // kept samples: count per ray, offsets, then a parallel gather of their rows
   at::parallel_for(0, R, 64, [&](int64_t b, int64_t e) {
@@ -1038,18 +1120,13 @@ std::vector<at::Tensor> march(const at::Tensor& origins, const at::Tensor& dirs,
   offset[0] = 0;
   for (int64_t ray = 0; ray < R; ++ray) offset[ray + 1] = offset[ray] + count[ray];
   const int64_t N = offset[R];
-  const size_t nl = save ? dens_w.size() : 0;
-  std::vector<int64_t> width_l(nl);
-  for (size_t l = 0; l < nl; ++l) width_l[l] = l == 0 ? table.size(1) * res.numel() : dens_w.get(l).size(1);
   at::Tensor idx = at::empty({N}, t.options().dtype(at::kLong)), dk = at::empty({N}, t.options());
   at::Tensor x01 = at::empty({N, 3}, t.options()), inside = at::empty({N}, t.options().dtype(at::kBool));
-  std::vector<at::Tensor> acts;
-  for (size_t l = 0; l < nl; ++l) acts.push_back(at::empty({N, width_l[l]}, t.options()));
+  at::Tensor rows = at::empty({save ? N : 0}, t.options().dtype(at::kLong));
   int64_t* ip = idx.data_ptr<int64_t>();
+  int64_t* rw = rows.data_ptr<int64_t>();
   float *dkp = dk.data_ptr<float>(), *xo = x01.data_ptr<float>();
   bool* io = inside.data_ptr<bool>();
-  std::vector<float*> ao(nl);
-  for (size_t l = 0; l < nl; ++l) ao[l] = acts[l].data_ptr<float>();
   at::parallel_for(0, R, 16, [&](int64_t b, int64_t e) {
     for (int64_t ray = b; ray < e; ++ray) {
       int64_t n = offset[ray];
@@ -1063,10 +1140,7 @@ std::vector<at::Tensor> march(const at::Tensor& origins, const at::Tensor& dirs,
         const float* xs = round_x01[rd].data_ptr<float>() + row * 3;
         for (int c = 0; c < 3; ++c) xo[n * 3 + c] = xs[c];
         io[n] = round_inside[rd].data_ptr<bool>()[row];
-        for (size_t l = 0; l < nl; ++l) {
-          const float* src = round_acts[rd][l].data_ptr<float>() + row * width_l[l];
-          std::copy(src, src + width_l[l], ao[l] + n * width_l[l]);
-        }
+        if (save) rw[n] = round_base[rd] + row;
         ++n;
       }
     }
@@ -1075,8 +1149,8 @@ std::vector<at::Tensor> march(const at::Tensor& origins, const at::Tensor& dirs,
   if (prof)
     std::fprintf(stderr, "march: alloc %.1f collect %.1f points %.1f density %.1f accumulate %.1f keep %.1f ms\n", ms[0], ms[1],
                  ms[2], ms[3], ms[4], ms[5]);
-  std::vector<at::Tensor> result{idx, dk, x01, inside};
-  for (auto& a : acts) result.push_back(a);
+  std::vector<at::Tensor> result{idx, dk, x01, inside, rows};
+  for (auto& a : store) result.push_back(a.narrow(0, 0, used));
   return result;
 }
 
@@ -1418,7 +1492,7 @@ at::Tensor top_weights(const at::Tensor& w, const at::Tensor& ray, int64_t R, co
 
 TORCH_LIBRARY(mvgnerf_nerf, m) {
   m.def("field_forward(Tensor x01, Tensor sh, Tensor table, Tensor res, int T, Tensor[] dens_w, Tensor[] dens_b, Tensor[] col_w, Tensor[] col_b, bool color, bool save) -> Tensor[]");
-  m.def("field_backward(Tensor x01, Tensor grad_sigma, Tensor grad_rgb, Tensor sigma, Tensor rgb, Tensor[] saved, Tensor table, Tensor res, int T, Tensor[] dens_w, Tensor[] dens_b, Tensor[] col_w, Tensor[] col_b, bool color) -> Tensor[]");
+  m.def("field_backward(Tensor x01, Tensor grad_sigma, Tensor grad_rgb, Tensor sigma, Tensor rgb, Tensor[] saved, Tensor rows, Tensor table, Tensor res, int T, Tensor[] dens_w, Tensor[] dens_b, Tensor[] col_w, Tensor[] col_b, bool color) -> Tensor[]");
   m.def("hash_encode(Tensor x01, Tensor table, Tensor res, int T) -> Tensor");
   m.def("occupancy_mask(Tensor origins, Tensor dirs, Tensor t, Tensor binary, Tensor aabb) -> Tensor");
   m.def("march(Tensor origins, Tensor dirs, Tensor t, Tensor near, Tensor far, Tensor dnorm, Tensor binary, Tensor mask, Tensor aabb, float eps, int width, Tensor table, Tensor res, int T, Tensor[] dens_w, Tensor[] dens_b, bool save) -> Tensor[]");
@@ -1429,7 +1503,7 @@ TORCH_LIBRARY(mvgnerf_nerf, m) {
   m.def("stratified(Tensor near, Tensor far, int S, int seed) -> Tensor");
   m.def("occupancy_select(Tensor(a!) occs, Tensor binary, Tensor aabb, int p_uniform, int p_occupied, int seed, float decay, float threshold) -> Tensor[]");
   m.def("occupancy_finish(Tensor(a!) occs, Tensor idx, Tensor sigma, float threshold) -> Tensor");
-  m.def("head_forward(Tensor h, Tensor sh, Tensor ray, Tensor w_last, Tensor b_last, Tensor[] col_w, Tensor[] col_b) -> Tensor[]");
+  m.def("head_forward(Tensor h, Tensor sh, Tensor ray, Tensor rows, Tensor w_last, Tensor b_last, Tensor[] col_w, Tensor[] col_b) -> Tensor[]");
 }
 
 TORCH_LIBRARY_IMPL(mvgnerf_nerf, CPU, m) {
