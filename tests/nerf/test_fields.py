@@ -258,11 +258,12 @@ def _random_grid(resolution: int, seed: int) -> OccupancyGrid:
     return grid
 
 
-def test_occupancy_update_skips_cells_that_stay_occupied():
-    """A visited cell whose decayed value is above the threshold is not evaluated and
-    only decays (it is occupied whatever its density); the rest follow the max-EMA.
-    Checked cell by cell against the values before, with the per-cell visit rates of
-    draws with replacement."""
+@pytest.mark.parametrize("thr,skip_above", [(2.0, 1.5), (0.2, 16.0)])
+def test_occupancy_update_skips_cells_that_stay_occupied(thr, skip_above):
+    """A visited cell whose decayed value is above skip_above x the threshold is not
+    evaluated and only decays (it is occupied whatever its density); the rest follow
+    the max-EMA. Checked cell by cell against the values before, with the per-cell visit
+    rates of draws with replacement."""
     grid = _random_grid(16, 0)
     before, occupied_before = grid.occs.clone(), grid.binary.clone()
     seen = []
@@ -271,17 +272,18 @@ def test_occupancy_update_skips_cells_that_stay_occupied():
         seen.append(x.clone())
         return (x * 5).sin().abs().sum(-1) * 2
 
-    thr, decay = 2.0, 0.8
-    grid.update(field, threshold=thr, decay=decay, generator=torch.Generator().manual_seed(1), fraction=0.25)
+    decay, level = 0.8, skip_above * thr
+    grid.update(field, threshold=thr, decay=decay, generator=torch.Generator().manual_seed(1), fraction=0.25,
+                skip_above=skip_above)
     x = torch.cat(seen)
     evaluated = grid.cell_index(x)
     assert len(set(evaluated.tolist())) == len(evaluated)
-    assert torch.all(before[evaluated] >= 0) and torch.all(before[evaluated] * decay <= thr)
+    assert torch.all(before[evaluated] >= 0) and torch.all(before[evaluated] * decay <= level)
     assert torch.all(grid.occs[evaluated] == torch.maximum(before[evaluated] * decay, field(x)))
     rest = torch.ones_like(grid.binary)
     rest[evaluated] = False
     changed = rest & (grid.occs != before)
-    skipped = changed & (before * decay > thr)
+    skipped = changed & (before * decay > level)
     assert torch.equal(changed, skipped)  # any other visited cell was evaluated
     assert skipped.sum() > 100 and len(evaluated) > 100
     assert torch.allclose(grid.occs[skipped], before[skipped] * decay) and torch.all(grid.binary[skipped])
@@ -289,7 +291,7 @@ def test_occupancy_update_skips_cells_that_stay_occupied():
     # visit rates: 1 - exp(-1/4) of all seen cells, more of the occupied ones
     visited = changed.clone()
     visited[evaluated] = True
-    free = (before >= 0) & ~occupied_before & (before * decay <= thr)
+    free = (before >= 0) & ~occupied_before & (before * decay <= level)
     rate_free = visited[free].float().mean().item()
     assert abs(rate_free - (1 - math.exp(-0.25))) < 0.03
     n_occ, m = int(occupied_before.sum()), int(16**3 * 0.25)
@@ -318,7 +320,8 @@ def test_occupancy_update_kernel_matches_torch(monkeypatch, warmup):
         if not kernel:
             monkeypatch.setattr(_ext, "load_kernel", lambda: None)
         for step in range(3):
-            grid.update(field, threshold=2.0, decay=0.9, warmup=warmup, generator=torch.Generator().manual_seed(step))
+            grid.update(field, threshold=2.0, decay=0.9, warmup=warmup, skip_above=1.5,
+                        generator=torch.Generator().manual_seed(step))
         results.append((torch.cat(seen), grid.occs.clone(), grid.binary.clone()))
     (x1, o1, b1), (x0, o0, b0) = results
     assert len(x1) > 1000

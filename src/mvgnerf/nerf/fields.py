@@ -493,39 +493,45 @@ class OccupancyGrid(nn.Module):
 
     @torch.no_grad()
     def update(self, density_fn, threshold: float, decay: float = 0.95, warmup: bool = False,
-               generator: torch.Generator | None = None, chunk: int = 1 << 18, fraction: float = 0.25) -> None:
+               generator: torch.Generator | None = None, chunk: int = 1 << 18, fraction: float = 0.25,
+               skip_above: float = 16.0) -> None:
         """One EMA update ``occ <- max(decay * occ, σ(x))`` of the visited cells
-        (:meth:`visit_thresholds`), each at a random point inside the cell. A visited
-        cell with ``decay * occ > threshold`` only decays: it stays occupied whatever its
-        new density (the level is ``min(mean, threshold)``), and is evaluated once its
-        value falls below; mid-training that skips most occupied cells (the unseen
-        insides of things). Then a cell is occupied when its value exceeds
-        ``min(mean over seen cells, threshold)``. The draws are :mod:`~mvgnerf.nerf.draws`
-        of the cell index, so the C++ kernel (CPU) and the torch path pick the same cells."""
+        (:meth:`visit_thresholds`), each at a random point inside the cell; then a cell is
+        occupied when its value exceeds ``min(mean over seen cells, threshold)``.
+
+        A visited cell with ``decay * occ > skip_above * threshold`` only decays, without
+        an evaluation: it stays occupied whatever its density, and its value can fall
+        below the threshold only after ``log(skip_above) / -log(decay)`` more visits (54
+        at the defaults), all of them evaluated, any one of which that finds density
+        restores it, as the full update would. (Skipping every cell above the threshold
+        pruned cells that hold density in a small part of their volume on a single
+        unlucky point.) Mid-training this skips the unseen insides of things, a large
+        share of the occupied cells. The draws are :mod:`~mvgnerf.nerf.draws` of the cell
+        index, so the C++ kernel (CPU) and the torch path pick the same cells."""
         p_uniform, p_occupied = self.visit_thresholds(fraction, warmup)
         seed = new_seed(generator, self.occs.device)
         ops = _ext.load_kernel() if self.occs.device.type == "cpu" and self.occs.dtype == torch.float32 else None
         if ops is not None:
             idx, x = ops.occupancy_select(self.occs, self.binary, self.aabb.contiguous(), p_uniform, p_occupied, seed,
-                                          decay, threshold)
+                                          decay, skip_above * threshold)
         else:
-            idx, x = self._select_torch(p_uniform, p_occupied, seed, decay, threshold)
+            idx, x = self._select_torch(p_uniform, p_occupied, seed, decay, skip_above * threshold)
         new = torch.cat([density_fn(x[s : s + chunk]) for s in range(0, len(idx), chunk)]) if len(idx) else x[:, 0]
         if ops is not None:
             self.binary = ops.occupancy_finish(self.occs, idx, new.contiguous(), threshold)
         else:
             self.binary = self._finish_torch(idx, new, threshold)
 
-    def _select_torch(self, p_uniform: int, p_occupied: int, seed: int, decay: float, threshold: float):
+    def _select_torch(self, p_uniform: int, p_occupied: int, seed: int, decay: float, skip_level: float):
         """Reference of the kernel's ``occupancy_select``: decays the visited seen cells
-        in place; returns those at or below ``threshold`` (``idx [E]``, ascending) and a
+        in place; returns those at or below ``skip_level`` (``idx [E]``, ascending) and a
         random point in each ``[E, 3]``."""
         cells = torch.arange(self.resolution**3, device=self.occs.device)
         visit = (hash32(cells, seed, 0) >> 8 < p_uniform) | (self.binary & (hash32(cells, seed, 1) >> 8 < p_occupied))
         idx = torch.nonzero(visit & (self.occs >= 0)).flatten()
         decayed = self.occs[idx] * decay
         self.occs[idx] = decayed
-        idx = idx[decayed <= threshold]
+        idx = idx[decayed <= skip_level]
         jitter = torch.stack([uniform(idx, seed, k, self.occs.dtype) for k in (2, 3, 4)], dim=-1)
         return idx, self.cell_centers(idx, jitter)
 

@@ -1241,11 +1241,11 @@ constexpr int64_t kCellBlock = 4096;
 
 // Visits cell c when draw 0 < p_uniform or (c occupied and draw 1 < p_occupied) (24-bit
 // integer thresholds); a visited seen cell decays in place (occs *= decay), and those
-// whose decayed value is <= threshold are returned, ascending, with a random point in
+// whose decayed value is <= skip_level are returned, ascending, with a random point in
 // each (draws 2..4 as the jitter): [idx [E] int64, x [E, 3]].
 std::vector<at::Tensor> occupancy_select(at::Tensor occs, const at::Tensor& binary, const at::Tensor& aabb,
                                          int64_t p_uniform, int64_t p_occupied, int64_t seed, double decay,
-                                         double threshold) {
+                                         double skip_level) {
   TORCH_CHECK(occs.device().is_cpu() && occs.is_contiguous() && occs.scalar_type() == at::kFloat, "occs must be contiguous float32");
   TORCH_CHECK(binary.is_contiguous() && binary.scalar_type() == at::kBool && binary.numel() == occs.numel(), "binary must match occs");
   TORCH_CHECK(aabb.is_contiguous() && aabb.scalar_type() == at::kFloat && aabb.numel() == 6, "aabb must be float32 [2, 3]");
@@ -1256,7 +1256,7 @@ std::vector<at::Tensor> occupancy_select(at::Tensor occs, const at::Tensor& bina
   const bool* bp = binary.data_ptr<bool>();
   const float* ab = aabb.data_ptr<float>();
   const uint32_t sd = static_cast<uint32_t>(seed);
-  const float dec = static_cast<float>(decay), thr = static_cast<float>(threshold);
+  const float dec = static_cast<float>(decay), thr = static_cast<float>(skip_level);
   auto visited = [&](int64_t c) {
     return static_cast<int64_t>(draw32(c, sd, 0) >> 8) < p_uniform ||
            (bp[c] && static_cast<int64_t>(draw32(c, sd, 1) >> 8) < p_occupied);
@@ -1501,7 +1501,7 @@ TORCH_LIBRARY(mvgnerf_nerf, m) {
   m.def("top_weights(Tensor w, Tensor ray, int R, Tensor use, float w_min, int k) -> Tensor");
   m.def("fd_points(Tensor x, float h, Tensor aabb) -> Tensor[]");
   m.def("stratified(Tensor near, Tensor far, int S, int seed) -> Tensor");
-  m.def("occupancy_select(Tensor(a!) occs, Tensor binary, Tensor aabb, int p_uniform, int p_occupied, int seed, float decay, float threshold) -> Tensor[]");
+  m.def("occupancy_select(Tensor(a!) occs, Tensor binary, Tensor aabb, int p_uniform, int p_occupied, int seed, float decay, float skip_level) -> Tensor[]");
   m.def("occupancy_finish(Tensor(a!) occs, Tensor idx, Tensor sigma, float threshold) -> Tensor");
   m.def("head_forward(Tensor h, Tensor sh, Tensor ray, Tensor rows, Tensor w_last, Tensor b_last, Tensor[] col_w, Tensor[] col_b) -> Tensor[]");
 }
