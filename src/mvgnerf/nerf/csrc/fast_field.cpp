@@ -839,22 +839,24 @@ at::Tensor hash_encode(const at::Tensor& x01, const at::Tensor& table, const at:
 // ------------------------------------------------------------------ sampler ops
 // Mirror OccupancyGrid.query and RadianceModel._early_stop_torch (tested against them).
 
-// x = o + t d rounded twice, as torch computes it (cell boundaries must agree): the empty
-// asm makes td a value of its own, so the compiler cannot fuse it into an FMA (an
-// optimize("fp-contract=off") attribute is not inherited by lambdas it is inlined into).
-inline void ray_point(const float* o, const float* d, float t, float* x) {
-  for (int k = 0; k < 3; ++k) {
-    float td = t * d[k];
+// A float the compiler cannot fuse into a following multiply-add: the empty asm makes
+// it a value of its own (an optimize("fp-contract=off") attribute is not inherited by
+// lambdas a function is inlined into).
+inline float opaque(float v) {
 #if defined(__x86_64__)
-    asm("" : "+x"(td));
+  asm("" : "+x"(v));
 #elif defined(__aarch64__)
-    asm("" : "+w"(td));
+  asm("" : "+w"(v));
 #else
-    volatile float v = td;
-    td = v;
+  volatile float w = v;
+  v = w;
 #endif
-    x[k] = o[k] + td;
-  }
+  return v;
+}
+
+// x = o + t d rounded twice, as torch computes it (cell boundaries must agree).
+inline void ray_point(const float* o, const float* d, float t, float* x) {
+  for (int k = 0; k < 3; ++k) x[k] = o[k] + opaque(t * d[k]);
 }
 
 // Whether o + t d lies in the box ab and in an occupied cell of the r^3 grid bp
@@ -1200,18 +1202,6 @@ inline uint32_t draw32(int64_t counter, uint32_t seed, int k) {
   return h;
 }
 
-// A float the compiler cannot fuse into a following multiply-add (see ray_point).
-inline float opaque(float v) {
-#if defined(__x86_64__)
-  asm("" : "+x"(v));
-#elif defined(__aarch64__)
-  asm("" : "+w"(v));
-#else
-  volatile float w = v;
-  v = w;
-#endif
-  return v;
-}
 
 // t [R, S]: rendering.stratified_samples(near, far, S, u) with u[ray, i] the draw 0 of
 // counter ray * S + i, rounded as torch does: near + (i + u) * ((far - near) / S).
