@@ -58,6 +58,11 @@ def test_training_decreases_the_loss_and_records_the_stage(scene_copy):
     last = np.mean([e["total"] for e in steps[-5:]])
     assert last < 0.8 * first
     assert all(k in steps[0] for k in ("rgb", "depth", "normal", "total"))
+    # the fast field's default distortion term, weighted in the total
+    assert cfg.lambda_dist == 0.002 and all("distortion" in e for e in steps)
+    e = steps[-1]
+    paper = e["rgb"] + 0.1 * (e["depth"] + e["normal"])
+    assert abs(e["total"] - (paper + 0.002 * e["distortion"])) < 1e-5 + 1e-3 * e["total"]
     entry = Workspace(scene_copy).stage("train")
     assert entry["latest"] == "mvg-nerf-fast" and entry["runs"]["mvg-nerf-fast"]["steps"] == 20
 
@@ -167,6 +172,8 @@ def test_ctrl_c_saves_a_checkpoint(scene_copy, monkeypatch):
 def test_vanilla_field_trains_a_few_steps(scene_copy):
     cfg = tiny(scene_copy, field="vanilla", method="nerf-depth", steps=2, batch_rays=8)
     assert run_train(cfg) == 0
+    log = [json.loads(line) for line in (scene_copy / "nerf" / "nerf-depth-vanilla" / "log.jsonl").read_text().splitlines()]
+    assert all("distortion" not in e for e in log if "total" in e)  # the paper's loss: no distortion term
     field, norm, meta = load_field(scene_copy / "nerf" / "nerf-depth-vanilla")
     assert meta["field"] == "vanilla" and field.density(torch.zeros(4, 3)).shape == (4,)
 

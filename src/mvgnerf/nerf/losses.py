@@ -10,9 +10,11 @@
 * ``L_norm = mean_r c(r) Σ_k Huber_δn(N_k(r) - N̂_k(r))``: per-component error of the
   camera-frame normal (unitless), ``N`` the MVS normal, ``N̂ = R Σ w n``.
 * ``Huber_δ(x) = x²/2`` for ``|x| ≤ δ``, ``δ(|x| - δ/2)`` beyond (torch's convention).
-* Beyond the paper, off by default: ``λ_dist L_dist`` with ``L_dist`` mip-NeRF 360's
-  distortion loss averaged over rays (NeRF units of length), against floaters
-  (:func:`~mvgnerf.nerf.rendering.distortion_packed`; the fast field only).
+* Beyond the paper, for the fast field only: ``λ_dist L_dist`` with ``L_dist`` mip-NeRF
+  360's distortion loss averaged over rays (NeRF units of length), against floaters
+  (:func:`~mvgnerf.nerf.rendering.distortion_packed`). ``mvgnerf train`` sets
+  ``λ_dist = 0.002`` (without it the fast field's test PSNR fell with training);
+  ``--lambda-dist 0`` is the paper's loss exactly, as the vanilla field always uses.
 
 The paper writes sums over the rays of a batch; the means here differ only by the
 constant batch size, which keeps λ_geom independent of it. Rays without an MVS
