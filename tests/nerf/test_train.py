@@ -58,11 +58,10 @@ def test_training_decreases_the_loss_and_records_the_stage(scene_copy):
     last = np.mean([e["total"] for e in steps[-5:]])
     assert last < 0.8 * first
     assert all(k in steps[0] for k in ("rgb", "depth", "normal", "total"))
-    # the fast field's default distortion term, weighted in the total
-    assert cfg.lambda_dist == 0.002 and all("distortion" in e for e in steps)
+    # the paper's loss by default: no distortion term
+    assert cfg.lambda_dist == 0 and all("distortion" not in e for e in steps)
     e = steps[-1]
-    paper = e["rgb"] + 0.1 * (e["depth"] + e["normal"])
-    assert abs(e["total"] - (paper + 0.002 * e["distortion"])) < 1e-5 + 1e-3 * e["total"]
+    assert abs(e["total"] - (e["rgb"] + 0.1 * (e["depth"] + e["normal"]))) < 1e-5 + 1e-3 * e["total"]
     entry = Workspace(scene_copy).stage("train")
     assert entry["latest"] == "mvg-nerf-fast" and entry["runs"]["mvg-nerf-fast"]["steps"] == 20
 
@@ -169,11 +168,20 @@ def test_ctrl_c_saves_a_checkpoint(scene_copy, monkeypatch):
     assert read_checkpoint(scene_copy / "nerf" / "mvg-nerf-fast" / CHECKPOINT_NAME)["step"] == 2
 
 
+def test_distortion_option_adds_its_weighted_term(scene_copy):
+    assert run_train(tiny(scene_copy, method="nerf", steps=3, lambda_dist=0.002)) == 0
+    log = [json.loads(line) for line in (scene_copy / "nerf" / "nerf-fast" / "log.jsonl").read_text().splitlines()]
+    steps = [e for e in log if "total" in e]
+    assert len(steps) == 3 and all(e["distortion"] > 0 for e in steps)
+    for e in steps:
+        assert abs(e["total"] - (e["rgb"] + 0.002 * e["distortion"])) < 1e-6 + 1e-4 * e["total"]
+
+
 def test_vanilla_field_trains_a_few_steps(scene_copy):
-    cfg = tiny(scene_copy, field="vanilla", method="nerf-depth", steps=2, batch_rays=8)
+    cfg = tiny(scene_copy, field="vanilla", method="nerf-depth", steps=2, batch_rays=8, lambda_dist=0.002)
     assert run_train(cfg) == 0
     log = [json.loads(line) for line in (scene_copy / "nerf" / "nerf-depth-vanilla" / "log.jsonl").read_text().splitlines()]
-    assert all("distortion" not in e for e in log if "total" in e)  # the paper's loss: no distortion term
+    assert all("distortion" not in e for e in log if "total" in e)  # the fast field's option only
     field, norm, meta = load_field(scene_copy / "nerf" / "nerf-depth-vanilla")
     assert meta["field"] == "vanilla" and field.density(torch.zeros(4, 3)).shape == (4,)
 

@@ -10,11 +10,11 @@
 * ``L_norm = mean_r c(r) Σ_k Huber_δn(N_k(r) - N̂_k(r))``: per-component error of the
   camera-frame normal (unitless), ``N`` the MVS normal, ``N̂ = R Σ w n``.
 * ``Huber_δ(x) = x²/2`` for ``|x| ≤ δ``, ``δ(|x| - δ/2)`` beyond (torch's convention).
-* Beyond the paper, for the fast field only: ``λ_dist L_dist`` with ``L_dist`` mip-NeRF
-  360's distortion loss averaged over rays (NeRF units of length), against floaters
-  (:func:`~mvgnerf.nerf.rendering.distortion_packed`). ``mvgnerf train`` sets
-  ``λ_dist = 0.002`` (without it the fast field's test PSNR fell with training);
-  ``--lambda-dist 0`` is the paper's loss exactly, as the vanilla field always uses.
+* Beyond the paper, off by default, for the fast field only: ``λ_dist L_dist`` with
+  ``L_dist`` mip-NeRF 360's distortion loss averaged over rays (NeRF units of length),
+  against floaters (:func:`~mvgnerf.nerf.rendering.distortion_packed`). It keeps
+  ``mvg-nerf``'s test views from getting worse with training, but rgb-only ``nerf``
+  collapses with it (``--lambda-dist`` in ``mvgnerf train --help``).
 
 The paper writes sums over the rays of a batch; the means here differ only by the
 constant batch size, which keeps λ_geom independent of it. Rays without an MVS
