@@ -147,6 +147,11 @@ class Field(nn.Module):
     def inside(self, x: torch.Tensor) -> torch.Tensor:  # [N, 3] -> [N] bool
         return ((x >= self.aabb[0]) & (x <= self.aabb[1])).all(dim=-1)
 
+    def density_gradient_fd(self, x: torch.Tensor, h: float) -> tuple[torch.Tensor, torch.Tensor]:
+        """``∇σ [N, 3]`` by central differences and the mean of the six densities ``[N]``
+        (:func:`~mvgnerf.nerf.rendering.density_gradient_fd`); fields may fuse it."""
+        return density_gradient_fd(self.density, x, h, return_density=True)
+
 
 class VanillaField(Field):
     """NeRF's MLP (Mildenhall et al. 2020), as used by MVG-NeRF."""
@@ -365,7 +370,7 @@ class FastField(Field):
         on the CPU the six points of each ``x`` are made in C++ and evaluated in one
         fused call, point-major; else the generic function."""
         if x.shape[0] == 0 or not self.kernel_active(x):
-            return density_gradient_fd(self.density, x, h, return_density=True)
+            return super().density_gradient_fd(x, h)
         x01, inside = _ext.load_kernel().fd_points(x.contiguous(), float(h), self.aabb.contiguous())
         dens = self._linears(self.density_mlp)
         params = [p for m in dens for p in (m.weight, m.bias)]

@@ -45,7 +45,6 @@ from mvgnerf.nerf.rendering import (
     composite_rgb,
     distortion_packed,
     density_gradient_autograd,
-    density_gradient_fd,
     flat_density,
     normals_from_gradient,
     ray_aabb,
@@ -225,10 +224,8 @@ class RadianceModel(nn.Module):
         if cfg.normals == "autograd":
             grad, dens = density_gradient_autograd(field.density, pts, create_graph=torch.is_grad_enabled(),
                                                    return_density=True)
-        elif isinstance(field, FastField):
-            grad, dens = field.density_gradient_fd(pts, cfg.normal_step)
         else:
-            grad, dens = density_gradient_fd(field.density, pts, cfg.normal_step, return_density=True)
+            grad, dens = field.density_gradient_fd(pts, cfg.normal_step)
         ok = ~flat_density(grad, dens, cfg.normal_min_log_gradient)
         idx, r, grad = idx[ok], r[ok], grad[ok]
         n = normals_from_gradient(grad)  # [M, 3]
