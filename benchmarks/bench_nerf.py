@@ -12,6 +12,9 @@ Modes (``--mode``):
 * ``floaters``: test-view PSNR and geometry across training seeds for background
   models and distortion weights (floaters made seeds differ by 5 dB).
 * ``occupancy``: how stale the occupancy grid gets with smaller update fractions.
+* ``longrun``: mvg-nerf for ``--train-steps`` steps (learning rate over the steps) per
+  seed: training PSNR, normal loss and the share of normal points whose log-density
+  ``g_0`` is beyond the density's clamp, along the run (long runs used to diverge).
 * ``normals``: how many samples per ray carry the composited normal, and what
   leaving out the light ones changes in ``N̂``.
 * ``geometry``: nerf, nerf-depth, mvg-nerf (and mvg-nerf without MVS-guided sampling)
@@ -468,9 +471,65 @@ def mode_normals(args) -> None:
     record("NeRF normal samples", body)
 
 
+def mode_longrun(args) -> None:
+    """Per seed, one run of ``--train-steps`` steps; every ``--every`` steps: the mean
+    training PSNR and normal loss over the last 50 steps, and on a fixed batch of 4096
+    training rays the share of normal points with ``g_0 > MAX_LOG_SIGMA`` (saturated
+    density) and the largest ``g_0`` there; the test PSNR at the end."""
+    import torch
+
+    from mvgnerf.nerf.fields import MAX_LOG_SIGMA, hash_encode_torch
+    from mvgnerf.nerf.losses import psnr, ray_confidence
+    from mvgnerf.nerf.train import TrainConfig, _Run
+
+    rows = []
+    for seed in args.seeds:
+        cfg = TrainConfig(args.ws, method="mvg-nerf", field="fast", run_name=f"longrun-s{seed}", steps=args.train_steps,
+                          eval_every=0, eval_views=3, eval_downscale=2, overwrite=True, progress=False,
+                          threads=args.threads or 1, seed=seed)
+        run = _Run(cfg)
+        run.prepare()
+        f = run.model.field
+        fixed = torch.randint(0, len(run.bank), (4096,), generator=torch.Generator().manual_seed(123))
+        points = {}
+
+        def keep(x, h, _orig=f.density_gradient_fd):
+            points["x"] = x.detach()
+            return _orig(x, h)
+
+        recent = []
+        while run.step < args.train_steps:
+            res = run.train_step()
+            run.step += 1
+            recent = (recent + [(res["rgb"], res["normal"])])[-50:]
+            if run.step % args.every == 0 or run.step == args.train_steps:
+                batch = run.bank.batch(fixed)
+                conf = ray_confidence(run.method, batch["depth"], batch["confidence"])
+                nr = (conf > 0) & (batch["normal"].norm(dim=-1) > 0.5)
+                f.density_gradient_fd = keep
+                with torch.no_grad():
+                    run.model.render_rays(batch["origins"], batch["directions"], train=True,
+                                          generator=torch.Generator().manual_seed(5), prior_depth=batch["depth"],
+                                          prior_conf=conf, normals=True, normal_rays=nr, R_cam=batch["R_cam"])
+                    del f.density_gradient_fd
+                    x = points["x"]
+                    g0 = f.density_mlp(hash_encode_torch(f._x01(x), f.table, f.resolutions, f.table_size))[:, 0]
+                rgb = float(np.mean([r for r, _ in recent]))
+                rows.append([seed, run.step, round(psnr(rgb), 2), round(float(np.mean([n for _, n in recent])), 4),
+                             round((g0 > MAX_LOG_SIGMA).float().mean().item(), 4), round(g0.max().item(), 1),
+                             round(run.evaluate()["test_psnr"], 2) if run.step == args.train_steps else ""])
+                print(rows[-1], flush=True)
+    body = (table(["seed", "step", "train PSNR (last 50 steps)", "normal loss (last 50)",
+                   f"normal points with g0 > {MAX_LOG_SIGMA:g}", "max g0", "test PSNR (3 views, 1/2 res)"], rows)
+            + f"\n\nmvg-nerf, fast field, {args.train_steps} steps (learning rate decayed over them), "
+            f"{args.threads or 1} thread(s), object scene 320x240. g0 on the normal points of a fixed batch of "
+            f"4096 training rays. {PRIOR_LABEL}" + (f"\n\n{args.note}" if args.note else ""))
+    record("NeRF long-run divergence", body)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--mode", choices=["throughput", "quality", "batch", "geometry", "normals", "floaters", "occupancy", "_child"], required=True)
+    p.add_argument("--mode", choices=["throughput", "quality", "batch", "geometry", "normals", "floaters", "occupancy", "longrun", "_child"], required=True)
     p.add_argument("--ws", type=Path, default=Path("/tmp/nerf_bench_ws"), help="workspace (created if missing)")
     p.add_argument("--minutes", type=float, default=30.0)
     p.add_argument("--short-minutes", type=float, default=5.0)
@@ -489,7 +548,8 @@ def main() -> None:
     p.add_argument("--configs", nargs="+", default=["learned:0", "learned:0.002"],
                    help="floaters: BACKGROUND:LAMBDA_DIST settings compared")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="floaters: training seeds")
-    p.add_argument("--train-steps", type=int, default=2000, help="floaters: training steps per run")
+    p.add_argument("--train-steps", type=int, default=2000, help="floaters, longrun: training steps per run")
+    p.add_argument("--every", type=int, default=1000, help="longrun: steps between measurements")
     p.add_argument("--fractions", type=float, nargs="+", default=[0.25, 0.0625],
                    help="occupancy: update fractions compared")
     p.add_argument("--priors", choices=["mvs", "corrupted-gt"], default="mvs",
@@ -501,7 +561,8 @@ def main() -> None:
         return
     ensure_scene(args.ws, args.priors)
     {"throughput": mode_throughput, "quality": mode_quality, "batch": mode_batch, "geometry": mode_geometry,
-     "normals": mode_normals, "floaters": mode_floaters, "occupancy": mode_occupancy}[args.mode](args)
+     "normals": mode_normals, "floaters": mode_floaters, "occupancy": mode_occupancy,
+     "longrun": mode_longrun}[args.mode](args)
 
 
 if __name__ == "__main__":

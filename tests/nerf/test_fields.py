@@ -91,6 +91,41 @@ def test_fused_kernel_matches_torch_forward_and_gradients(color_layers):
         assert (g1[name] - g0[name]).abs().max() / scale < 1e-4, name
 
 
+@pytest.mark.parametrize("use_kernel", [True, False])
+def test_density_has_no_gradient_on_its_clamp(use_kernel):
+    """``σ = exp(min(g_0, 15))``: the gradient of ``Σ w σ`` with respect to the last
+    layer's σ bias is ``Σ w σ`` over the samples below the clamp only (brute force from
+    the torch trunk's ``g_0``), in the kernel and in torch, with part of the samples
+    pushed onto the clamp."""
+    from mvgnerf.nerf.fields import MAX_LOG_SIGMA
+
+    if use_kernel and _ext.load_kernel() is None:
+        pytest.skip("C++ kernel unavailable (no compiler)")
+    f = _small_field()
+    x, d = _points()
+    x = x.clamp(-1.45, 1.45)  # inside the box: every sample has a density
+    with torch.no_grad():
+        enc = hash_encode_torch(f._x01(x), f.table, f.resolutions, f.table_size)
+        g0 = f.density_mlp(enc)[:, 0]
+        s = g0.sort().values
+        lo = 2 * len(s) // 5
+        k = lo + int((s[lo + 1 : len(s) - lo] - s[lo : len(s) - lo - 1]).argmax())  # the widest gap near the median
+        f.density_mlp[-1].bias[0] += MAX_LOG_SIGMA - 0.5 * (s[k] + s[k + 1])  # about half on the clamp, none near it
+        g0 = f.density_mlp(enc)[:, 0]
+    below = g0 < MAX_LOG_SIGMA
+    assert 0.3 < below.float().mean() < 0.7
+    w = torch.rand(len(x), generator=torch.Generator().manual_seed(3))
+    f.use_kernel = use_kernel
+    for fn in (lambda: f.density(x), lambda: f(x, d)[0]):
+        f.zero_grad()
+        sigma = fn()
+        (w * sigma).sum().backward()
+        assert torch.allclose(sigma, torch.exp(g0.clamp(max=MAX_LOG_SIGMA)), rtol=1e-4)
+        want = (w * sigma.detach() * below).sum()
+        got = f.density_mlp[-1].bias.grad[0]
+        assert abs(got - want) <= 1e-4 * want, (got, want)
+
+
 @needs_kernel
 def test_fused_density_only_path_matches_torch():
     f = _small_field()

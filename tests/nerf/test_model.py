@@ -190,17 +190,16 @@ def test_packed_fast_path_renders_like_dense_compositing():
 
 
 def test_normals_leave_out_saturated_points_and_keep_their_gradient_bounded():
-    """Inside an opaque region the density sits at trunc_exp's clamp: central differences
-    give grad sigma = 0 while the backward passes exp(15) through the clamp, and the
-    normal's Jacobian there is 1/sqrt(eps); that product made long runs diverge. The
-    normal leaves such points out (no contribution, no gradient); a point on the slope
-    counts. Without the guard (threshold -1) the gradient explodes."""
-    from mvgnerf.nerf.fields import trunc_exp
+    """Inside an opaque region the density is flat (here at a clamp) while its
+    parameters still move it by amounts that vary in space (as a hash grid's): central
+    differences give grad sigma = 0, the normal's Jacobian there is 1/sqrt(eps), and the
+    product made long runs diverge. The normal leaves such points out (no contribution,
+    no gradient); a point on the slope counts. Without the guard (threshold -1) the
+    gradient explodes."""
+    a = torch.nn.Parameter(torch.tensor(0.0))
 
-    a = torch.nn.Parameter(torch.tensor(1.0))
-
-    def density(x):  # log-density 30 a (1 - |x|): clamped (flat) for |x| < 0.5, a slope outside
-        return trunc_exp(30.0 * a * (1.0 - x.norm(dim=-1)))
+    def density(x):  # log-density 30 (1 - |x|) clamped at 15 (flat for |x| < 0.5), plus a x_0 (0 at a = 0)
+        return torch.exp((30.0 * (1.0 - x.norm(dim=-1))).clamp(max=15.0) + a * x[:, 0])
 
     o = torch.tensor([[0.1, -0.1, -1.0], [0.0, 0.0, -1.0]])
     d = torch.tensor([[0.0, 0.0, 1.0], [0.0, 0.0, 1.0]])

@@ -312,7 +312,7 @@ def test_rendered_sphere_normals_in_camera_frame_face_the_camera():
 
 
 def test_flat_density_flags_saturated_and_flat_points_only():
-    """A ball whose inside sits at a clamp (as trunc_exp's) inside a smooth falloff: the
+    """A ball whose inside sits at a clamp (as the fast field's density) inside a smooth falloff: the
     six offsets of an inside point are equal, its gradient is zero and it is flagged;
     points on the falloff, where |grad log sigma| = 20 per unit, are kept."""
 

@@ -13,8 +13,11 @@ A :class:`Field` maps NeRF-frame points to density and colour::
 * :class:`FastField`: a multiresolution hash grid (instant-ngp) with tiny MLPs. On the
   CPU a fused C++ kernel (:mod:`mvgnerf.nerf._ext`) runs the encoding and both MLPs
   forward and backward; elsewhere (CUDA) or without a compiler the pure-torch path
-  computes the same function. Density ``σ = trunc_exp(g_0)``: ``exp(min(g_0, 15))``
-  whose gradient is ``exp(min(g_0, 15))``, so it never vanishes.
+  computes the same function. Density ``σ = clamped_exp(g_0) = exp(min(g_0, 15))``
+  with its true gradient, ``σ`` below the clamp and 0 on it. (instant-ngp's trunc_exp
+  passes ``exp(15)`` through the clamp; there the loss on the central-difference normals
+  kept pushing ``g_0`` up at saturated points, which cannot change ``σ``, until the run
+  diverged: benchmarks/RESULTS.md, "NeRF long-run divergence".)
 * :class:`OccupancyGrid`: a binary grid of cells that may hold density (EMA of the
   field's density, as in instant-ngp / nerfacc), used to skip empty space.
 """
@@ -114,20 +117,9 @@ def hash_encode_torch(
     return torch.cat(feats, dim=-1)
 
 
-class _TruncExp(torch.autograd.Function):
-    @staticmethod
-    def forward(ctx, x):
-        ctx.save_for_backward(x)
-        return torch.exp(x.clamp(max=MAX_LOG_SIGMA))
-
-    @staticmethod
-    def backward(ctx, grad):
-        (x,) = ctx.saved_tensors
-        return grad * torch.exp(x.clamp(max=MAX_LOG_SIGMA))
-
-
-def trunc_exp(x: torch.Tensor) -> torch.Tensor:
-    return _TruncExp.apply(x)
+def clamped_exp(x: torch.Tensor) -> torch.Tensor:
+    """``exp(min(x, MAX_LOG_SIGMA))``; autograd gives its true gradient (0 on the clamp)."""
+    return torch.exp(x.clamp(max=MAX_LOG_SIGMA))
 
 
 # ---------------------------------------------------------------------- fields
@@ -317,7 +309,7 @@ class FastField(Field):
     def _torch(self, x: torch.Tensor, sh: torch.Tensor | None, color: bool):
         enc = hash_encode_torch(self._x01(x), self.table, self.resolutions, self.table_size)
         g = self.density_mlp(enc)
-        sigma = trunc_exp(g[:, 0])
+        sigma = clamped_exp(g[:, 0])
         rgb = torch.sigmoid(self.color_mlp(torch.cat([g, sh], dim=-1))) if color else None
         return sigma, rgb
 

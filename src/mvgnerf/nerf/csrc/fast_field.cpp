@@ -4,7 +4,7 @@
 // Mirrors mvgnerf/nerf/fields.py (the pure-torch reference it is tested against):
 //   enc  = hash_encode(x01)                         [N, L*F]
 //   g    = Wd_k(... relu(Wd_0 enc + b) ...)         [N, G]   density MLP, raw outputs
-//   sigma= exp(min(g[:,0], 15))                     [N]      trunc_exp
+//   sigma= exp(min(g[:,0], 15))                     [N]      clamped_exp (0 gradient on the clamp)
 //   ci   = [g, sh]                                  [N, G + 16]
 //   rgb  = sigmoid(Wc_k(... relu(Wc_0 ci + b) ...)) [N, 3]
 // Hash: instant-ngp's (x * 1) ^ (y * 2654435761) ^ (z * 805459861) mod T for levels
@@ -39,6 +39,7 @@ constexpr uint32_t kP1 = 2654435761u;
 constexpr uint32_t kP2 = 805459861u;
 constexpr int kBlock = 128;
 constexpr float kMaxLogSigma = 15.0f;
+const float kMaxSigma = std::exp(kMaxLogSigma);  // sigma on the clamp
 constexpr int kPrefetch = 4;  // groups of 8 samples whose table rows are prefetched ahead
 
 struct Grid {
@@ -726,8 +727,9 @@ std::vector<at::Tensor> field_backward(const at::Tensor& x01, const at::Tensor& 
         for (int64_t k = 0; k < static_cast<int64_t>(B) * G; ++k) d_g[k] = d_ci[k];
       }
       for (int b = 0; b < B; ++b) {
-        // trunc_exp: the gradient is exp(min(g0, 15)) = sigma
-        d_g[b * GL] += gs[n0 + b] * sp[n0 + b];
+        // sigma = exp(min(g0, 15)): its gradient is sigma below the clamp and 0 on it
+        // (a gradient there cannot change sigma, and one loss then pushed g0 without end)
+        if (sp[n0 + b] < kMaxSigma) d_g[b * GL] += gs[n0 + b] * sp[n0 + b];
       }
       mlp_bwd(dens, B, din, d_g, g, d_blk, static_cast<int>(LF), mlp_scratch, W, GL);
       for (int64_t l = 0; l < grid.L; ++l)
