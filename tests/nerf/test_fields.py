@@ -216,6 +216,58 @@ def test_autograd_normals_use_the_twice_differentiable_torch_path():
     assert f.table.grad is not None and torch.isfinite(f.table.grad).all()
 
 
+def _direction(el, az, r=2.5):
+    return r * torch.stack([el.cos() * az.cos(), el.cos() * az.sin(), el.sin()], dim=-1)
+
+
+def test_envmap_lookup_hits_texel_centres_wraps_azimuth_and_clamps_at_poles():
+    from mvgnerf.nerf.fields import envmap_lookup
+
+    H, W = 4, 8
+    tex = torch.randn(H, W, 2, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    i, j = torch.arange(H).repeat_interleave(W), torch.arange(W).repeat(H)
+    el = -math.pi / 2 + (i.double() + 0.5) * math.pi / H
+    az = -math.pi + (j.double() + 0.5) * 2 * math.pi / W
+    assert torch.allclose(envmap_lookup(_direction(el, az), tex), tex[i, j], atol=1e-9)
+    # on the seam (azimuth +-pi), half way between the last and the first column
+    el0 = -math.pi / 2 + 2.5 * math.pi / H
+    seam = _direction(torch.tensor([el0, el0], dtype=torch.float64), torch.tensor([math.pi, -math.pi], dtype=torch.float64))
+    want = 0.5 * (tex[2, W - 1] + tex[2, 0])
+    assert torch.allclose(envmap_lookup(seam, tex), want.expand(2, -1), atol=1e-9)
+    # a quarter of a texel off a centre in azimuth: linear interpolation
+    q = _direction(torch.tensor([el0], dtype=torch.float64), torch.tensor([-math.pi + 1.75 * 2 * math.pi / W], dtype=torch.float64))
+    assert torch.allclose(envmap_lookup(q, tex)[0], 0.75 * tex[2, 1] + 0.25 * tex[2, 2], atol=1e-9)
+    # straight up: the top row, interpolated in azimuth only
+    up = envmap_lookup(torch.tensor([[0.0, 0.0, 1.0]], dtype=torch.float64), tex)[0]
+    assert torch.allclose(up, 0.5 * (tex[H - 1, 3] + tex[H - 1, 4]), atol=1e-9)
+
+
+def test_envmap_background_fits_a_sharp_sky():
+    """The envmap background learns a sky with sharp bands (the built-in scenes' kind)
+    that the SH-based MLP background cannot: after the same Adam steps its error is
+    far lower."""
+    from mvgnerf.nerf.fields import Background
+
+    g = torch.Generator().manual_seed(1)
+    d = torch.randn(4000, 3, generator=g)
+    u = d / d.norm(dim=-1, keepdim=True)
+    az = torch.atan2(u[:, 1], u[:, 0])
+    bands = (torch.sin(6 * az) * torch.cos(9 * u[:, 2]) > 0).float()
+    target = torch.stack([0.2 + 0.6 * bands, 0.5 + 0.3 * u[:, 2], 0.8 - 0.5 * bands], dim=-1)
+    err = {}
+    for kind in ("learned", "envmap"):
+        torch.manual_seed(0)
+        bg = Background(kind)
+        opt = torch.optim.Adam(bg.parameters(), lr=1e-2)
+        for _ in range(200):
+            opt.zero_grad()
+            loss = ((bg(d) - target) ** 2).mean()
+            loss.backward()
+            opt.step()
+        err[kind] = loss.item()
+    assert err["envmap"] < 0.25 * err["learned"], err
+
+
 def test_encodings_and_vanilla_field_shapes():
     x = torch.rand(7, 3)
     assert positional_encoding(x, 10).shape == (7, 63)

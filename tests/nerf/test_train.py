@@ -66,6 +66,35 @@ def test_training_decreases_the_loss_and_records_the_stage(scene_copy):
     assert entry["latest"] == "mvg-nerf-fast" and entry["runs"]["mvg-nerf-fast"]["steps"] == 20
 
 
+def test_field_box_follows_the_scene_box(scene_copy):
+    """The field's box is ``bound`` times the scene box's half-extents on each axis (the
+    object scene's box is flat: z half the others), holds every ground-truth surface
+    point, and a checkpoint without a stored extent still loads as the cube."""
+    from mvgnerf.data.normalization import Normalization
+    from mvgnerf.nerf.checkpoint import build_model, model_config_from
+    from mvgnerf.nerf.fields import box
+    from mvgnerf.nerf.model import RadianceModel
+    from mvgnerf.nerf.train import MIN_EXTENT, scene_extent
+
+    assert run_train(tiny(scene_copy, steps=1, bound=1.5)) == 0
+    state = read_checkpoint(scene_copy / "nerf" / "mvg-nerf-fast" / CHECKPOINT_NAME)
+    norm = Workspace(scene_copy).normalization()
+    half = (norm.box_max - norm.box_min) / 2 * norm.scale
+    assert abs(half.max() - 1) < 1e-9 and half.min() < 0.8  # flat: the test means something
+    model = build_model(state, "cpu")
+    assert torch.allclose(model.aabb, box((1.5 * half).tolist()), atol=1e-6)
+    import trimesh
+
+    pts = norm.nerf_from_world_points(np.asarray(trimesh.load(scene_copy / "gt" / "points.ply").vertices))
+    ground = np.abs(pts[:, 2] - pts[:, 2].min()) < 1e-6
+    inside = np.all(np.abs(pts) <= model.aabb[1].numpy() + 1e-6, axis=1)
+    assert inside[~ground].all()  # every object point (the ground plane may reach past it)
+    del state["model_config"]["extent"]  # an older checkpoint: the cube
+    assert torch.allclose(RadianceModel(model_config_from(state["model_config"])).aabb, box(1.5))
+    flat = Normalization.from_box(np.array([-1.0, -1.0, 0.0]), np.array([1.0, 1.0, 0.1]))
+    assert scene_extent(flat) == (1.0, 1.0, MIN_EXTENT)
+
+
 def test_checkpoint_loads_weights_only_and_resume_continues(scene_copy):
     assert run_train(tiny(scene_copy, steps=4)) == 0
     path = scene_copy / "nerf" / "mvg-nerf-fast" / CHECKPOINT_NAME

@@ -52,6 +52,11 @@ class Normalization:
         return Normalization.from_box(lo - pad, hi + pad)
 
     @property
+    def half_extent(self) -> np.ndarray:
+        """The scene box's half-extents in NeRF units, ``[3]`` (the largest is 1)."""
+        return (self.box_max - self.box_min) / 2.0 * self.scale
+
+    @property
     def matrix(self) -> np.ndarray:
         """``nerf_from_world`` as a ``[4, 4]`` homogeneous matrix."""
         m = np.eye(4)

@@ -58,7 +58,10 @@ def read_checkpoint(path: Path, map_location="cpu") -> dict:
 
 def model_config_from(d: dict) -> ModelConfig:
     known = {f.name for f in fields(ModelConfig)}
-    return ModelConfig(**{k: v for k, v in d.items() if k in known})
+    kw = {k: v for k, v in d.items() if k in known}
+    if "extent" in kw:
+        kw["extent"] = tuple(float(e) for e in kw["extent"])  # a list after JSON
+    return ModelConfig(**kw)
 
 
 def model_config_dict(cfg: ModelConfig) -> dict:

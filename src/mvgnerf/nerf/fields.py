@@ -25,6 +25,7 @@ A :class:`Field` maps NeRF-frame points to density and colour::
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import torch
 from torch import nn
@@ -125,6 +126,12 @@ def clamped_exp(x: torch.Tensor) -> torch.Tensor:
 # ---------------------------------------------------------------------- fields
 
 
+def box(half: float | Sequence[float]) -> torch.Tensor:
+    """The centred box ``[2, 3]`` (min, max) of half-size ``half`` (one or per axis)."""
+    h = torch.tensor(half, dtype=torch.float32).expand(3)
+    return torch.stack([-h, h])
+
+
 class Field(nn.Module):
     """Interface of the radiance fields (see the module docstring)."""
 
@@ -148,10 +155,10 @@ class Field(nn.Module):
 class VanillaField(Field):
     """NeRF's MLP (Mildenhall et al. 2020), as used by MVG-NeRF."""
 
-    def __init__(self, bound: float, pos_freqs: int = 10, dir_freqs: int = 4, width: int = 256,
+    def __init__(self, bound: float | Sequence[float], pos_freqs: int = 10, dir_freqs: int = 4, width: int = 256,
                  depth: int = 8, skip: int = 4) -> None:
         super().__init__()
-        self.register_buffer("aabb", torch.tensor([[-bound] * 3, [bound] * 3]))
+        self.register_buffer("aabb", box(bound))
         self.pos_freqs, self.dir_freqs, self.skip = pos_freqs, dir_freqs, skip
         d_pos, d_dir = 3 * (1 + 2 * pos_freqs), 3 * (1 + 2 * dir_freqs)
         layers = []
@@ -238,7 +245,7 @@ class FastField(Field):
 
     def __init__(
         self,
-        bound: float,
+        bound: float | Sequence[float],
         levels: int = 16,
         features: int = 2,
         log2_table: int = 17,
@@ -251,7 +258,7 @@ class FastField(Field):
         use_kernel: bool | None = None,
     ) -> None:
         super().__init__()
-        self.register_buffer("aabb", torch.tensor([[-bound] * 3, [bound] * 3]))
+        self.register_buffer("aabb", box(bound))
         self.table_size = 2**log2_table
         self.resolutions = hash_grid_resolutions(levels, base_resolution, finest_resolution)
         self.register_buffer("res", torch.tensor(self.resolutions, dtype=torch.long), persistent=False)
@@ -391,14 +398,46 @@ class FastField(Field):
         return sigma * self.inside(x), rgb
 
 
+ENVMAP_LEVELS = ((8, 16), (32, 64), (128, 256))  # (rows, columns): elevation x azimuth
+
+
+def envmap_lookup(
+    d: torch.Tensor,  # [R, 3] directions (any length)
+    texture: torch.Tensor,  # [H, W, C] equirectangular: rows from z = -1 up, columns from azimuth -pi
+) -> torch.Tensor:
+    """Bilinear lookup ``[R, C]`` of an equirectangular texture by direction: texel
+    ``(i, j)`` is centred at elevation ``-π/2 + (i + ½) π / H`` (``asin z``) and azimuth
+    ``-π + (j + ½) 2π / W`` (``atan2(y, x)``); azimuth wraps around, elevation is clamped
+    at the poles."""
+    H, W = texture.shape[0], texture.shape[1]
+    u = d / d.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    el = torch.asin(u[:, 2].clamp(-1.0, 1.0))
+    az = torch.atan2(u[:, 1], u[:, 0])
+    fi = ((el + 0.5 * math.pi) / math.pi * H - 0.5).clamp(0.0, H - 1.0)
+    fj = (az + math.pi) / (2.0 * math.pi) * W - 0.5
+    i0, j0 = fi.floor(), fj.floor()
+    wi, wj = (fi - i0)[:, None], (fj - j0)[:, None]
+    i0 = i0.long()
+    i1 = (i0 + 1).clamp(max=H - 1)
+    j0 = j0.long() % W
+    j1 = (j0 + 1) % W
+    return ((1 - wi) * ((1 - wj) * texture[i0, j0] + wj * texture[i0, j1])
+            + wi * ((1 - wj) * texture[i1, j0] + wj * texture[i1, j1]))
+
+
 class Background(nn.Module):
-    """Colour of rays that leave the field: a learned function of direction, or fixed."""
+    """Colour of rays that leave the field, by direction: ``learned`` (a small MLP on the
+    direction's spherical harmonics), ``envmap`` (the sigmoid of a sum of learned
+    equirectangular textures at :data:`ENVMAP_LEVELS`, sharp enough for a real sky), or
+    fixed ``white`` / ``black``."""
 
     def __init__(self, kind: str = "learned", hidden: int = 32) -> None:
         super().__init__()
         self.kind = kind
         if kind == "learned":
             self.mlp = nn.Sequential(nn.Linear(16, hidden), nn.ReLU(), nn.Linear(hidden, 3))
+        elif kind == "envmap":
+            self.textures = nn.ParameterList([nn.Parameter(torch.zeros(h, w, 3)) for h, w in ENVMAP_LEVELS])
         elif kind not in ("white", "black"):
             raise ValueError(f"unknown background {kind!r}")
 
@@ -406,6 +445,8 @@ class Background(nn.Module):
         """``sh``: ``spherical_harmonics(d)`` if the caller has it."""
         if self.kind == "learned":
             return torch.sigmoid(self.mlp(spherical_harmonics(d) if sh is None else sh))
+        if self.kind == "envmap":
+            return torch.sigmoid(sum(envmap_lookup(d, tex) for tex in self.textures))
         value = 1.0 if self.kind == "white" else 0.0
         return torch.full_like(d, value)
 

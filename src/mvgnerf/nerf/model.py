@@ -65,6 +65,9 @@ class ModelConfig:
 
     field: str = "fast"
     bound: float = 2.0
+    # the scene box's half-extents (NeRF units, the largest 1): the field's box is
+    # bound x extent on each axis; (1, 1, 1) in checkpoints from before it was stored
+    extent: tuple[float, float, float] = (1.0, 1.0, 1.0)
     background: str = "learned"
     near_min: float = 0.05
     # vanilla
@@ -98,13 +101,13 @@ class RadianceModel(nn.Module):
         super().__init__()
         self.cfg = cfg
         if cfg.field == "vanilla":
-            self.coarse = VanillaField(cfg.bound)
-            self.field = VanillaField(cfg.bound)
+            self.coarse = VanillaField(self.half_size)
+            self.field = VanillaField(self.half_size)
             self.occupancy = None
         elif cfg.field == "fast":
             self.coarse = None
             self.field = FastField(
-                cfg.bound, levels=cfg.levels, log2_table=cfg.log2_table, finest_resolution=cfg.finest_resolution,
+                self.half_size, levels=cfg.levels, log2_table=cfg.log2_table, finest_resolution=cfg.finest_resolution,
                 hidden=cfg.hidden, color_layers=cfg.color_layers,
             )
             self.occupancy = OccupancyGrid(self.field.aabb, cfg.occ_resolution)
@@ -113,12 +116,18 @@ class RadianceModel(nn.Module):
         self.background = Background(cfg.background)
 
     @property
+    def half_size(self) -> list[float]:
+        """Half-size of the field's box per axis: ``bound`` times the scene box's extent."""
+        return [self.cfg.bound * float(e) for e in self.cfg.extent]
+
+    @property
     def aabb(self) -> torch.Tensor:
         return self.field.aabb
 
     @property
     def render_step(self) -> float:
-        """Nominal Euclidean sample spacing of the fast sampler (box diagonal / samples)."""
+        """Nominal Euclidean sample spacing of the fast sampler (the diagonal of the cube of
+        half-size ``bound`` / samples)."""
         return 2.0 * self.cfg.bound * 3**0.5 / self.cfg.samples
 
     def occupancy_threshold(self) -> float:

@@ -25,6 +25,7 @@ import tyro
 from tqdm import tqdm
 
 from mvgnerf.data.device import resolve_device
+from mvgnerf.data.normalization import Normalization
 from mvgnerf.data.workspace import Workspace
 from mvgnerf.errors import MvgnerfError
 from mvgnerf.nerf import _ext
@@ -84,9 +85,9 @@ class TrainConfig:
     normal_step: float = 0.01
     """Step h of the central differences, in NeRF units."""
     bound: float = 2.0
-    """Half-size of the field's box in NeRF units (the scene box is [-1, 1]^3; the rest holds surroundings)."""
-    background: Literal["learned", "white", "black"] = "learned"
-    """Colour of rays leaving the box: a learned function of direction, or fixed."""
+    """Half-size of the field's box as a multiple of the scene box's on each axis (the scene box, from the SfM points, has largest half-size 1 NeRF unit; the rest holds surroundings). Following the scene box's shape keeps empty air out of the box, where floaters grew in front of the test views."""
+    background: Literal["learned", "envmap", "white", "black"] = "learned"
+    """Colour of rays leaving the box by direction: a small MLP (learned), learned equirectangular textures (envmap), or fixed."""
     guided_sampling: bool = False
     """Fast field, geometric methods: add samples around the MVS depth, spread growing as confidence falls (off: it hurt normals in benchmarks/RESULTS.md)."""
     guided_samples: int = 24
@@ -128,9 +129,10 @@ class TrainConfig:
     def resolved_lr(self) -> float:
         return self.lr if self.lr > 0 else (1e-2 if self.field == "fast" else 5e-4)
 
-    def model_config(self) -> ModelConfig:
+    def model_config(self, extent: tuple[float, float, float] = (1.0, 1.0, 1.0)) -> ModelConfig:
+        """``extent``: the scene box's half-extents in NeRF units (:func:`scene_extent`)."""
         return ModelConfig(
-            field=self.field, bound=self.bound, background=self.background, samples=self.samples,
+            field=self.field, bound=self.bound, extent=extent, background=self.background, samples=self.samples,
             log2_table=self.log2_table, guided_samples=self.guided_samples if self.guided_sampling else 0,
             normals=self.normals, normal_step=self.normal_step,
         )
@@ -153,6 +155,15 @@ def keep_freed_memory() -> None:
         libc.mallopt(-1, 1 << 30)  # M_TRIM_THRESHOLD
     except (OSError, AttributeError):
         pass
+
+
+MIN_EXTENT = 0.25  # of the largest axis: a flat scene box still leaves room around it
+
+
+def scene_extent(norm: Normalization) -> tuple[float, float, float]:
+    """The scene box's half-extents in NeRF units (the largest is 1), each at least
+    ``MIN_EXTENT``."""
+    return tuple(max(float(e), MIN_EXTENT) for e in norm.half_extent)
 
 
 def make_optimizer(model: RadianceModel, lr: float, device: torch.device) -> torch.optim.Optimizer:
@@ -198,7 +209,7 @@ class _Run:
         if state is not None:
             self.model_cfg = model_config_from(state["model_config"])
         else:
-            self.model_cfg = cfg.model_config()
+            self.model_cfg = cfg.model_config(scene_extent(self.norm))
         torch.manual_seed(cfg.seed)
         self.model = RadianceModel(self.model_cfg).to(self.device)
         self.lr = cfg.resolved_lr()
