@@ -5,6 +5,12 @@
 NeRF units), ``opacity [R]``, optionally ``normal [R, 3]`` (camera frame) and, for the
 vanilla field, ``rgb_coarse``.
 
+The field's box is centred on the scene box (the normalisation's, largest half-size 1)
+and ``bound`` times its half-size on each axis (a half-size below a quarter of the
+largest counts as a quarter): a cube around a flat scene left empty air next to the
+cameras, where floaters grew that only the held-out views saw (benchmarks/RESULTS.md,
+"NeRF floaters").
+
 Samplers:
 
 * ``vanilla``: 64 stratified samples through the coarse network, then 128 samples by
