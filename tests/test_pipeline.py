@@ -22,7 +22,7 @@ def compared(tmp_path_factory):
     root = tmp_path_factory.mktemp("compare") / "ws"
     generate_scene(SceneConfig(output=root, num_views=8, width=96, height=72, supersample=1, num_gt_points=3000,
                                num_sparse_points=300, test_fraction=0.2))
-    cfg = CompareConfig(workspace=root, methods=("nerf", "mvg-nerf"), train_minutes=0.0, steps=30, target_samples=16384,
+    cfg = CompareConfig(workspace=root, methods=("nerf", "mvg-nerf"), train_minutes=0.0, steps=120, target_samples=16384,
                         mesh_resolution=32, threshold="auto", lpips=False, progress=False, threads=1, figure_views=1)
     assert run_compare(cfg) == 0
     return root, cfg

@@ -12,9 +12,9 @@
 * ``Huber_δ(x) = x²/2`` for ``|x| ≤ δ``, ``δ(|x| - δ/2)`` beyond (torch's convention).
 * Beyond the paper, off by default, for the fast field only: ``λ_dist L_dist`` with
   ``L_dist`` mip-NeRF 360's distortion loss averaged over rays (NeRF units of length),
-  against floaters (:func:`~mvgnerf.nerf.rendering.distortion_packed`). It keeps
-  ``mvg-nerf``'s test views from getting worse with training, but rgb-only ``nerf``
-  collapses with it (``--lambda-dist`` in ``mvgnerf train --help``).
+  against floaters (:func:`~mvgnerf.nerf.rendering.distortion_packed`). With the
+  earlier cube-shaped field box it helped ``mvg-nerf``'s test views, but rgb-only
+  ``nerf`` collapsed with it (``--lambda-dist`` in ``mvgnerf train --help``).
 
 The paper writes sums over the rays of a batch; the means here differ only by the
 constant batch size, which keeps λ_geom independent of it. Rays without an MVS

@@ -75,7 +75,7 @@ class TrainConfig:
     lambda_geom: float = 0.1
     """λ_geom: weight of L_depth + L_norm (paper: 0.1)."""
     lambda_dist: float = 0.0
-    """Weight of mip-NeRF 360's distortion loss (beyond the paper; the fast field only), 0: the paper's loss exactly. On the object scene 0.002 stopped mvg-nerf's floaters (its test PSNR held 23.3-23.6 dB over 10 min instead of falling from 23.3 to 16.0 dB in 30 min) but made rgb-only nerf collapse (16.3 dB, F-score 0.006), so it is not the default (benchmarks/RESULTS.md, "NeRF time to quality", "Comparison")."""
+    """Weight of mip-NeRF 360's distortion loss (beyond the paper; the fast field only), 0: the paper's loss exactly. Measured only with the earlier cube-shaped field box: on the object scene 0.002 stopped mvg-nerf's floaters there (the scene-shaped box now does that without it) but made rgb-only nerf collapse (16.3 dB, F-score 0.006), so it is not the default (benchmarks/RESULTS.md, "NeRF time to quality", "Comparison")."""
     huber_delta_depth: float = 0.05
     """Huber δ of the depth term, in NeRF units (the scene box has half-size 1)."""
     huber_delta_normal: float = 0.1
