@@ -129,7 +129,7 @@ class TrainConfig:
     def resolved_lr(self) -> float:
         return self.lr if self.lr > 0 else (1e-2 if self.field == "fast" else 5e-4)
 
-    def model_config(self, extent: tuple[float, float, float] = (1.0, 1.0, 1.0)) -> ModelConfig:
+    def model_config(self, extent: tuple[float, float, float]) -> ModelConfig:
         """``extent``: the scene box's half-extents in NeRF units (:func:`scene_extent`)."""
         return ModelConfig(
             field=self.field, bound=self.bound, extent=extent, background=self.background, samples=self.samples,
