@@ -501,7 +501,7 @@ def mode_longrun(args) -> None:
         while run.step < args.train_steps:
             res = run.train_step()
             run.step += 1
-            recent = (recent + [(res["rgb"], res["normal"])])[-50:]
+            recent = (recent + [(res["mse"], res["normal"])])[-50:]
             if run.step % args.every == 0 or run.step == args.train_steps:
                 batch = run.bank.batch(fixed)
                 conf = ray_confidence(run.method, batch["depth"], batch["confidence"])

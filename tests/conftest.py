@@ -10,6 +10,22 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 
 
+def pytest_addoption(parser):
+    parser.addoption("--device", default="cpu",
+                     help="torch device of the tests marked `device` (cpu by default; `pytest -m device --device cuda` on a GPU)")
+
+
+@pytest.fixture(scope="session")
+def device(request):
+    """The torch device of the device-agnostic tests (marker ``device``), from ``--device``."""
+    import torch
+
+    name = request.config.getoption("--device")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        pytest.skip(f"--device {name}: torch sees no CUDA device")
+    return torch.device(name)
+
+
 def data_root() -> Path:
     return Path(os.environ.get("MVGNERF_DATA", REPO.parent / "shared" / "data"))
 

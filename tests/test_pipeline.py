@@ -42,8 +42,13 @@ def test_compare_writes_table_results_figures_and_report(compared):
     assert base.get("error") or np.isfinite(base["chamfer"])
     assert base.get("psnr") is None  # a mesh has no image metrics
     assert {c["id"] for c in results["claim"]["checks"]} >= {"lowest_chamfer", "chamfer_20pct_below_nerf", "psnr_within_half_db"}
+    for m in results["methods"][:2]:  # the paper's equation: the sum of both directions
+        assert m["chamfer"] == pytest.approx(m["chamfer_gt_to_mesh"] + m["chamfer_mesh_to_gt"])
+        assert m["chamfer_mean"] == pytest.approx(m["chamfer"] / 2)
     md = (out / "table.md").read_text().strip().splitlines()
-    assert len(md) == 2 + 3
+    assert len(md) == 2 + 3 + 3 and md[5] == ""  # the table, then its caption
+    assert md[6].startswith("Protocol: mvgnerf's defaults, beyond the paper") and "builtin PatchMatch" in md[6]
+    assert results["protocol"] == md[6]
     assert (out / "table.csv").read_text().splitlines()[0].startswith("method,psnr,ssim,lpips,chamfer")
     for fig in results["figures"]:
         assert (out / fig["path"]).is_file()

@@ -49,6 +49,7 @@ import tyro
 from mvgnerf.data.atomic import atomic_write_text
 from mvgnerf.data.workspace import Workspace
 from mvgnerf.errors import MvgnerfError
+from mvgnerf.presets import apply_preset
 from mvgnerf.scenes.synthetic import SceneConfig, generate_scene
 
 NerfMethod = Literal["nerf", "nerf-depth", "mvg-nerf", "mvg-nerf-noconf", "mvg-nerf-binary"]
@@ -62,12 +63,19 @@ LABELS = {
 }
 
 
+# `--preset paper`: the paper's protocol (each NeRF at `mvgnerf train --preset paper`)
+PAPER_COMPARE = {"field": "vanilla", "train_minutes": 0.0, "steps": 250_000, "threshold": 50.0, "mesh_resolution": 256,
+                 "normal_points": "all"}
+
+
 @dataclass
 class CompareConfig:
     """Table 1 of the paper on one workspace: nerf, nerf-depth, mvg-nerf and COLMAP fusion + Poisson, with figures and an HTML report."""
 
     workspace: tyro.conf.Positional[Annotated[Path, tyro.conf.arg(metavar="WORKSPACE")]]
     """Workspace with images, poses and a split (from `mvgnerf scene` or `mvgnerf sfm`); MVS priors are made if missing."""
+    preset: Literal["default", "paper"] = "default"
+    """default: the settings below (a fast field and a budget in minutes, beyond the paper); paper: the paper's protocol for every option left at its default: each NeRF at `mvgnerf train --preset paper` (vanilla 8x256 field, 1,024 rays, 64 + 128 samples, 250k steps, lr 5e-4 to 5e-5), meshes at tau = 50 on 256^3, MVS priors from COLMAP's PatchMatch where pycolmap has CUDA, else from the builtin PatchMatch (the table's caption says which)."""
     methods: tuple[NerfMethod, ...] = ("nerf", "nerf-depth", "mvg-nerf")
     """NeRF variants to train, in table order (ablations: mvg-nerf-noconf, mvg-nerf-binary)."""
     baseline: bool = True
@@ -82,6 +90,8 @@ class CompareConfig:
     """Clock of --train-minutes: wall time, or this process's CPU time (fairer on a shared machine)."""
     target_samples: int = 32768
     """Fast field: field samples per training step (the ray batch adapts to it; see `mvgnerf train --help`)."""
+    normal_points: Literal["all", "heaviest"] = "all"
+    """Samples whose normals enter the rendered normal: all (the paper's) or each ray's 8 heaviest (see `mvgnerf train --help`)."""
     mesh_resolution: int = 256
     """Marching-cubes grid along the longest side of the scene box (paper: 256)."""
     threshold: float | Literal["auto"] = 50.0
@@ -110,6 +120,46 @@ class CompareConfig:
     def output_dir(self) -> Path:
         return self.output if self.output is not None else self.workspace / "compare"
 
+    def resolved(self) -> "CompareConfig":
+        """This config with its preset applied (:func:`mvgnerf.presets.apply_preset`)."""
+        return apply_preset(self, PAPER_COMPARE) if self.preset == "paper" else self
+
+
+def mvs_backend_for(config: CompareConfig) -> str:
+    """The MVS backend that makes missing priors: COLMAP's PatchMatch for the paper's
+    protocol where pycolmap has CUDA, else the builtin one."""
+    if config.preset == "paper":
+        import pycolmap
+
+        if getattr(pycolmap, "has_cuda", False):
+            return "colmap"
+    return "builtin"
+
+
+def protocol_caption(config: CompareConfig, mvs: dict | None) -> str:
+    """Table 1's caption: which protocol produced its numbers, and where it is not the paper's."""
+    if mvs is None:
+        priors = "no MVS priors"
+    elif mvs.get("backend") == "colmap":
+        priors = "MVS priors from COLMAP's PatchMatch (as in the paper)"
+    else:
+        src = (mvs.get("config") or {}).get("max_src")
+        priors = ("MVS priors from mvgnerf's builtin PatchMatch" + (f" (at most {src} sources)" if src else "")
+                  + ", not COLMAP's" + (" (pycolmap has no CUDA here)" if config.preset == "paper" else ""))
+    mesh = f"meshes by marching cubes at tau = {config.threshold} on {config.mesh_resolution}^3"
+    normals = "normals over every sample" if config.normal_points == "all" else "normals at each ray's 8 heaviest samples (beyond the paper)"
+    loss = f"the paper's loss (lambda_geom 0.1, L_rgb summed over channels, {normals})"
+    if config.preset == "paper":
+        budget = f"{config.steps:,} steps" + (f" or {config.train_minutes:g} min" if config.train_minutes > 0 else "")
+        return (f"Protocol: the paper's (--preset paper): vanilla NeRF (8x256 MLP, 64 + 128 samples), 1,024 rays per "
+                f"step, lr 5e-4 to 5e-5, {budget}; {loss}; {mesh}; {priors}.")
+    field = ("fast field (hash grid, occupancy grid; the paper's is the vanilla 8x256 MLP), an adaptive batch of "
+             f"{config.target_samples:,} samples per step (the paper: 1,024 rays)" if config.field == "fast"
+             else "vanilla 8x256 field, 1,024 rays per step")
+    budget = (f"{config.train_minutes:g} min ({config.clock} clock) per NeRF" if config.train_minutes > 0
+              else f"{config.steps:,} steps per NeRF") + " instead of the paper's 250k steps"
+    return f"Protocol: mvgnerf's defaults, beyond the paper: {field}; {budget}; {loss}; {mesh}; {priors}."
+
 
 def _rel(path: Path, root: Path) -> str:
     try:
@@ -129,7 +179,7 @@ def _ensure_priors(ws: Workspace, config: CompareConfig, timings: dict) -> None:
     if ws.stage("mvs") is None:
         print("\n[compare] mvs: PatchMatch depth and normal maps of the training views", flush=True)
         t = time.perf_counter()
-        run_mvs(MvsConfig(workspace=ws.root, device=config.device))
+        run_mvs(MvsConfig(workspace=ws.root, backend=mvs_backend_for(config), device=config.device))
         timings["mvs"] = time.perf_counter() - t
     if ws.stage("confidence") is None and any(m.startswith(("nerf-depth", "mvg-nerf")) for m in config.methods):
         print("\n[compare] confidence: forward-backward reprojection confidence", flush=True)
@@ -169,7 +219,7 @@ def _geometry(mesh_path: Path, gt, region, tau: float | None) -> dict:
     from mvgnerf.eval.geometry import evaluate_geometry, load_mesh
 
     r = evaluate_geometry(load_mesh(mesh_path), gt, region, tau=tau)
-    keys = ("chamfer", "chamfer_gt_to_mesh", "chamfer_mesh_to_gt", "accuracy", "completeness", "precision", "recall",
+    keys = ("chamfer", "chamfer_mean", "chamfer_gt_to_mesh", "chamfer_mesh_to_gt", "accuracy", "completeness", "precision", "recall",
             "fscore", "tau", "normal_consistency", "num_mesh_faces")
     return {k: r[k] for k in keys}
 
@@ -181,8 +231,8 @@ def _run_nerf(ws: Workspace, method: str, config: CompareConfig, out: Path, gt, 
     seconds: dict[str, float] = {}
     t = time.perf_counter()
     run_train(TrainConfig(
-        workspace=ws.root, method=method, field=config.field, run_name=method, steps=config.steps,
-        max_minutes=config.train_minutes, clock=config.clock, target_samples=config.target_samples, overwrite=True, seed=config.seed,
+        workspace=ws.root, preset=config.preset, method=method, field=config.field, run_name=method, steps=config.steps,
+        max_minutes=config.train_minutes, clock=config.clock, target_samples=config.target_samples, normal_points=config.normal_points, overwrite=True, seed=config.seed,
         threads=config.threads, device=config.device, progress=config.progress,
     ))
     seconds["train"] = time.perf_counter() - t
@@ -346,6 +396,7 @@ def run_compare(config: CompareConfig) -> int:
     from mvgnerf.report.html import write_report
 
     start = time.perf_counter()
+    config = config.resolved()
     ws = Workspace(config.workspace)
     ws.read_manifest()
     if not config.methods and not config.baseline:
@@ -398,6 +449,7 @@ def run_compare(config: CompareConfig) -> int:
         "subtitle": (f"{len(split.train)} training / {len(split.test)} test views; {config.field} field, "
                      f"{config.train_minutes:g} min ({config.clock} clock) per NeRF; meshes at {config.mesh_resolution}^3, "
                      f"threshold {config.threshold}; {platform.machine()}, {time.strftime('%Y-%m-%d %H:%M')}"),
+        "protocol": protocol_caption(config, ws.stage("mvs")),
         "workspace": str(ws.root.resolve()),
         "gt": str(gt_path) if gt_path else None,
         "fscore_tau": next((m["tau"] for m in methods if m.get("tau") is not None), None),

@@ -201,13 +201,13 @@ def test_exact_planar_multiview_gives_zero_error():
     assert e[torch.isfinite(e)].max() < 1e-6  # float32 depth maps: rounding only
 
 
-@pytest.mark.parametrize("device", ["cpu"] + (["cuda"] if torch.cuda.is_available() else []))
+@pytest.mark.device
 def test_runs_on_the_device_of_its_inputs(device):
     W, H = 40, 10
     K, rel = _rectified(W, H)
     depth = torch.full((H, W), 2.0)
     e = forward_backward_error_map(depth.to(device), K, (depth + 0.1).to(device), K, rel)
-    assert e.device.type == device and e.dtype == torch.float32
+    assert e.device.type == device.type and e.dtype == torch.float32
     ref = forward_backward_error_map(depth.double(), K, depth.double() + 0.1, K, rel)
     assert torch.allclose(e.cpu().double(), ref, rtol=1e-4)
 

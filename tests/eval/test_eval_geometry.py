@@ -58,8 +58,8 @@ def test_concentric_spheres(spheres):
     gap = r2 - r1
     # every mesh vertex is at distance r2 - r1 from the GT sphere and vice versa (plus the
     # finite sampling: nearest neighbours are up to half a spacing off to the side)
-    assert res["chamfer"] == pytest.approx(gap**2, rel=0.04)
-    assert res["chamfer_sum"] == pytest.approx(2 * gap**2, rel=0.04)
+    assert res["chamfer"] == pytest.approx(2 * gap**2, rel=0.04)  # the paper's sum
+    assert res["chamfer_mean"] == pytest.approx(gap**2, rel=0.04)
     assert res["chamfer_gt_to_mesh"] == pytest.approx(gap**2, rel=0.05)
     assert res["chamfer_mesh_to_gt"] == pytest.approx(gap**2, rel=0.04)
     assert res["accuracy"] == pytest.approx(gap, rel=0.02)
@@ -82,7 +82,18 @@ def test_chamfer_identical_and_swapped():
     p = np.random.default_rng(1).random((500, 3))
     assert chamfer(p, p)["chamfer"] == 0.0
     q = p + np.array([0.0, 0.0, 0.01])
-    assert chamfer(p, q)["chamfer"] == pytest.approx(1e-4, rel=1e-6)
+    assert chamfer(p, q)["chamfer"] == pytest.approx(2e-4, rel=1e-6)
+
+
+def test_chamfer_is_the_papers_sum_by_hand():
+    # G = {0, e_x}, V = {0.1 e_z}: d(G->V)^2 = 0.01, 1.01 (mean 0.51); d(V->G)^2 = 0.01
+    gt = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    verts = np.array([[0.0, 0.0, 0.1]])
+    res = chamfer(gt, verts)
+    assert res["chamfer_gt_to_mesh"] == pytest.approx(0.51)
+    assert res["chamfer_mesh_to_gt"] == pytest.approx(0.01)
+    assert res["chamfer"] == pytest.approx(0.52)
+    assert res["chamfer_mean"] == pytest.approx(0.26)
 
 
 def test_shifted_plane():
@@ -98,7 +109,7 @@ def test_shifted_plane():
     # under GT points (every 0.01), but half the GT points per axis are 0.01 beside a vertex
     assert res["chamfer_mesh_to_gt"] == pytest.approx(delta**2)
     assert res["chamfer_gt_to_mesh"] == pytest.approx(delta**2 + 2 * 0.5 * 0.01**2, rel=0.02)
-    assert res["chamfer"] == pytest.approx(delta**2 + 0.5 * 0.01**2, rel=0.02)
+    assert res["chamfer"] == pytest.approx(2 * delta**2 + 0.01**2, rel=0.02)
     assert res["fscore"] > 0.99
     assert res["normal_consistency"] == pytest.approx(1.0)  # |n . n|: orientation-free
     assert evaluate_geometry(mesh, gt, tau=0.025, cap=0.2, num_samples=20_000)["fscore"] < 0.01

@@ -203,3 +203,15 @@ def test_existing_backend_registers_colmap_maps(tmp_path, mvs_scene):
     depth_path(ws, train[1], "geometric").unlink()
     with pytest.raises(MvgnerfError, match="lacks depth or normal maps"):
         register_existing(ws, train)
+
+
+@pytest.mark.device
+def test_builtin_backend_on_the_device_is_accurate(tmp_path, mvs_scene, quick, device):
+    """The builtin PatchMatch on ``--device`` (its torch path off the CPU), scored
+    against the scene's exact depth and normals."""
+    ws = _copy(mvs_scene, tmp_path / "ws")
+    assert run_mvs(MvsConfig(workspace=ws.root, device=str(device), **quick)) == 0
+    per = [depth_metrics(read_array(depth_path(ws, n, "geometric")), read_array(normal_path(ws, n, "geometric")),
+                         *load_ground_truth(ws, n)) for n in ws.split().train]
+    s = summarize(per)
+    assert s["within_1pct"] > 0.8 and s["median_normal_deg"] < 10.0, s

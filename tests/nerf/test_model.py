@@ -257,3 +257,34 @@ def test_normals_use_each_rays_heaviest_samples_above_the_minimum():
     for r in (0, 2, 3):
         w_sum = sum(w[i].item() for i in expected if ray[i] == r)
         assert torch.allclose(normal[r], w_sum * n_ref, atol=1e-4)
+
+
+def test_normals_over_every_sample_by_default():
+    """The paper's N̂ = Σ w n: with the default config every packed sample of the rays
+    that need normals enters the sum (against a per-ray loop), whatever its weight."""
+    cfg = ModelConfig(field="fast", bound=1.5, levels=2, log2_table=8, finest_resolution=32, hidden=8, samples=16)
+    assert cfg.normal_samples == 0 and cfg.normal_weight_min == 0.0
+    model = RadianceModel(cfg)
+    seen = []
+
+    def density(x):  # a slope along x: every point has a normal
+        seen.append(x.detach().clone())
+        return torch.exp(2.0 * x[:, 0])
+
+    model.field.density = density
+    model.field.use_kernel = False
+    g = torch.Generator().manual_seed(3)
+    lengths = [5, 0, 2, 9, 4]
+    ray = torch.cat([torch.full((n,), r, dtype=torch.long) for r, n in enumerate(lengths)])
+    t = torch.rand(ray.numel(), generator=g) + 1.0
+    w = torch.rand(ray.numel(), generator=g) * 1e-3  # all below the heaviest-mode minimum
+    need = torch.tensor([True, True, False, True, True])
+    o, d = torch.zeros(5, 3), torch.tensor([[0.0, 0.0, 1.0]]).expand(5, 3)
+    normal = model._normals(model.field, o, d, ray, t, w, 5, need, None)
+    expected = [i for i in range(ray.numel()) if need[ray[i]]]
+    assert len(seen[0]) == 6 * len(expected)
+    n_ref = torch.tensor([-1.0, 0.0, 0.0])
+    for r in range(5):
+        w_sum = sum(w[i].item() for i in expected if ray[i] == r)
+        assert torch.allclose(normal[r], w_sum * n_ref, atol=1e-6)
+    assert torch.all(normal[2] == 0)

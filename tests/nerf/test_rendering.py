@@ -353,3 +353,29 @@ def test_packed_distortion_matches_the_double_sum_and_prefers_one_surface():
     one = distortion_packed(torch.tensor([0.0, 0.9]), s2, torch.full((2,), 0.05), torch.zeros(2, dtype=torch.long), 1)
     two = distortion_packed(torch.tensor([0.45, 0.45]), s2, torch.full((2,), 0.05), torch.zeros(2, dtype=torch.long), 1)
     assert two > 10 * one
+
+
+@pytest.mark.device
+def test_packed_rendering_on_the_device_matches_dense_compositing(device):
+    """The packed functions (torch paths off the CPU) against dense compositing of the
+    same samples, with gradients, on ``--device``."""
+    g = torch.Generator().manual_seed(11)
+    R, S = 7, 13
+    sigma = (torch.rand(R, S, generator=g) * 4.0).requires_grad_(True)
+    rgb = torch.rand(R, S, 3, generator=g)
+    deltas = torch.rand(R, S, generator=g) * 0.2 + 0.01
+    t = torch.cumsum(deltas, dim=-1)
+    w_ref, _ = render_weights(sigma, deltas)
+    c_ref = (w_ref[..., None] * rgb).sum(1)
+    (c_ref.sum() + render_depth(w_ref, t).sum()).backward()
+    grad_ref = sigma.grad.clone()
+    ray = torch.arange(R).repeat_interleave(S).to(device)
+    sig_d = sigma.detach().reshape(-1).to(device).requires_grad_(True)
+    col, depth, opacity, w = composite_packed(sig_d, rgb.reshape(-1, 3).to(device), deltas.reshape(-1).to(device),
+                                              t.reshape(-1).to(device), ray, R)
+    (col.sum() + depth.sum()).backward()
+    assert col.device.type == device.type
+    assert torch.allclose(col.cpu(), c_ref.detach(), atol=1e-5)
+    assert torch.allclose(depth.cpu(), render_depth(w_ref, t).detach(), atol=1e-5)
+    assert torch.allclose(opacity.cpu(), w_ref.sum(-1).detach(), atol=1e-5)
+    assert torch.allclose(sig_d.grad.cpu().reshape(R, S), grad_ref, atol=1e-4)

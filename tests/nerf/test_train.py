@@ -232,6 +232,23 @@ def test_load_field_and_render(scene_copy):
     assert "mean_psnr" in json.loads((out / "test" / "metrics.json").read_text())
 
 
+@pytest.mark.device
+@pytest.mark.parametrize("field", ["fast", "vanilla"])
+def test_training_and_rendering_run_on_the_device(scene_copy, device, field):
+    """Both fields train with every loss term and render on ``--device`` (the torch paths
+    off the CPU): the loss is finite, the weights stay on the device, renders are written."""
+    kw = {"batch_rays": 64} if field == "vanilla" else {}
+    assert run_train(tiny(scene_copy, field=field, steps=4, device=str(device), **kw)) == 0
+    run_dir = scene_copy / "nerf" / f"mvg-nerf-{field}"
+    log = [json.loads(line) for line in (run_dir / "log.jsonl").read_text().splitlines()]
+    steps = [e for e in log if "total" in e]
+    assert len(steps) == 4 and all(np.isfinite(e["total"]) and e["normal"] >= 0 for e in steps)
+    field_obj, _, _ = load_field(run_dir, device=str(device))
+    assert next(field_obj.parameters()).device.type == device.type
+    assert run_render(RenderConfig(scene_copy, run=f"mvg-nerf-{field}", downscale=4, device=str(device))) == 0
+    assert any((run_dir / "renders" / "test").glob("*_normal.bin"))
+
+
 def test_configs_parse_like_the_cli():
     """`mvgnerf train WS --method mvg-nerf --field fast` and `mvgnerf render WS` (tyro, as cli.py does)."""
     import dataclasses

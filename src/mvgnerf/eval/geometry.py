@@ -14,16 +14,14 @@ Inputs
 
 Definitions (``d(x, Y) = min_{y in Y} |x - y|``, nearest neighbours by ``cKDTree``)
 -------------------------------------------------------------------------------
-* **Chamfer distance (the paper's)**, squared distances, GT points against mesh vertices:
+* **Chamfer distance (the paper's equation)**, squared distances, GT points against mesh
+  vertices, the **sum** of the two directions as MVG-NeRF writes it:
 
       CD_{G->V} = mean_{g in G} d(g, V)^2,   CD_{V->G} = mean_{v in V} d(v, G)^2
-      CD        = (CD_{G->V} + CD_{V->G}) / 2
+      CD        = CD_{G->V} + CD_{V->G}                       (``chamfer``)
 
-  This is our reading of MVG-NeRF's geometric metric (a Chamfer distance of the GT
-  points against the mesh vertices); the paper's text could not be checked when this
-  was written, in particular whether it averages or adds the two directions. We
-  report the **mean** (``chamfer``), the sum (``chamfer_sum = 2 CD``) and both
-  directions, so either convention can be compared. Units: world units squared.
+  Their mean, ``(CD_{G->V} + CD_{V->G}) / 2``, is kept as ``chamfer_mean`` (what Table 1
+  showed before it followed the paper), with both directions. Units: world units squared.
 * **Accuracy / completeness (DTU style)**, unsquared, with an outlier cap ``c``:
 
       accuracy     = mean { d(p, G) : p in P, d(p, G) <= c }
@@ -189,15 +187,15 @@ def _mean(x: np.ndarray) -> float | None:
 
 
 def chamfer(gt: np.ndarray, vertices: np.ndarray, gt_tree: cKDTree | None = None, first: float = np.inf) -> dict:
-    """The paper's Chamfer distance (module doc): squared NN distances, mean of both ways.
+    """The paper's Chamfer distance (module doc): squared NN distances, the sum of both ways.
 
     Exact; ``first`` only speeds it up (:func:`nearest_exact`).
     """
     if len(gt) == 0 or len(vertices) == 0:
-        return {"chamfer": None, "chamfer_sum": None, "chamfer_gt_to_mesh": None, "chamfer_mesh_to_gt": None}
+        return {"chamfer": None, "chamfer_mean": None, "chamfer_gt_to_mesh": None, "chamfer_mesh_to_gt": None}
     g2v = float(np.mean(nearest_exact(gt, vertices, None, first) ** 2))
     v2g = float(np.mean(nearest_exact(vertices, gt, gt_tree, first) ** 2))
-    return {"chamfer": (g2v + v2g) / 2, "chamfer_sum": g2v + v2g, "chamfer_gt_to_mesh": g2v, "chamfer_mesh_to_gt": v2g}
+    return {"chamfer": g2v + v2g, "chamfer_mean": (g2v + v2g) / 2, "chamfer_gt_to_mesh": g2v, "chamfer_mesh_to_gt": v2g}
 
 
 def accuracy_completeness(d_pred_to_gt: np.ndarray, d_gt_to_pred: np.ndarray, cap: float) -> dict:
@@ -295,7 +293,7 @@ def format_table(result: dict) -> str:
         return f"{100 * v:.2f} %" if pct else f"{v:.5g}"
 
     rows = [
-        ("Chamfer (mean of both ways, squared)", f(result["chamfer"])),
+        ("Chamfer (sum of both ways, squared; the paper's)", f(result["chamfer"])),
         ("accuracy (mean, capped)", f(result["accuracy"])),
         ("completeness (mean, capped)", f(result["completeness"])),
         ("overall", f(result["overall"])),

@@ -2,9 +2,11 @@
 
 ``L = L_rgb + λ_geom (L_depth + L_norm)`` (Orsingher et al. 2022, λ_geom = 0.1):
 
-* ``L_rgb = mean_r |C(r) - Ĉ(r)|² / 3``: squared colour error averaged over rays and
-  channels, in (colour units, [0, 1])², so ``PSNR = -10 log10(L_rgb)``. The vanilla
-  field adds the same term for its coarse network (``rgb_coarse``), as NeRF does.
+* ``L_rgb = mean_r Σ_k |C_k(r) - Ĉ_k(r)|²``: squared colour error summed over the three
+  channels and averaged over rays, in (colour units, [0, 1])², as the paper's
+  ``Σ_r ||C(r) - Ĉ(r)||²`` per ray; ``PSNR = -10 log10(L_rgb / 3)`` (``mse``, the mean
+  over channels too, is logged beside it). The vanilla field adds the same term for its
+  coarse network (``rgb_coarse``), as NeRF does.
 * ``L_depth = mean_r c(r) Huber_δd(D(r) - D̂(r))``: z-depth error in NeRF units (the
   MVS depth times the normalisation ``scale``), ``δd`` in NeRF units.
 * ``L_norm = mean_r c(r) Σ_k Huber_δn(N_k(r) - N̂_k(r))``: per-component error of the
@@ -16,10 +18,14 @@
   earlier cube-shaped field box it helped ``mvg-nerf``'s test views, but rgb-only
   ``nerf`` collapsed with it (``--lambda-dist`` in ``mvgnerf train --help``).
 
-The paper writes sums over the rays of a batch; the means here differ only by the
-constant batch size, which keeps λ_geom independent of it. Rays without an MVS
-estimate (depth 0, or a non-finite value) get ``c = 0``; so do rays without a normal
-estimate (a zero vector in the normal map) in ``L_norm``.
+Every term is a per-ray quantity averaged over the rays of the batch. The paper writes
+sums over the rays; the means here differ from them by the batch size alone, the same
+factor for every term, so ``λ_geom`` balances them exactly as in the paper and does not
+depend on the batch size. (Before this followed the paper, ``L_rgb`` also averaged over
+the channels, which weighted geometry 3x more than ``λ_geom`` says.) Units: ``L_rgb``
+colour², ``L_depth`` NeRF length² inside ``δd`` (length beyond), ``L_norm`` unitless.
+Rays without an MVS estimate (depth 0, or a non-finite value) get ``c = 0``; so do
+rays without a normal estimate (a zero vector in the normal map) in ``L_norm``.
 
 Methods (``--method``):
 
@@ -89,6 +95,14 @@ def ray_confidence(
     return torch.where(has, c, torch.zeros_like(c))
 
 
+def rgb_loss(
+    rgb: torch.Tensor,  # [R, 3] rendered
+    target: torch.Tensor,  # [R, 3]
+) -> torch.Tensor:
+    """``L_rgb = mean_r Σ_k |C_k - Ĉ_k|²``: summed over channels, averaged over rays."""
+    return ((rgb - target) ** 2).sum(dim=-1).mean()
+
+
 def mvg_losses(
     pred: dict[str, torch.Tensor],
     batch: dict[str, torch.Tensor],
@@ -98,16 +112,18 @@ def mvg_losses(
     delta_normal: float = 0.1,
     lambda_dist: float = 0.0,
 ) -> dict[str, torch.Tensor]:
-    """The named loss terms and their weighted ``total`` (see the module docstring).
+    """The named loss terms, their weighted ``total`` (see the module docstring) and
+    ``mse`` (detached, ``L_rgb / 3``: the colour error per channel, for the PSNR).
 
     ``pred``: ``rgb [R, 3]``, optionally ``rgb_coarse [R, 3]``, ``depth [R]``,
     ``normal [R, 3]`` (camera frame). ``batch``: ``rgb [R, 3]`` and, for geometric
     methods, ``depth [R]`` (NeRF units), ``normal [R, 3]``, ``confidence [R]``.
     """
-    losses: dict[str, torch.Tensor] = {"rgb": ((pred["rgb"] - batch["rgb"]) ** 2).mean()}
+    losses: dict[str, torch.Tensor] = {"rgb": rgb_loss(pred["rgb"], batch["rgb"])}
+    losses["mse"] = losses["rgb"].detach() / 3.0  # per channel: the PSNR's
     total = losses["rgb"]
     if "rgb_coarse" in pred:
-        losses["rgb_coarse"] = ((pred["rgb_coarse"] - batch["rgb"]) ** 2).mean()
+        losses["rgb_coarse"] = rgb_loss(pred["rgb_coarse"], batch["rgb"])
         total = total + losses["rgb_coarse"]
     if method.geometric:
         prior_depth = batch["depth"]

@@ -31,10 +31,19 @@ Samplers:
   scene it cost throughput and made the finite-difference normals worse
   (benchmarks/RESULTS.md, "NeRF geometry supervision").
 
-Normals ``n = -∇σ/|∇σ|`` are computed only at each ray's ``normal_samples`` samples of
-largest (detached) weight above ``normal_weight_min`` (packed samples for both fields;
-:func:`~mvgnerf.nerf.rendering.top_weights_packed`): once the density concentrates at
-surfaces they carry nearly all the weight; the sum ``Σ w n`` runs over them.
+Normals ``n = -∇σ/|∇σ|`` and ``N̂ = Σ w n`` (packed samples for both fields):
+
+* ``normal_samples = 0`` (the default, the paper's): over every sample the renderer
+  keeps, as the paper integrates over all of them;
+* ``normal_samples = k > 0`` (``--normal-points heaviest``, beyond the paper): over each
+  ray's ``k`` samples of largest (detached) weight above ``normal_weight_min``
+  (:func:`~mvgnerf.nerf.rendering.top_weights_packed`); once the density concentrates at
+  surfaces they carry nearly all the weight, at a bounded cost of ``6 k`` density
+  evaluations per ray for the central differences.
+
+Either way, points where the normal is undefined are left out of the sum: a flat or
+saturated density (``∇σ = 0``, :func:`~mvgnerf.nerf.rendering.flat_density`), where its
+loss gradient grew without bound and made long runs diverge.
 """
 
 from __future__ import annotations
@@ -96,10 +105,11 @@ class ModelConfig:
     # normals
     normals: str = "finite-difference"
     normal_step: float = 0.01
-    # 1e-2: 28% fewer normal points than 1e-3 for |ΔN̂| ≈ 0.01 (benchmarks/RESULTS.md, "NeRF normal samples")
-    normal_weight_min: float = 1e-2
+    # 0: every kept sample (the paper's); k > 0: each ray's k heaviest above normal_weight_min,
+    # where 1e-2 gave 28% fewer points than 1e-3 for |ΔN̂| ≈ 0.01 (benchmarks/RESULTS.md, "NeRF normal samples")
+    normal_samples: int = 0
+    normal_weight_min: float = 0.0
     normal_min_log_gradient: float = 0.01
-    normal_samples: int = 8
 
 
 class RadianceModel(nn.Module):
@@ -224,16 +234,19 @@ class RadianceModel(nn.Module):
         return evaluated & (trans > self.cfg.early_stop)
 
     def _normals(self, field, o, d, ray, t, weights, num_rays, normal_rays, R_cam):
-        """``N̂ = R Σ w n`` ``[R, 3]`` over each ray's ``normal_samples`` largest weights
-        above ``normal_weight_min``, for packed samples (``ray``, ``t``, ``weights``,
-        ``[N]`` each) (bounded cost: at most 6 x that many density evaluations per ray
-        for the central differences), leaving out points of flat or saturated density
-        (:func:`~mvgnerf.nerf.rendering.flat_density`): there the normal is undefined,
-        and its loss gradient grew without bound and made long runs diverge
-        (benchmarks/RESULTS.md, "NeRF time to quality")."""
+        """``N̂ = R Σ w n`` ``[R, 3]`` over the packed samples (``ray``, ``t``, ``weights``,
+        ``[N]`` each) of the rays with ``normal_rays``: all of them, or each ray's
+        ``normal_samples`` heaviest (module doc), leaving out points of flat or
+        saturated density, where ``n`` is undefined."""
         cfg = self.cfg
-        idx = top_weights_packed(weights.detach(), ray, num_rays, cfg.normal_samples, cfg.normal_weight_min,
-                                 normal_rays)
+        if cfg.normal_samples > 0:
+            idx = top_weights_packed(weights.detach(), ray, num_rays, cfg.normal_samples, cfg.normal_weight_min,
+                                     normal_rays)
+        else:
+            keep = weights.detach() > cfg.normal_weight_min if cfg.normal_weight_min > 0 else None
+            if normal_rays is not None:
+                keep = normal_rays[ray] if keep is None else keep & normal_rays[ray]
+            idx = torch.arange(ray.shape[0], device=ray.device) if keep is None else torch.nonzero(keep).flatten()
         r = ray[idx]
         pts = o[r] + t[idx, None] * d[r]
         if cfg.normals == "autograd":

@@ -40,8 +40,15 @@ from mvgnerf.nerf.data import RayBank, build_ray_bank, resize_view, view_rays
 from mvgnerf.nerf.losses import METHODS, mvg_losses, psnr, ray_confidence
 from mvgnerf.nerf.model import ModelConfig, RadianceModel
 from mvgnerf.nerf.priors import check_priors
+from mvgnerf.presets import apply_preset
 
 MethodName = Literal["nerf", "nerf-depth", "mvg-nerf", "mvg-nerf-noconf", "mvg-nerf-binary"]
+
+# `--preset paper`: the paper's NeRF (vanilla 8x256 MLP, 64 + 128 samples, which are the
+# vanilla field's own), 1,024 rays per step, lr 5e-4 decaying to 5e-5 over 250k steps,
+# the loss as written (normals over every sample)
+PAPER_TRAIN = {"field": "vanilla", "batch_rays": 1024, "steps": 250_000, "max_minutes": 0.0, "lr": 5e-4,
+               "lr_final": 0.1, "lambda_geom": 0.1, "lambda_dist": 0.0, "normal_points": "all"}
 
 
 @dataclass
@@ -50,6 +57,8 @@ class TrainConfig:
 
     workspace: tyro.conf.Positional[Path]
     """Workspace with images, poses, split and (for geometric methods) MVS maps in stereo/."""
+    preset: Literal["default", "paper"] = "default"
+    """default: the settings below; paper: the paper's protocol for every option left at its default: --field vanilla (8x256 MLP, 64 + 128 samples), --batch-rays 1024, --steps 250000 with no time limit, --lr 5e-4 decaying to 5e-5 (--lr-final 0.1), the loss as written (lambda_geom 0.1, normals over all samples). Days on a CPU; hours on a GPU."""
     method: MethodName = "mvg-nerf"
     """nerf: colour only; nerf-depth: + confidence-weighted depth; mvg-nerf: + depth and normals; -noconf: c = 1; -binary: 0/1 confidence maps."""
     field: Literal["fast", "vanilla"] = "fast"
@@ -84,6 +93,8 @@ class TrainConfig:
     """How n = -∇σ/|∇σ| is computed: central differences (paper's choice) or autograd (slower, torch path)."""
     normal_step: float = 0.01
     """Step h of the central differences, in NeRF units."""
+    normal_points: Literal["all", "heaviest"] = "all"
+    """Samples whose normals enter N̂ = Σ w n: all: every sample the renderer keeps (the paper's integral); heaviest: each ray's 8 heaviest samples with w > 0.01 (beyond the paper; fewer central differences per ray). Both leave out points where the density is flat or saturated (∇σ = 0: the normal is undefined there, and its loss gradient made long runs diverge)."""
     bound: float = 2.0
     """Half-size of the field's box as a multiple of the scene box's on each axis (the scene box, from the SfM points, has largest half-size 1 NeRF unit; the rest holds surroundings). Following the scene box's shape keeps empty air out of the box, where floaters grew in front of the test views."""
     background: Literal["learned", "envmap", "white", "black"] = "learned"
@@ -123,6 +134,10 @@ class TrainConfig:
     progress: bool = True
     """Show a progress bar."""
 
+    def resolved(self) -> "TrainConfig":
+        """This config with its preset applied (:func:`mvgnerf.presets.apply_preset`)."""
+        return apply_preset(self, PAPER_TRAIN) if self.preset == "paper" else self
+
     def resolved_run_name(self) -> str:
         return self.run_name or f"{self.method}-{self.field}"
 
@@ -135,6 +150,8 @@ class TrainConfig:
             field=self.field, bound=self.bound, extent=extent, background=self.background, samples=self.samples,
             log2_table=self.log2_table, guided_samples=self.guided_samples if self.guided_sampling else 0,
             normals=self.normals, normal_step=self.normal_step,
+            **({"normal_samples": 8, "normal_weight_min": 1e-2} if self.normal_points == "heaviest"
+               else {"normal_samples": 0, "normal_weight_min": 0.0}),
         )
 
     def to_dict(self) -> dict:
@@ -181,6 +198,7 @@ class _Run:
     """State of one training run (kept small so tests can drive it)."""
 
     def __init__(self, config: TrainConfig) -> None:
+        config = config.resolved()
         self.config = config
         self.ws = Workspace(config.workspace)
         self.ws.read_manifest()
@@ -378,6 +396,7 @@ def run_train(config: TrainConfig) -> int:
     if config.method not in METHODS:
         raise MvgnerfError(f"unknown --method {config.method}", hint=f"choose one of {', '.join(METHODS)}")
     start = time.perf_counter()
+    config = config.resolved()
     run = _Run(config)
     run.prepare()
     run.run_dir.mkdir(parents=True, exist_ok=True)
@@ -398,14 +417,14 @@ def run_train(config: TrainConfig) -> int:
             run.elapsed += clock() - t0
             if run.step % config.log_every == 0 or run.step == 1:
                 run.log({"step": run.step, "time": round(run.elapsed, 3), **{k: round(v, 6) for k, v in res.items()},
-                         "psnr": round(psnr(res["rgb"]), 3)})
+                         "psnr": round(psnr(res["mse"]), 3)})
             if config.eval_every > 0 and run.step % config.eval_every == 0 and run.eval_views:
                 last_eval = run.evaluate()
                 run.log({"step": run.step, "time": round(run.elapsed, 3), **last_eval})
             if config.checkpoint_every > 0 and run.step % config.checkpoint_every == 0:
                 run.save()
             bar.update(round(100 * min(run.progress(), 1.0), 1) - bar.n)
-            bar.set_postfix(step=run.step, loss=f"{res['total']:.4f}", psnr=f"{psnr(res['rgb']):.2f}", rays=res["rays"],
+            bar.set_postfix(step=run.step, loss=f"{res['total']:.4f}", psnr=f"{psnr(res['mse']):.2f}", rays=res["rays"],
                             spr=f"{res['samples'] / max(res['rays'], 1):.0f}", **(
                                 {"test": f"{last_eval['test_psnr']:.2f}"} if "test_psnr" in last_eval else {}))
     except KeyboardInterrupt:

@@ -259,8 +259,10 @@ def write_report(
 <p class="note">{html.escape(results.get('subtitle', ''))}</p>
 <h2>Table 1</h2>
 {table}
-<p class="note">* best of the column. CD: the paper's Chamfer distance (squared nearest-neighbour distances, mean of both ways,
-world units squared); F-score at tau = {html.escape(str(results.get('fscore_tau', '-')))} world units. Image metrics on the
+<p class="caption" id="protocol">{html.escape(results.get('protocol', ''))}</p>
+<p class="note">* best of the column. CD: the paper's Chamfer distance, its equation: the sum of the two mean squared
+nearest-neighbour distances, ground-truth points against mesh vertices (world units squared; results.json keeps their
+mean as chamfer_mean); F-score at tau = {html.escape(str(results.get('fscore_tau', '-')))} world units. Image metrics on the
 held-out test views; depth MAE (world units) and normal error on their ground-truth surface pixels.</p>
 <h2>The claim</h2>
 {_claim_html(results.get('claim'))}

@@ -59,6 +59,9 @@ def to_markdown(results: dict) -> str:
     head = header()
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     lines += ["| " + " | ".join(r) + " |" for r in rows(results)]
+    if results.get("protocol"):
+        lines += ["", results["protocol"], "CD: the paper's Chamfer distance, the sum of the two mean squared "
+                  "nearest-neighbour distances (world units squared)."]
     return "\n".join(lines) + "\n"
 
 
