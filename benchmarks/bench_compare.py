@@ -9,6 +9,15 @@ scene workspace (with its MVS priors) is kept and only the comparison is redone.
     python benchmarks/bench_compare.py --quick               # the --quick demo
     python benchmarks/bench_compare.py --presets object --clock process --threads 1
     python benchmarks/bench_compare.py --record-existing WS --note "how WS was made"
+    python benchmarks/bench_compare.py --variants old=/tmp/old/src new=src heaviest=src:normal_points=heaviest \
+        --clock process --threads 1     # side by side in one run (each variant a process)
+
+``--variants NAME=SRC[:key=value,...]``: the comparison with the code under ``SRC`` (a
+``src/`` folder, e.g. of a ``git worktree`` of an older commit) and the given
+``CompareConfig`` fields, on copies of one scene workspace with the same MVS priors;
+the variants run at once, one process each (use ``--clock process``), and one table
+puts them side by side. CD there is the paper's sum of both directions, for every
+variant (older results stored the mean).
 """
 
 from __future__ import annotations
@@ -40,7 +49,13 @@ def main() -> None:
     p.add_argument("--tau-sweep", type=Path, default=None,
                    help="re-mesh the NeRF runs of this compared workspace at each --taus and score the meshes")
     p.add_argument("--taus", type=float, nargs="+", default=[10.0, 25.0, 50.0, 100.0])
+    p.add_argument("--variants", nargs="+", default=None, metavar="NAME=SRC[:key=value,...]",
+                   help="compare code versions / settings side by side (see the module doc)")
     args = p.parse_args()
+    if args.variants:
+        for preset in args.presets:
+            variants_side_by_side(args, preset)
+        return
     if args.tau_sweep is not None:
         tau_sweep(args.tau_sweep, args.taus)
         return
@@ -74,6 +89,98 @@ def main() -> None:
         note = (f"Training clock {args.clock}, {args.threads or 'default'} torch threads."
                 + (" Scene and MVS priors reused from an earlier run." if scene_s == 0.0 else ""))
         record_results(results, preset + (" --quick" if args.quick else ""), scene_s, compare_s, note)
+
+
+def _parse_variant(spec: str) -> tuple[str, Path, dict]:
+    name, _, rest = spec.partition("=")
+    src, _, opts = rest.partition(":")
+    overrides = {}
+    for kv in filter(None, opts.split(",")):
+        k, _, v = kv.partition("=")
+        overrides[k] = json.loads(v) if v[:1] in "0123456789-[{" or v in ("true", "false") else v
+    return name, Path(src).resolve(), overrides
+
+
+_CHILD = """
+import json, sys
+from dataclasses import replace
+from pathlib import Path
+from mvgnerf.pipeline import DemoConfig, run_compare
+ws, preset, train_minutes, clock, threads, overrides = sys.argv[1:]
+demo = DemoConfig(preset=preset, train_minutes=float(train_minutes)) if float(train_minutes) > 0 else DemoConfig(preset=preset)
+cfg = replace(demo.compare_config(Path(ws)), clock=clock, threads=int(threads), progress=False, **json.loads(overrides))
+run_compare(cfg)
+"""
+
+
+def _throughput(run_dir: Path) -> tuple[float | None, float | None]:
+    """Mean rays/s and samples/s of a training run, from its log (every logged step)."""
+    log = [json.loads(line) for line in (run_dir / "log.jsonl").read_text().splitlines()]
+    steps = [e for e in log if "rays" in e]
+    if len(steps) < 2:
+        return None, None
+    dt = steps[-1]["time"] - steps[0]["time"]
+    n = steps[-1]["step"] - steps[0]["step"]
+    per_step_rays = sum(e["rays"] for e in steps[1:]) / (len(steps) - 1)
+    per_step_samples = sum(e["samples"] for e in steps[1:]) / (len(steps) - 1)
+    return per_step_rays * n / dt, per_step_samples * n / dt
+
+
+def variants_side_by_side(args, preset: str) -> None:
+    import os
+    import subprocess
+
+    from mvgnerf.confidence import ConfidenceConfig, run_confidence
+    from mvgnerf.mvs import MvsConfig, run_mvs
+    from mvgnerf.pipeline import DemoConfig
+    from mvgnerf.scenes.synthetic import generate_scene
+
+    variants = [_parse_variant(v) for v in args.variants]
+    base = args.root / preset / "scene"
+    scene_cfg = replace(DemoConfig(preset=preset).scene_config(), output=base)
+    if not (args.reuse and (base / "manifest.json").exists()):
+        generate_scene(scene_cfg)
+    from mvgnerf.data.workspace import Workspace
+
+    ws = Workspace(base)
+    if ws.stage("mvs") is None:
+        run_mvs(MvsConfig(workspace=base))
+    if ws.stage("confidence") is None:
+        run_confidence(ConfidenceConfig(workspace=base))
+    procs = []
+    for name, src, overrides in variants:
+        dst = args.root / preset / name
+        shutil.rmtree(dst, ignore_errors=True)
+        shutil.copytree(base, dst, ignore=shutil.ignore_patterns("nerf", "compare"))
+        env = {**os.environ, "PYTHONPATH": str(src)}
+        cmd = [sys.executable, "-c", _CHILD, str(dst), preset, str(args.train_minutes or 0), args.clock,
+               str(args.threads), json.dumps(overrides)]
+        log = open(args.root / preset / f"{name}.log", "w")
+        procs.append((name, src, overrides, dst, subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT)))
+    for name, *_, proc in procs:
+        if proc.wait() != 0:
+            raise SystemExit(f"variant {name} failed: see {args.root / preset / (name + '.log')}")
+    rows = []
+    for name, src, overrides, dst, _ in procs:
+        results = json.loads((dst / "compare" / "results.json").read_text())
+        for m in results["methods"]:
+            cd = (m["chamfer_gt_to_mesh"] + m["chamfer_mesh_to_gt"]) if m.get("chamfer_gt_to_mesh") is not None else None
+            rays = samples = None
+            if m["kind"] == "nerf":
+                rays, samples = _throughput(dst / m["run"])
+            rows.append([name, m["name"], *(None if m.get(k) is None else round(m[k], 4) for k in
+                                           ("psnr", "ssim", "fscore", "depth_mae", "normal_deg")),
+                         None if cd is None else f"{cd:.3e}", m.get("steps"),
+                         None if rays is None else round(rays), None if samples is None else round(samples)])
+    legend = "\n".join(f"- `{n}`: code in `{s}`" + (f", {o}" if o else "") for n, s, o, *_ in procs)
+    body = (table(["variant", "method", "PSNR", "SSIM", "F-score", "depth MAE", "normal err (deg)", "CD (sum)",
+                   "steps", "rays/s", "samples/s"], [[("-" if v is None else v) for v in r] for r in rows])
+            + f"\n\n{legend}\n\nThe demo's comparison on the built-in '{preset}' scene, every variant on a copy of "
+            f"one workspace (same MVS priors and confidence), run at once, one process each; training clock "
+            f"{args.clock}, {args.threads or 'default'} torch thread(s), "
+            f"{args.train_minutes or DemoConfig().train_minutes:g} min per NeRF. CD is the paper's sum of the two "
+            "mean squared distances for every variant; rays/s and samples/s are means over the logged training steps.")
+    record(f"Comparison variants side by side on '{preset}'", body)
 
 
 def tau_sweep(ws_root: Path, taus: list[float]) -> None:

@@ -96,7 +96,7 @@ def throughput(ws: Path, device: str, quick: bool) -> list[list]:
     warm, timed = (2, 3) if quick else (100, 300)
     rows = []
     for field in ("fast", "vanilla"):
-        kw = {"batch_rays": 1024} if field == "vanilla" else {}
+        kw = {"batch_rays": 64 if quick else 1024} if field == "vanilla" else {}
         cfg = TrainConfig(workspace=ws, method="mvg-nerf", field=field, run_name=f"throughput-{field}",
                           steps=warm + timed, eval_every=0, eval_views=0, checkpoint_every=0, log_every=1,
                           overwrite=True, progress=False, device=device, **kw)
@@ -111,11 +111,16 @@ def throughput(ws: Path, device: str, quick: bool) -> list[list]:
     return rows
 
 
+# --quick: the fast field instead of the vanilla one (whose renders with normals take
+# minutes on a CPU; the throughput part and the device tests cover it)
+QUICK_PAPER = {"mesh_resolution": 48, "figure_views": 1, "batch_rays": 64, "field": "fast"}
+
+
 def paper_compare(ws: Path, device: str, steps: int, quick: bool) -> str:
     from mvgnerf.pipeline import CompareConfig, run_compare
 
-    cfg = CompareConfig(workspace=ws, preset="paper", steps=steps, device=device, lpips=False, progress=False,
-                        overwrite=True, **({"mesh_resolution": 48, "figure_views": 1} if quick else {}))
+    cfg = CompareConfig.from_preset("paper", workspace=ws, steps=steps, device=device, lpips=False, progress=False,
+                        overwrite=True, **QUICK_PAPER if quick else {})
     t0 = time.perf_counter()
     run_compare(cfg)
     md = (ws / "compare" / "table.md").read_text()

@@ -20,4 +20,5 @@ if ! "$venv/bin/python" -c "import torch" 2>/dev/null; then
     "${pip[@]}" install -q "torch==$TORCH_VERSION" --index-url https://download.pytorch.org/whl/cpu
   fi
 fi
-"${pip[@]}" install -q -e ".[test]"
+# the cluster extra (Ray) too: its tests run a local cluster
+"${pip[@]}" install -q -e ".[test,cluster]"

@@ -26,6 +26,16 @@ def device(request):
     return torch.device(name)
 
 
+@pytest.fixture(scope="session")
+def ray_cluster():
+    """A local Ray cluster of 2 CPUs for the whole session (the cluster extra; skipped without it)."""
+    ray = pytest.importorskip("ray", reason="Ray is not installed (pip install -e .[cluster])")
+    os.environ.setdefault("RAY_worker_niceness", "0")
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    yield ray
+    ray.shutdown()
+
+
 def data_root() -> Path:
     return Path(os.environ.get("MVGNERF_DATA", REPO.parent / "shared" / "data"))
 

@@ -12,6 +12,7 @@ import importlib
 import sys
 from dataclasses import dataclass
 
+from mvgnerf import presets
 from mvgnerf.errors import MvgnerfError, NotBuiltError
 
 EXIT_USER_ERROR = 2
@@ -128,6 +129,17 @@ def _not_built(full_name: str, cmd: Command, argv: list[str]) -> int:
     return EXIT_NOT_BUILT
 
 
+def _option_value(argv: list[str], option: str) -> str | None:
+    """The value of ``option`` in ``argv`` (``--opt V`` or ``--opt=V``; the last one wins)."""
+    value = None
+    for i, a in enumerate(argv):
+        if a == option and i + 1 < len(argv):
+            value = argv[i + 1]
+        elif a.startswith(option + "="):
+            value = a.split("=", 1)[1]
+    return value
+
+
 def run_command(name: str, argv: list[str], commands: dict[str, Command] = COMMANDS, prog: str = "mvgnerf") -> int:
     """Parse ``argv`` for command ``name`` and run it; returns the exit status."""
     import tyro
@@ -147,7 +159,15 @@ def run_command(name: str, argv: list[str], commands: dict[str, Command] = COMMA
     module_name, config_name, func_name = cmd.target.split(":")
     module = importlib.import_module(module_name)
     config_cls = getattr(module, config_name)
-    config = tyro.cli(config_cls, args=argv, prog=f"{prog} {name}", description=cmd.summary)
+    default = None
+    preset = _option_value(argv, "--preset")
+    if preset not in (None, "default") and preset in getattr(config_cls, "PRESETS", {}):
+        default = presets.cli_default(config_cls, preset)  # the preset's values become the defaults
+    config = tyro.cli(config_cls, args=argv, prog=f"{prog} {name}", description=cmd.summary, default=default)
+    missing = presets.missing_required(config) if default is not None else []
+    if missing:
+        raise MvgnerfError(f"`{prog} {name}` needs {', '.join(m.upper() for m in missing)}",
+                           hint=f"`{prog} {name} --help` lists the arguments")
     result = getattr(module, func_name)(config)
     return result if isinstance(result, int) else 0
 

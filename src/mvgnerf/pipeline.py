@@ -41,7 +41,7 @@ import shutil
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, ClassVar, Literal
 
 import numpy as np
 import tyro
@@ -49,7 +49,7 @@ import tyro
 from mvgnerf.data.atomic import atomic_write_text
 from mvgnerf.data.workspace import Workspace
 from mvgnerf.errors import MvgnerfError
-from mvgnerf.presets import apply_preset
+from mvgnerf.presets import from_preset
 from mvgnerf.scenes.synthetic import SceneConfig, generate_scene
 
 NerfMethod = Literal["nerf", "nerf-depth", "mvg-nerf", "mvg-nerf-noconf", "mvg-nerf-binary"]
@@ -65,7 +65,7 @@ LABELS = {
 
 # `--preset paper`: the paper's protocol (each NeRF at `mvgnerf train --preset paper`)
 PAPER_COMPARE = {"field": "vanilla", "train_minutes": 0.0, "steps": 250_000, "threshold": 50.0, "mesh_resolution": 256,
-                 "normal_points": "all"}
+                 "batch_rays": 1024}
 
 
 @dataclass
@@ -75,7 +75,7 @@ class CompareConfig:
     workspace: tyro.conf.Positional[Annotated[Path, tyro.conf.arg(metavar="WORKSPACE")]]
     """Workspace with images, poses and a split (from `mvgnerf scene` or `mvgnerf sfm`); MVS priors are made if missing."""
     preset: Literal["default", "paper"] = "default"
-    """default: the settings below (a fast field and a budget in minutes, beyond the paper); paper: the paper's protocol for every option left at its default: each NeRF at `mvgnerf train --preset paper` (vanilla 8x256 field, 1,024 rays, 64 + 128 samples, 250k steps, lr 5e-4 to 5e-5), meshes at tau = 50 on 256^3, MVS priors from COLMAP's PatchMatch where pycolmap has CUDA, else from the builtin PatchMatch (the table's caption says which)."""
+    """default: the settings below (a fast field and a budget in minutes, beyond the paper); paper: the paper's protocol as the defaults (options given explicitly win): each NeRF at `mvgnerf train --preset paper` (vanilla 8x256 field, 1,024 rays, 64 + 128 samples, 250k steps, lr 5e-4 to 5e-5), meshes at tau = 50 on 256^3, MVS priors from COLMAP's PatchMatch where pycolmap has CUDA, else from the builtin PatchMatch (the table's caption says which)."""
     methods: tuple[NerfMethod, ...] = ("nerf", "nerf-depth", "mvg-nerf")
     """NeRF variants to train, in table order (ablations: mvg-nerf-noconf, mvg-nerf-binary)."""
     baseline: bool = True
@@ -88,10 +88,14 @@ class CompareConfig:
     """Upper bound on the optimisation steps of each variant (the budget usually ends training first)."""
     clock: Literal["wall", "process"] = "wall"
     """Clock of --train-minutes: wall time, or this process's CPU time (fairer on a shared machine)."""
+    batch_rays: int = 4096
+    """Rays per step (the fast field adapts it to --target-samples; --preset paper: 1,024)."""
     target_samples: int = 32768
     """Fast field: field samples per training step (the ray batch adapts to it; see `mvgnerf train --help`)."""
-    normal_points: Literal["all", "heaviest"] = "all"
-    """Samples whose normals enter the rendered normal: all (the paper's) or each ray's 8 heaviest (see `mvgnerf train --help`)."""
+    lambda_geom: float | None = None
+    """λ_geom of every geometric NeRF variant (default: `mvgnerf train`'s, 0.3; --preset paper: the paper's 0.1)."""
+    normal_points: Literal["all", "heaviest"] | None = None
+    """Samples whose normals enter the rendered normal: all (the paper's) or each ray's 8 heaviest (default: `mvgnerf train`'s, heaviest; --preset paper: all)."""
     mesh_resolution: int = 256
     """Marching-cubes grid along the longest side of the scene box (paper: 256)."""
     threshold: float | Literal["auto"] = 50.0
@@ -120,9 +124,12 @@ class CompareConfig:
     def output_dir(self) -> Path:
         return self.output if self.output is not None else self.workspace / "compare"
 
-    def resolved(self) -> "CompareConfig":
-        """This config with its preset applied (:func:`mvgnerf.presets.apply_preset`)."""
-        return apply_preset(self, PAPER_COMPARE) if self.preset == "paper" else self
+    PRESETS: ClassVar[dict[str, dict]] = {"paper": PAPER_COMPARE}
+
+    @classmethod
+    def from_preset(cls, name: str, **fields) -> "CompareConfig":
+        """Built from preset ``name`` (``default``, ``paper``); ``fields`` win over it."""
+        return from_preset(cls, name, **fields)
 
 
 def mvs_backend_for(config: CompareConfig) -> str:
@@ -136,6 +143,19 @@ def mvs_backend_for(config: CompareConfig) -> str:
     return "builtin"
 
 
+def train_config(ws_root: Path, method: str, config: CompareConfig):
+    """The `mvgnerf train` config of one NeRF variant of the comparison."""
+    from mvgnerf.nerf import TrainConfig
+
+    given = {k: v for k in ("lambda_geom", "normal_points") if (v := getattr(config, k)) is not None}
+    return TrainConfig.from_preset(
+        config.preset, workspace=ws_root, method=method, field=config.field, run_name=method, steps=config.steps,
+        max_minutes=config.train_minutes, clock=config.clock, batch_rays=config.batch_rays,
+        target_samples=config.target_samples, overwrite=True, seed=config.seed, threads=config.threads,
+        device=config.device, progress=config.progress, **given,
+    )
+
+
 def protocol_caption(config: CompareConfig, mvs: dict | None) -> str:
     """Table 1's caption: which protocol produced its numbers, and where it is not the paper's."""
     if mvs is None:
@@ -147,15 +167,17 @@ def protocol_caption(config: CompareConfig, mvs: dict | None) -> str:
         priors = ("MVS priors from mvgnerf's builtin PatchMatch" + (f" (at most {src} sources)" if src else "")
                   + ", not COLMAP's" + (" (pycolmap has no CUDA here)" if config.preset == "paper" else ""))
     mesh = f"meshes by marching cubes at tau = {config.threshold} on {config.mesh_resolution}^3"
-    normals = "normals over every sample" if config.normal_points == "all" else "normals at each ray's 8 heaviest samples (beyond the paper)"
-    loss = f"the paper's loss (lambda_geom 0.1, L_rgb summed over channels, {normals})"
-    if config.preset == "paper":
-        budget = f"{config.steps:,} steps" + (f" or {config.train_minutes:g} min" if config.train_minutes > 0 else "")
-        return (f"Protocol: the paper's (--preset paper): vanilla NeRF (8x256 MLP, 64 + 128 samples), 1,024 rays per "
-                f"step, lr 5e-4 to 5e-5, {budget}; {loss}; {mesh}; {priors}.")
+    train = train_config(Path(config.workspace), "mvg-nerf", config)
+    normals = ("normals over every sample" if train.normal_points == "all"
+               else "normals at each ray's 8 heaviest samples (beyond the paper)")
+    weight = "as in the paper" if train.lambda_geom == 0.1 else "the paper: 0.1"
+    loss = f"the paper's loss terms (L_rgb summed over channels; lambda_geom {train.lambda_geom:g}, {weight}; {normals})"
     field = ("fast field (hash grid, occupancy grid; the paper's is the vanilla 8x256 MLP), an adaptive batch of "
              f"{config.target_samples:,} samples per step (the paper: 1,024 rays)" if config.field == "fast"
-             else "vanilla 8x256 field, 1,024 rays per step")
+             else f"vanilla NeRF (8x256 MLP, 64 + 128 samples), {config.batch_rays:,} rays per step")
+    if config.preset == "paper":
+        budget = f"{config.steps:,} steps" + (f" or {config.train_minutes:g} min" if config.train_minutes > 0 else "")
+        return f"Protocol: the paper's (--preset paper): {field}, lr 5e-4 to 5e-5, {budget}; {loss}; {mesh}; {priors}."
     budget = (f"{config.train_minutes:g} min ({config.clock} clock) per NeRF" if config.train_minutes > 0
               else f"{config.steps:,} steps per NeRF") + " instead of the paper's 250k steps"
     return f"Protocol: mvgnerf's defaults, beyond the paper: {field}; {budget}; {loss}; {mesh}; {priors}."
@@ -226,15 +248,11 @@ def _geometry(mesh_path: Path, gt, region, tau: float | None) -> dict:
 
 def _run_nerf(ws: Workspace, method: str, config: CompareConfig, out: Path, gt, region) -> dict:
     from mvgnerf.mesh import MeshConfig, run_mesh
-    from mvgnerf.nerf import RenderConfig, TrainConfig, run_render, run_train
+    from mvgnerf.nerf import RenderConfig, run_render, run_train
 
     seconds: dict[str, float] = {}
     t = time.perf_counter()
-    run_train(TrainConfig(
-        workspace=ws.root, preset=config.preset, method=method, field=config.field, run_name=method, steps=config.steps,
-        max_minutes=config.train_minutes, clock=config.clock, target_samples=config.target_samples, normal_points=config.normal_points, overwrite=True, seed=config.seed,
-        threads=config.threads, device=config.device, progress=config.progress,
-    ))
+    run_train(train_config(ws.root, method, config))
     seconds["train"] = time.perf_counter() - t
     run_dir = ws.root / "nerf" / method
     t = time.perf_counter()
@@ -396,7 +414,6 @@ def run_compare(config: CompareConfig) -> int:
     from mvgnerf.report.html import write_report
 
     start = time.perf_counter()
-    config = config.resolved()
     ws = Workspace(config.workspace)
     ws.read_manifest()
     if not config.methods and not config.baseline:

@@ -1,34 +1,52 @@
-"""Named presets of a config dataclass: a preset sets fields that were left at their defaults.
+"""Named presets of a config dataclass: a preset supplies defaults, explicit options win.
 
-A preset is a dict ``{field: value}``. :func:`apply_preset` replaces each field of the
-config that still holds its class default, so options given explicitly (with another
-value) win over the preset, on the command line and in library calls alike.
+A config class lists its presets as ``PRESETS = {name: {field: value}}`` and has a
+``preset`` field that records which one it was built from. A preset is applied once,
+when the config is built: by :func:`from_preset` in library code, and by the command
+line, where ``--preset NAME`` makes the preset's values the defaults that tyro parses
+the other options against (:func:`cli_default`). Either way every option given
+explicitly wins, also one that happens to equal the class default.
 """
 
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 from typing import TypeVar
 
 C = TypeVar("C")
 
-
-def field_defaults(cls) -> dict:
-    """``{name: default}`` of the fields of dataclass ``cls`` that have one."""
-    out = {}
-    for f in dataclasses.fields(cls):
-        if f.default is not dataclasses.MISSING:
-            out[f.name] = f.default
-        elif f.default_factory is not dataclasses.MISSING:  # type: ignore[misc]
-            out[f.name] = f.default_factory()  # type: ignore[misc]
-    return out
+# stands for a required field in a preset's default instance (the CLI checks it was given)
+REQUIRED = Path("\0required")
 
 
-def apply_preset(config: C, overrides: dict) -> C:
-    """``config`` with ``overrides`` applied to the fields still at their defaults."""
-    defaults = field_defaults(type(config))
-    unknown = set(overrides) - set(defaults)
+def preset_fields(cls, name: str) -> dict:
+    """The fields that preset ``name`` of ``cls`` sets (``default``: none)."""
+    if name == "default":
+        return {}
+    presets = getattr(cls, "PRESETS", {})
+    if name not in presets:
+        raise ValueError(f"{cls.__name__} has no preset {name!r} (presets: default, {', '.join(presets)})")
+    unknown = set(presets[name]) - {f.name for f in dataclasses.fields(cls)}
     if unknown:
-        raise ValueError(f"preset names unknown fields {sorted(unknown)} of {type(config).__name__}")
-    changes = {k: v for k, v in overrides.items() if getattr(config, k) == defaults[k]}
-    return dataclasses.replace(config, **changes)
+        raise ValueError(f"preset {name!r} names unknown fields {sorted(unknown)} of {cls.__name__}")
+    return dict(presets[name])
+
+
+def from_preset(cls: type[C], name: str, **fields) -> C:
+    """``cls`` built from preset ``name`` with ``fields`` on top of it."""
+    return cls(**{**preset_fields(cls, name), **fields, "preset": name})
+
+
+def cli_default(cls: type[C], name: str) -> C:
+    """The default instance of the command line's ``--preset NAME``: required fields hold
+    :data:`REQUIRED` until parsed (:func:`missing_required`)."""
+    required = {f.name: REQUIRED for f in dataclasses.fields(cls)
+                if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING}  # type: ignore[misc]
+    return from_preset(cls, name, **required)
+
+
+def missing_required(config) -> list[str]:
+    """Fields of a parsed ``config`` still holding :data:`REQUIRED`."""
+    return [f.name for f in dataclasses.fields(config) if getattr(config, f.name) is REQUIRED
+            or getattr(config, f.name) == REQUIRED]

@@ -112,3 +112,19 @@ def test_bad_inputs(scene_copy, tmp_path):
         run_baseline(BaselineConfig(bare.root, maps="gt"))
     with pytest.raises(MvgnerfError, match="not an mvgnerf workspace"):
         run_baseline(BaselineConfig(Path(tmp_path / "nowhere")))
+
+
+def test_a_handful_of_fused_points_is_a_clear_error_not_a_crash(scene_copy, tmp_path):
+    """pycolmap's Poisson trimmer crashes the process on a cloud of a few points; the
+    stage stops before it with a message. Maps with depth in one 3x3 patch per view fuse
+    to at most a few points."""
+    ws = Workspace(tmp_path / "ws")
+    shutil.copytree(scene_copy.root, ws.root, ignore=shutil.ignore_patterns("baseline"))
+    for path in (ws.stereo_dir / "depth_maps").glob("*.geometric.bin"):
+        depth = read_array(path)
+        keep = np.zeros_like(depth, dtype=bool)
+        keep[30:33, 40:43] = True
+        write_array(path, np.where(keep, depth, 0.0).astype(np.float32))
+    with pytest.raises(MvgnerfError, match="too few for Poisson meshing"):
+        run_baseline(BaselineConfig(ws.root, num_threads=1))
+    assert not (ws.root / "baseline").exists()

@@ -259,11 +259,11 @@ def test_normals_use_each_rays_heaviest_samples_above_the_minimum():
         assert torch.allclose(normal[r], w_sum * n_ref, atol=1e-4)
 
 
-def test_normals_over_every_sample_by_default():
-    """The paper's N̂ = Σ w n: with the default config every packed sample of the rays
+def test_normals_over_every_sample():
+    """The paper's N̂ = Σ w n (``--normal-points all``): every packed sample of the rays
     that need normals enters the sum (against a per-ray loop), whatever its weight."""
-    cfg = ModelConfig(field="fast", bound=1.5, levels=2, log2_table=8, finest_resolution=32, hidden=8, samples=16)
-    assert cfg.normal_samples == 0 and cfg.normal_weight_min == 0.0
+    cfg = ModelConfig(field="fast", bound=1.5, levels=2, log2_table=8, finest_resolution=32, hidden=8, samples=16,
+                      normal_samples=0, normal_weight_min=0.0)
     model = RadianceModel(cfg)
     seen = []
 

@@ -58,7 +58,7 @@ import sys
 import tempfile
 import time
 from collections import OrderedDict
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -69,6 +69,7 @@ from PIL import Image
 from tqdm import tqdm
 
 from mvgnerf.data.device import resolve_device as _resolve_device
+from mvgnerf.data.executor import ClusterOptions, json_ready, make_executor
 from mvgnerf.confidence.binary import fused_support_mask, read_fused_points
 from mvgnerf.confidence.inputs import depth_map_path, read_patch_match_config, resolve_depth_kind, source_views
 from mvgnerf.confidence.reprojection import confidence_from_error, pixel_errors
@@ -113,6 +114,8 @@ class ConfidenceConfig:
     """Replace existing stereo/confidence_maps/ (only once the new maps are complete)."""
     device: str = "auto"
     """Torch device to compute on ('auto': cuda if available, else cpu)."""
+    cluster: tyro.conf.OmitArgPrefixes[ClusterOptions] = field(default_factory=ClusterOptions)
+    """Where the per-image reprojection errors are computed: here, or one Ray task per image (--executor ray); ē and the maps are made here."""
 
 
 # ------------------------------------------------------------------ reading the output
@@ -232,24 +235,102 @@ def _sample(values: torch.Tensor, limit: int = 20000) -> np.ndarray:
     return values[::step].double().cpu().numpy()
 
 
-def _reprojection_maps(config, ws, views, paths, refs, out_tmp: Path, device, pm_sources):
-    cache = _DepthCache(paths, views, device)
+@dataclass
+class ErrorJob:
+    """One reference image's reprojection errors: its depth map and its sources' (arrays
+    from the driver, or paths under ``shared``, the workspace as the worker sees it)."""
+
+    ref: str
+    depth: np.ndarray | str  # [H, W], or a path relative to shared
+    K: np.ndarray  # [3, 3] at the depth map's size
+    sources: list[tuple[np.ndarray | str, np.ndarray, np.ndarray]]  # (depth, K_s, src_from_ref [3, 4])
+    k: int
+    min_valid: int
+    sampling: str
+    device: str
+    shared: str | None = None
+
+
+def error_job(job: ErrorJob) -> np.ndarray:
+    """``e [H, W]`` (px², nan = undefined) of one job (a Ray task)."""
+    device = _resolve_device(job.device)
+
+    def load(depth):
+        if isinstance(depth, str):
+            depth = read_array(Path(job.shared) / depth)
+        depth = np.where(np.isfinite(depth), depth, 0.0).astype(np.float32)
+        return torch.from_numpy(depth).to(device)
+
+    def t(x):
+        return torch.tensor(x, dtype=torch.float32, device=device)
+
+    with torch.no_grad():
+        sources = ((load(d), t(K), t(rel)) for d, K, rel in job.sources)
+        e, _ = pixel_errors(load(job.depth), t(job.K), sources, job.k, job.min_valid, job.sampling)
+    return e.cpu().numpy()
+
+
+def _error_jobs(config, ws, views, paths, refs, pm_sources, shared: str | None):
+    """The jobs of :func:`error_job`, made one at a time (maps read only as they are submitted)."""
+    def depth(name):
+        if shared is not None:
+            return str(paths[name].relative_to(ws.root))
+        d = read_array(paths[name])
+        if d.ndim != 2:
+            raise MvgnerfError(f"{paths[name]} is not a one-channel depth map (shape {d.shape})")
+        return d
+
+    def K(name):
+        h, w = read_array(paths[name]).shape[:2] if shared is None else _map_shape(paths[name])
+        return scaled_intrinsics(views[name], (h, w))
+
+    for ref in refs:
+        srcs = [(depth(s), K(s), compose_rigid(views[s].cam_from_world, invert_rigid(views[ref].cam_from_world)))
+                for s in pm_sources[ref]]
+        yield ErrorJob(ref, depth(ref), K(ref), srcs, config.k, config.min_valid, config.sampling, config.device, shared)
+
+
+def _map_shape(path: Path) -> tuple[int, int]:
+    """``(height, width)`` from a COLMAP array's text header (``W&H&C&``)."""
+    with open(path, "rb") as f:
+        head = f.read(64).split(b"&")
+    return int(head[1]), int(head[0])
+
+
+def _errors(config, ws, views, paths, refs, device, pm_sources, executor):
+    """``(ref, e [H, W])`` of every reference, as they finish: on the device here, or as
+    Ray tasks."""
+    if config.cluster.executor == "local":
+        cache = _DepthCache(paths, views, device)
+
+        def local(ref):
+            depth_ref, K_ref = cache.get(ref)
+            sources = ((*cache.get(s), _relative_pose(views, ref, s, device)) for s in pm_sources[ref])
+            return pixel_errors(depth_ref, K_ref, sources, config.k, config.min_valid, config.sampling)[0]
+
+        yield from executor.map(local, refs, len(refs), desc="reprojection errors")
+        return
+    shared = str(config.cluster.shared_workspace) if config.cluster.shared_workspace is not None else None
+    jobs = _error_jobs(config, ws, views, paths, refs, pm_sources, shared)
+    for job, e in executor.map(error_job, jobs, len(refs), desc="reprojection errors"):
+        yield job.ref, torch.tensor(e, device=device)  # Ray hands back read-only arrays
+
+
+def _reprojection_maps(config, ws, views, paths, refs, out_tmp: Path, device, pm_sources, executor):
     per_image: dict[str, dict] = {}
-    total, count = 0.0, 0  # sum of e (float64) and number of defined pixels
-    samples = []
+    sums: dict[str, float] = {}  # per image, added up in image order: ē does not depend on the finishing order
+    samples: dict[str, np.ndarray] = {}
+    index = {ref: i for i, ref in enumerate(refs)}
     with tempfile.TemporaryDirectory(prefix=".confidence-errors.", dir=ws.stereo_dir) as scratch:
         scratch = Path(scratch)
         # Pass 1: e per image, streamed over its sources; summed for ē.
-        for idx, ref in enumerate(tqdm(refs, desc="reprojection errors", unit="image")):
-            depth_ref, K_ref = cache.get(ref)
-            sources = ((*cache.get(s), _relative_pose(views, ref, s, device)) for s in pm_sources[ref])
-            e, n = pixel_errors(depth_ref, K_ref, sources, config.k, config.min_valid, config.sampling)
+        for ref, e in _errors(config, ws, views, paths, refs, device, pm_sources, executor):
+            idx = index[ref]
             defined = torch.isfinite(e)  # [H, W]
             vals = e[defined]
-            total += float(vals.double().sum())
-            count += int(vals.numel())
-            samples.append(_sample(vals))
-            has_depth = int((depth_ref > 0).sum())
+            sums[ref] = float(vals.double().sum())
+            samples[ref] = _sample(vals)
+            has_depth = int((np.nan_to_num(read_array(paths[ref])) > 0).sum())
             per_image[ref] = {
                 "sources": len(pm_sources[ref]),
                 "pixels_with_depth": has_depth,
@@ -257,6 +338,8 @@ def _reprojection_maps(config, ws, views, paths, refs, out_tmp: Path, device, pm
                 "pixels_too_few_views": has_depth - int(vals.numel()),
             }
             np.save(scratch / f"{idx}.npy", e.cpu().numpy())
+        total = sum(sums[r] for r in refs)
+        count = sum(per_image[r]["pixels_valid"] for r in refs)
         if count == 0:
             raise MvgnerfError(
                 "no pixel has a valid reprojection error: no depth map overlaps another one",
@@ -274,7 +357,7 @@ def _reprojection_maps(config, ws, views, paths, refs, out_tmp: Path, device, pm
             sum_c += s
             per_image[ref]["mean_confidence"] = round(s / has_depth, 6) if has_depth else 0.0
             write_array(out_tmp / f"{ref}.bin", c.cpu().numpy())
-    q = np.quantile(np.concatenate(samples), [0.1, 0.5, 0.9, 0.99])
+    q = np.quantile(np.concatenate([samples[r] for r in refs]), [0.1, 0.5, 0.9, 0.99])
     stats = _totals(per_image, sum_c)
     stats["e_quantiles_px2"] = {p: float(v) for p, v in zip(("p10", "p50", "p90", "p99"), q)}
     return {"e_bar": e_bar, "e_bar_used": e_norm, "stats": stats, "per_image": per_image}
@@ -374,7 +457,11 @@ def compute_confidence(config: ConfidenceConfig) -> dict:
             pm_file = ws.stereo_dir / "patch-match.cfg"
             pm = read_patch_match_config(pm_file) if pm_file.exists() else None
             sources = source_views(refs, set(refs), pm)
-            result = _reprojection_maps(config, ws, views, paths, refs, out_tmp, device, sources)
+            executor = make_executor(config.cluster)
+            try:
+                result = _reprojection_maps(config, ws, views, paths, refs, out_tmp, device, sources, executor)
+            finally:
+                executor.close()
         elif config.mode == "binary":
             result = _binary_maps(config, ws, views, paths, refs, out_tmp, device)
         else:
@@ -384,7 +471,7 @@ def compute_confidence(config: ConfidenceConfig) -> dict:
         _write_previews(ws, refs, paths, kind)
         outputs["previews"] = f"stereo/{PREVIEW_DIR}"
 
-    config_dict = {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(config).items()}
+    config_dict = json_ready(asdict(config))
     extra = {
         "mode": config.mode,
         "depth_kind": kind,

@@ -106,6 +106,10 @@ class BaselineConfig:
 MAP_SUFFIX = {"geometric": "geometric", "photometric": "photometric", "gt": "geometric"}
 
 
+# pycolmap's Poisson surface trimmer crashed (SIGSEGV) on clouds of 2-5 points; 10 and 30 ran
+MIN_POISSON_POINTS = 16
+
+
 def fusion_names(ws: Workspace, which: str) -> list[str]:
     """Image names to fuse: the training split (or every registered view)."""
     names = [v.name for v in ws.views()]
@@ -237,9 +241,10 @@ def run_baseline(config: BaselineConfig) -> int:
         num_fused = fuse(stage, tmp / "fused.ply", MAP_SUFFIX[config.maps], config, box)
         timings["fusion"] = time.perf_counter() - t0
         shutil.rmtree(stage)
-        if num_fused == 0:
+        if num_fused < MIN_POISSON_POINTS:
             raise MvgnerfError(
-                f"stereo fusion of {len(names)} views produced no point",
+                f"stereo fusion of {len(names)} views produced {num_fused or 'no'} point{'s' * (num_fused != 1)}, "
+                f"too few for Poisson meshing (at least {MIN_POISSON_POINTS})",
                 hint="check the MVS maps, or lower --min-num-pixels / raise --max-depth-error",
             )
         t0 = time.perf_counter()

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Literal
 
 import tyro
 
+from mvgnerf.data.executor import ClusterOptions, json_ready
 from mvgnerf.mvs.patchmatch import PatchMatchOptions
 
 
@@ -59,6 +60,8 @@ class MvsConfig:
     """Cost implementation on CPU: 'cpp' the compiled C++ kernel (built once into ~/.cache/mvgnerf), 'torch' pure PyTorch, 'auto' cpp when it builds."""
     seed: int = 0
     """Seed of the random plane initialisation and perturbations."""
+    cluster: tyro.conf.OmitArgPrefixes[ClusterOptions] = field(default_factory=ClusterOptions)
+    """Where the per-image PatchMatch runs: here, or one Ray task per image (--executor ray)."""
     fuse: bool = False
     """Afterwards fuse the maps into stereo/fused.ply with pycolmap.stereo_fusion."""
     previews: bool = False
@@ -67,7 +70,7 @@ class MvsConfig:
     """Recompute maps that already exist (by default an interrupted run resumes, skipping images whose maps exist)."""
 
     def to_dict(self) -> dict:
-        return {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(self).items()}
+        return json_ready(asdict(self))
 
     def patch_match_options(self) -> PatchMatchOptions:
         return PatchMatchOptions(

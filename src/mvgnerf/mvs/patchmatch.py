@@ -32,6 +32,8 @@ facing the camera (``n · x_cam < 0``).
 
 from __future__ import annotations
 
+import dataclasses
+
 import math
 from dataclasses import dataclass
 
@@ -91,6 +93,11 @@ class ViewSet:
     @property
     def shape(self) -> tuple[int, int]:
         return int(self.ref.shape[0]), int(self.ref.shape[1])
+
+    def to(self, device: torch.device | str) -> "ViewSet":
+        """The same views with every tensor on ``device``."""
+        return ViewSet(*(getattr(self, f.name).to(device) if isinstance(getattr(self, f.name), torch.Tensor)
+                         else getattr(self, f.name) for f in dataclasses.fields(self)))
 
     @property
     def num_sources(self) -> int:

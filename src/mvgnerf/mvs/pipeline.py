@@ -39,6 +39,7 @@ import shutil
 import tempfile
 import time
 from collections.abc import Iterator
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -48,13 +49,14 @@ from tqdm import tqdm
 from mvgnerf.data.arrays import read_array, write_array
 from mvgnerf.data.atomic import atomic_path
 from mvgnerf.data.camera import View
+from mvgnerf.data.executor import Executor, make_executor
 from mvgnerf.data.colmap import SparsePoints, to_colmap_dense_pixels, write_model
 from mvgnerf.data.images import read_image
 from mvgnerf.data.workspace import Workspace
 from mvgnerf.errors import MvgnerfError
 from mvgnerf.mvs.config import MvsConfig
 from mvgnerf.mvs.inputs import KINDS, depth_path, load_viewset, normal_path, resolve_device
-from mvgnerf.mvs.patchmatch import patch_match, resolve_kernel
+from mvgnerf.mvs.patchmatch import PatchMatchOptions, ViewSet, patch_match, resolve_kernel
 from mvgnerf.data.preview import write_preview
 from mvgnerf.mvs.views import SourceChoice, depth_range, observed_points, select_sources, write_stereo_configs
 
@@ -143,9 +145,62 @@ def image_seed(seed: int, name: str, kind: str) -> int:
 # --------------------------------------------------------------------------- builtin
 
 
+@dataclass
+class PatchMatchJob:
+    """One reference image's PatchMatch pass: what a worker needs to compute its maps."""
+
+    name: str
+    kind: str  # photometric | geometric
+    seed: int
+    options: PatchMatchOptions
+    device: str
+    sources: list[str]
+    depth_range: tuple[float, float]
+    shared: str | None  # workspace path as the worker sees it: it reads inputs and writes maps there
+    viewset: ViewSet | None = None  # else: inputs read by the driver (CPU tensors)
+    init: tuple[np.ndarray, np.ndarray] | None = None  # photometric depth, normal for the geometric pass
+
+
+def _with_inputs(job: PatchMatchJob, ws: Workspace, by_name: dict[str, View]) -> PatchMatchJob:
+    """``job`` carrying its inputs, read here (the workers share no folder with the driver)."""
+    geometric = job.kind == "geometric"
+    vs = load_viewset(ws, by_name[job.name], [by_name[s] for s in job.sources], job.depth_range, torch.device("cpu"),
+                      "photometric" if geometric else None)
+    init = tuple(read_array(p(ws, job.name, "photometric")) for p in (depth_path, normal_path)) if geometric else None
+    return replace(job, viewset=vs, init=init)
+
+
+def patchmatch_job(job: PatchMatchJob) -> dict:
+    """Compute one image's maps (in this process or on a Ray worker). With ``job.shared``
+    the inputs are read from and the maps written (atomically) to that workspace, and
+    only the statistics are returned; otherwise the maps come back as ``depth`` and
+    ``normal`` arrays for the driver to write."""
+    t0, c0 = time.perf_counter(), time.process_time()
+    device = resolve_device(job.device)
+    geometric = job.kind == "geometric"
+    if job.shared is not None:
+        ws = Workspace(job.shared)
+        by_name = {v.name: v for v in ws.views()}
+        job = _with_inputs(job, ws, by_name)
+    vs = job.viewset.to(device)
+    init = tuple(torch.from_numpy(x).to(device) for x in job.init) if job.init is not None else None
+    gen = torch.Generator(device=device).manual_seed(job.seed)
+    res = patch_match(vs, job.options, gen, init=init, geometric=geometric)
+    depth, normal = res.depth.cpu().numpy(), res.normal.cpu().numpy()
+    stats = {"seconds": round(time.perf_counter() - t0, 3), "cpu_seconds": round(time.process_time() - c0, 3),
+             **map_stats(depth)}
+    if job.shared is not None:
+        write_maps(ws, job.name, job.kind, depth, normal)
+        return stats
+    return {**stats, "depth": depth, "normal": normal}
+
+
 def run_builtin(ws: Workspace, views: list[View], choices: dict[str, SourceChoice],
-                ranges: dict[str, tuple[float, float, str]], config: MvsConfig) -> dict:
-    """Photometric (and geometric) PatchMatch over the training images; returns the manifest report."""
+                ranges: dict[str, tuple[float, float, str]], config: MvsConfig, executor: Executor,
+                shared: str | None) -> dict:
+    """Photometric (and geometric) PatchMatch over the training images, one job per image on
+    ``executor``; ``shared``: the workspace as the workers see it (None: the driver reads
+    inputs and writes maps). Returns the manifest report."""
     device = resolve_device(config.device)
     options = config.patch_match_options()
     kernel = resolve_kernel(options.kernel, device)
@@ -170,21 +225,15 @@ def run_builtin(ws: Workspace, views: list[View], choices: dict[str, SourceChoic
         for name in names:
             if name not in todo:
                 per_image[name][kind] = {"resumed": True, **map_stats(read_array(depth_path(ws, name, kind)))}
-        for name in tqdm(todo, desc=f"mvs {kind}", unit="image"):
-            t0, c0 = time.perf_counter(), time.process_time()
-            ref, srcs = by_name[name], [by_name[s] for s in choices[name].sources]
-            vs = load_viewset(ws, ref, srcs, ranges[name][:2], device, "photometric" if geometric else None)
-            init = None
-            if geometric:
-                init = tuple(torch.from_numpy(read_array(p(ws, name, "photometric"))).to(device)
-                             for p in (depth_path, normal_path))
-            gen = torch.Generator(device=device).manual_seed(image_seed(config.seed, name, kind))
-            res = patch_match(vs, options, gen, init=init, geometric=geometric)
-            depth, normal = res.depth.cpu().numpy(), res.normal.cpu().numpy()
-            write_maps(ws, name, kind, depth, normal)
-            per_image[name][kind] = {"seconds": round(time.perf_counter() - t0, 3),
-                                     "cpu_seconds": round(time.process_time() - c0, 3), **map_stats(depth)}
-            del vs, res, init
+        jobs = (PatchMatchJob(name, kind, image_seed(config.seed, name, kind), options, config.device,
+                              list(choices[name].sources), ranges[name][:2], shared)
+                for name in todo)
+        if shared is None:  # the driver reads the inputs and ships them; it writes what comes back
+            jobs = (_with_inputs(job, ws, by_name) for job in jobs)
+        for job, result in executor.map(patchmatch_job, jobs, len(todo), desc=f"mvs {kind}"):
+            if "depth" in result:
+                write_maps(ws, job.name, kind, result.pop("depth"), result.pop("normal"))
+            per_image[job.name][kind] = result
         timings[kind] = round(time.perf_counter() - start, 3)
     final = passes[-1]
     if config.previews:
@@ -351,7 +400,17 @@ def run_mvs(config: MvsConfig) -> int:
     names = sorted(choices)
     if config.backend == "builtin":
         ranges = depth_ranges(views, points, ws, names, config.depth_min, config.depth_max)
-        report = run_builtin(ws, views, choices, ranges, config)
+        executor = make_executor(config.cluster)
+        try:
+            shared = None
+            if config.cluster.executor == "local":
+                shared = str(ws.root)
+            elif config.cluster.shared_workspace is not None:
+                shared = str(config.cluster.shared_workspace)
+            report = run_builtin(ws, views, choices, ranges, config, executor, shared)
+        finally:
+            executor.close()
+        report["executor"] = config.cluster.executor
     elif config.backend == "colmap":
         report = run_colmap(ws, config, names)
     else:

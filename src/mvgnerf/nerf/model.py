@@ -33,13 +33,18 @@ Samplers:
 
 Normals ``n = -∇σ/|∇σ|`` and ``N̂ = Σ w n`` (packed samples for both fields):
 
-* ``normal_samples = 0`` (the default, the paper's): over every sample the renderer
-  keeps, as the paper integrates over all of them;
-* ``normal_samples = k > 0`` (``--normal-points heaviest``, beyond the paper): over each
+* ``normal_samples = 0`` (``--normal-points all``, the paper's): over every sample the
+  renderer keeps, as the paper integrates over all of them;
+* ``normal_samples = k > 0`` (``--normal-points heaviest``, the default, beyond the
+  paper; it measured far better at a CPU budget): over each
   ray's ``k`` samples of largest (detached) weight above ``normal_weight_min``
   (:func:`~mvgnerf.nerf.rendering.top_weights_packed`); once the density concentrates at
   surfaces they carry nearly all the weight, at a bounded cost of ``6 k`` density
   evaluations per ray for the central differences.
+
+Rendering without gradients (test views, figures) leaves out samples of weight below
+``render_normal_weight_min`` (1e-4): each would change ``N̂`` by less than its weight,
+and their central differences were most of the cost of a rendered view.
 
 Either way, points where the normal is undefined are left out of the sum: a flat or
 saturated density (``∇σ = 0``, :func:`~mvgnerf.nerf.rendering.flat_density`), where its
@@ -106,10 +111,15 @@ class ModelConfig:
     normals: str = "finite-difference"
     normal_step: float = 0.01
     # 0: every kept sample (the paper's); k > 0: each ray's k heaviest above normal_weight_min,
-    # where 1e-2 gave 28% fewer points than 1e-3 for |ΔN̂| ≈ 0.01 (benchmarks/RESULTS.md, "NeRF normal samples")
-    normal_samples: int = 0
-    normal_weight_min: float = 0.0
+    # where 1e-2 gave 28% fewer points than 1e-3 for |ΔN̂| ≈ 0.01 (benchmarks/RESULTS.md, "NeRF normal samples");
+    # set from TrainConfig.normal_points
+    normal_samples: int = 8
+    normal_weight_min: float = 1e-2
+    render_normal_weight_min: float = 1e-4  # without gradients only (rendering)
     normal_min_log_gradient: float = 0.01
+
+
+NORMAL_BLOCK = 1 << 16  # normal points per block when rendering without gradients
 
 
 class RadianceModel(nn.Module):
@@ -243,22 +253,33 @@ class RadianceModel(nn.Module):
             idx = top_weights_packed(weights.detach(), ray, num_rays, cfg.normal_samples, cfg.normal_weight_min,
                                      normal_rays)
         else:
-            keep = weights.detach() > cfg.normal_weight_min if cfg.normal_weight_min > 0 else None
+            w_min = cfg.normal_weight_min if torch.is_grad_enabled() else max(cfg.normal_weight_min,
+                                                                               cfg.render_normal_weight_min)
+            keep = weights.detach() > w_min if w_min > 0 else None
             if normal_rays is not None:
                 keep = normal_rays[ray] if keep is None else keep & normal_rays[ray]
             idx = torch.arange(ray.shape[0], device=ray.device) if keep is None else torch.nonzero(keep).flatten()
         r = ray[idx]
         pts = o[r] + t[idx, None] * d[r]
-        if cfg.normals == "autograd":
-            grad, dens = density_gradient_autograd(field.density, pts, create_graph=torch.is_grad_enabled(),
-                                                   return_density=True)
-        else:
-            grad, dens = field.density_gradient_fd(pts, cfg.normal_step)
+        # without gradients (rendering) in blocks: every sample's six offsets through the
+        # vanilla MLP would not fit in memory at once
+        n = max(pts.shape[0], 1)  # one call even without points
+        block = n if torch.is_grad_enabled() else NORMAL_BLOCK
+        parts = [self._density_gradient(field, pts[s : s + block]) for s in range(0, n, block)]
+        grad = torch.cat([g for g, _ in parts]) if len(parts) > 1 else parts[0][0]
+        dens = torch.cat([v for _, v in parts]) if len(parts) > 1 else parts[0][1]
         ok = ~flat_density(grad, dens, cfg.normal_min_log_gradient)
         idx, r, grad = idx[ok], r[ok], grad[ok]
         n = normals_from_gradient(grad)  # [M, 3]
         normal = torch.zeros(num_rays, 3, device=t.device, dtype=t.dtype).index_add(0, r, weights[idx, None] * n)
         return rotate_to_camera(normal, R_cam) if R_cam is not None else normal
+
+    def _density_gradient(self, field, pts):
+        """``∇σ [M, 3]`` and ``σ [M]`` at ``pts [M, 3]`` (central differences or autograd)."""
+        if self.cfg.normals == "autograd":
+            return density_gradient_autograd(field.density, pts, create_graph=torch.is_grad_enabled(),
+                                             return_density=True)
+        return field.density_gradient_fd(pts, self.cfg.normal_step)
 
     # ------------------------------------------------------------ rendering
     def render_rays(
@@ -345,7 +366,10 @@ class RadianceModel(nn.Module):
 
     @torch.no_grad()
     def render_chunked(self, origins, directions, chunk: int = 8192, normals: bool = True, R_cam=None):
-        """Render many rays without gradients, ``chunk`` at a time; tensors on the CPU."""
+        """Render many rays without gradients, ``chunk`` at a time (the vanilla field, with
+        its 192 dense samples per ray through an 8x256 MLP, at most 1,024); tensors on the CPU."""
+        if self.cfg.field == "vanilla":
+            chunk = min(chunk, 1024)
         parts: dict[str, list[torch.Tensor]] = {}
         for s in range(0, origins.shape[0], chunk):
             res = self.render_rays(origins[s : s + chunk], directions[s : s + chunk], normals=normals, R_cam=R_cam)

@@ -18,7 +18,7 @@ import json
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Literal
+from typing import ClassVar, Literal
 
 import torch
 import tyro
@@ -40,7 +40,7 @@ from mvgnerf.nerf.data import RayBank, build_ray_bank, resize_view, view_rays
 from mvgnerf.nerf.losses import METHODS, mvg_losses, psnr, ray_confidence
 from mvgnerf.nerf.model import ModelConfig, RadianceModel
 from mvgnerf.nerf.priors import check_priors
-from mvgnerf.presets import apply_preset
+from mvgnerf.presets import from_preset
 
 MethodName = Literal["nerf", "nerf-depth", "mvg-nerf", "mvg-nerf-noconf", "mvg-nerf-binary"]
 
@@ -58,7 +58,7 @@ class TrainConfig:
     workspace: tyro.conf.Positional[Path]
     """Workspace with images, poses, split and (for geometric methods) MVS maps in stereo/."""
     preset: Literal["default", "paper"] = "default"
-    """default: the settings below; paper: the paper's protocol for every option left at its default: --field vanilla (8x256 MLP, 64 + 128 samples), --batch-rays 1024, --steps 250000 with no time limit, --lr 5e-4 decaying to 5e-5 (--lr-final 0.1), the loss as written (lambda_geom 0.1, normals over all samples). Days on a CPU; hours on a GPU."""
+    """default: the settings below; paper: the paper's protocol as the defaults (options given explicitly win): --field vanilla (8x256 MLP, 64 + 128 samples), --batch-rays 1024, --steps 250000 with no time limit, --lr 5e-4 decaying to 5e-5 (--lr-final 0.1), the loss as written (--lambda-geom 0.1, --normal-points all). Meant for a GPU: days on a CPU."""
     method: MethodName = "mvg-nerf"
     """nerf: colour only; nerf-depth: + confidence-weighted depth; mvg-nerf: + depth and normals; -noconf: c = 1; -binary: 0/1 confidence maps."""
     field: Literal["fast", "vanilla"] = "fast"
@@ -81,8 +81,8 @@ class TrainConfig:
     """Initial learning rate (0: 1e-2 for fast, 5e-4 for vanilla)."""
     lr_final: float = 0.1
     """Learning rate at the end of the run, as a fraction of --lr (exponential decay)."""
-    lambda_geom: float = 0.1
-    """λ_geom: weight of L_depth + L_norm (paper: 0.1)."""
+    lambda_geom: float = 0.3
+    """λ_geom: weight of L_depth + L_norm against L_rgb (which sums the three colour channels, as the paper writes it). The paper's value is 0.1 (--preset paper); 0.3, the default, weighs geometry 3x more, which measured better at a CPU budget (benchmarks/RESULTS.md, "Comparison variants side by side": on object mvg-nerf F-score 0.80 against 0.66, PSNR 26.4 against 24.8)."""
     lambda_dist: float = 0.0
     """Weight of mip-NeRF 360's distortion loss (beyond the paper; the fast field only), 0: the paper's loss exactly. Measured only with the earlier cube-shaped field box: on the object scene 0.002 stopped mvg-nerf's floaters there (the scene-shaped box now does that without it) but made rgb-only nerf collapse (16.3 dB, F-score 0.006), so it is not the default (benchmarks/RESULTS.md, "NeRF time to quality", "Comparison")."""
     huber_delta_depth: float = 0.05
@@ -93,8 +93,8 @@ class TrainConfig:
     """How n = -∇σ/|∇σ| is computed: central differences (paper's choice) or autograd (slower, torch path)."""
     normal_step: float = 0.01
     """Step h of the central differences, in NeRF units."""
-    normal_points: Literal["all", "heaviest"] = "all"
-    """Samples whose normals enter N̂ = Σ w n: all: every sample the renderer keeps (the paper's integral); heaviest: each ray's 8 heaviest samples with w > 0.01 (beyond the paper; fewer central differences per ray). Both leave out points where the density is flat or saturated (∇σ = 0: the normal is undefined there, and its loss gradient made long runs diverge)."""
+    normal_points: Literal["all", "heaviest"] = "heaviest"
+    """Samples whose normals enter N̂ = Σ w n: all: every sample the renderer keeps (the paper's integral, --preset paper); heaviest (the default, beyond the paper): each ray's 8 heaviest samples with w > 0.01, which measured far better at a CPU budget (on object mvg-nerf F-score 0.66 against 0.06 with all, 2.3x the steps; benchmarks/RESULTS.md, "Comparison variants side by side"). Both leave out points where the density is flat or saturated (∇σ = 0: the normal is undefined there, and its loss gradient made long runs diverge). Rendered normal maps skip samples of weight below 1e-4 either way."""
     bound: float = 2.0
     """Half-size of the field's box as a multiple of the scene box's on each axis (the scene box, from the SfM points, has largest half-size 1 NeRF unit; the rest holds surroundings). Following the scene box's shape keeps empty air out of the box, where floaters grew in front of the test views."""
     background: Literal["learned", "envmap", "white", "black"] = "learned"
@@ -134,9 +134,12 @@ class TrainConfig:
     progress: bool = True
     """Show a progress bar."""
 
-    def resolved(self) -> "TrainConfig":
-        """This config with its preset applied (:func:`mvgnerf.presets.apply_preset`)."""
-        return apply_preset(self, PAPER_TRAIN) if self.preset == "paper" else self
+    PRESETS: ClassVar[dict[str, dict]] = {"paper": PAPER_TRAIN}
+
+    @classmethod
+    def from_preset(cls, name: str, **fields) -> "TrainConfig":
+        """Built from preset ``name`` (``default``, ``paper``); ``fields`` win over it."""
+        return from_preset(cls, name, **fields)
 
     def resolved_run_name(self) -> str:
         return self.run_name or f"{self.method}-{self.field}"
@@ -198,7 +201,6 @@ class _Run:
     """State of one training run (kept small so tests can drive it)."""
 
     def __init__(self, config: TrainConfig) -> None:
-        config = config.resolved()
         self.config = config
         self.ws = Workspace(config.workspace)
         self.ws.read_manifest()
@@ -396,7 +398,6 @@ def run_train(config: TrainConfig) -> int:
     if config.method not in METHODS:
         raise MvgnerfError(f"unknown --method {config.method}", hint=f"choose one of {', '.join(METHODS)}")
     start = time.perf_counter()
-    config = config.resolved()
     run = _Run(config)
     run.prepare()
     run.run_dir.mkdir(parents=True, exist_ok=True)
