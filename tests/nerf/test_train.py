@@ -58,10 +58,10 @@ def test_training_decreases_the_loss_and_records_the_stage(scene_copy):
     last = np.mean([e["total"] for e in steps[-5:]])
     assert last < 0.8 * first
     assert all(k in steps[0] for k in ("rgb", "depth", "normal", "total"))
-    # the paper's loss by default: no distortion term
-    assert cfg.lambda_dist == 0 and all("distortion" not in e for e in steps)
+    # the paper's terms by default (no distortion term), weighted by the default lambda_geom
+    assert cfg.lambda_dist == 0 and all("distortion" not in e for e in steps) and cfg.lambda_geom == 0.3
     e = steps[-1]
-    assert abs(e["total"] - (e["rgb"] + 0.1 * (e["depth"] + e["normal"]))) < 1e-5 + 1e-3 * e["total"]
+    assert abs(e["total"] - (e["rgb"] + 0.3 * (e["depth"] + e["normal"]))) < 1e-5 + 1e-3 * e["total"]
     entry = Workspace(scene_copy).stage("train")
     assert entry["latest"] == "mvg-nerf-fast" and entry["runs"]["mvg-nerf-fast"]["steps"] == 20
 

@@ -15,6 +15,8 @@ count give the same run on the CPU (the fused kernel reduces in a fixed order).
 from __future__ import annotations
 
 import json
+import os
+import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -28,7 +30,7 @@ from mvgnerf.data.device import resolve_device
 from mvgnerf.data.normalization import Normalization
 from mvgnerf.data.workspace import Workspace
 from mvgnerf.errors import MvgnerfError
-from mvgnerf.nerf import _ext
+from mvgnerf.nerf import _ext, distributed
 from mvgnerf.nerf.checkpoint import (
     CHECKPOINT_NAME,
     model_config_dict,
@@ -133,6 +135,8 @@ class TrainConfig:
     """CPU threads for torch (0: torch's default)."""
     progress: bool = True
     """Show a progress bar."""
+    nproc: int = 1
+    """Data-parallel ranks on this machine: N > 1 launches torchrun with N processes (gloo on CPU, NCCL on CUDA), each with its own rays, so the global batch is N times --batch-rays. Under torchrun (`torchrun --nproc-per-node N -m mvgnerf train ...`) the ranks come from its environment instead."""
 
     PRESETS: ClassVar[dict[str, dict]] = {"paper": PAPER_TRAIN}
 
@@ -205,7 +209,8 @@ class _Run:
         self.ws = Workspace(config.workspace)
         self.ws.read_manifest()
         self.method = METHODS[config.method]
-        self.device = resolve_device(config.device)
+        self.group, device = distributed.from_env(config.device)
+        self.device = resolve_device(device)
         self.run_dir = self.ws.root / "nerf" / config.resolved_run_name()
         self.ckpt_path = self.run_dir / CHECKPOINT_NAME
 
@@ -214,6 +219,9 @@ class _Run:
         cfg = self.config
         if cfg.threads > 0:
             torch.set_num_threads(cfg.threads)
+        elif self.group.active and self.device.type == "cpu":  # local ranks share the cores
+            local = int(os.environ.get("LOCAL_WORLD_SIZE", self.group.world))
+            torch.set_num_threads(max(1, (os.cpu_count() or 1) // local))
         keep_freed_memory()
         split = self.ws.split()
         self.norm = self.ws.normalization()
@@ -234,7 +242,12 @@ class _Run:
         self.model = RadianceModel(self.model_cfg).to(self.device)
         self.lr = cfg.resolved_lr()
         self.optimizer = make_optimizer(self.model, self.lr, self.device)
+        # shared stream (occupancy updates; everything with one process) and this rank's rays
         self.generator = torch.Generator(device=self.device).manual_seed(cfg.seed)
+        self.ray_generator = self.generator
+        if self.group.active:
+            self.ray_generator = torch.Generator(device=self.device).manual_seed(
+                distributed.rank_seed(cfg.seed, self.group.rank))
         bank, self.bank_stats = build_ray_bank(self.ws, self.train_views, self.norm, priors=self.method.geometric)
         if self.method.confidence == "binary" and self.bank_stats["conf_nonbinary"] > 0.01 * max(self.bank_stats["conf_values"], 1):
             tqdm.write(
@@ -282,10 +295,21 @@ class _Run:
         self.history = list(state.get("history", []))
         self.batch_rays = int(state.get("batch_rays", self.batch_rays))
         self.generator.set_state(state["rng"]["generator"].cpu())  # RNG states are CPU byte tensors
+        if self.group.active:
+            ranks = state["rng"].get("ray_generators") or []
+            if len(ranks) == self.group.world:
+                self.ray_generator.set_state(ranks[self.group.rank].cpu())
+            else:  # another number of ranks: fresh streams, seeded by the step too
+                self.ray_generator.manual_seed(distributed.rank_seed(self.config.seed + self.step, self.group.rank))
         torch.set_rng_state(state["rng"]["torch"].cpu())
 
     # ------------------------------------------------------------ checkpoints
-    def state(self) -> dict:
+    def state(self, gather: bool = True) -> dict:
+        """The checkpoint's contents; with several ranks ``gather`` collects every rank's
+        ray stream (a collective call: every rank makes it)."""
+        rng = {"torch": torch.get_rng_state(), "generator": self.generator.get_state()}
+        if self.group.active and gather:
+            rng["ray_generators"] = distributed.gather(self.ray_generator.get_state(), self.group)
         return {
             "method": self.config.method,
             "field": self.config.field,
@@ -298,12 +322,15 @@ class _Run:
             "batch_rays": self.batch_rays,
             "model": self.model.state_dict(),
             "optimizer": self.optimizer.state_dict(),
-            "rng": {"torch": torch.get_rng_state(), "generator": self.generator.get_state()},
+            "rng": rng,
             "history": self.history,
         }
 
-    def save(self) -> None:
-        save_checkpoint(self.ckpt_path, self.state())
+    def save(self, gather: bool = True) -> None:
+        """Write the checkpoint (rank 0); every rank calls it (see :meth:`state`)."""
+        state = self.state(gather)
+        if self.group.main:
+            save_checkpoint(self.ckpt_path, state)
 
     def write_config(self) -> None:
         from mvgnerf.data.atomic import atomic_write_text
@@ -314,6 +341,8 @@ class _Run:
         atomic_write_text(self.run_dir / "config.json", json.dumps(info, indent=2) + "\n")
 
     def log(self, entry: dict) -> None:
+        if not self.group.main:
+            return
         self.history.append(entry)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         with open(self.run_dir / "log.jsonl", "a") as f:
@@ -333,7 +362,7 @@ class _Run:
         if model.occupancy is not None and self.step % cfg.occ_update_every == 0:
             model.occupancy.update(model.field.density, model.occupancy_threshold(), warmup=self.step < 256,
                                    generator=self.generator, fraction=cfg.occ_update_fraction)
-        idx = torch.randint(0, len(self.bank), (self.batch_rays,), device=self.device, generator=self.generator)
+        idx = torch.randint(0, len(self.bank), (self.batch_rays,), device=self.device, generator=self.ray_generator)
         batch = self.bank.batch(idx)
         conf = None
         if method.geometric:
@@ -341,17 +370,21 @@ class _Run:
             batch["confidence"] = conf
         normal_rays = (conf > 0) & (batch["normal"].norm(dim=-1) > 0.5) if method.normal else None
         out = model.render_rays(
-            batch["origins"], batch["directions"], train=True, generator=self.generator,
+            batch["origins"], batch["directions"], train=True, generator=self.ray_generator,
             prior_depth=batch["depth"] if method.geometric else None, prior_conf=conf,
             normals=method.normal, normal_rays=normal_rays, R_cam=batch["R_cam"], distortion=cfg.lambda_dist > 0,
         )
         losses = mvg_losses(out, batch, method, cfg.lambda_geom, cfg.huber_delta_depth, cfg.huber_delta_normal,
                             cfg.lambda_dist)
         total = losses["total"]
-        if not torch.isfinite(total):
+        bad = not bool(torch.isfinite(total))
+        if self.group.active:  # every rank stops together
+            bad = distributed.reduce_values([float(bad)], self.group, "max")[0] > 0
+        if bad:
             self._non_finite(f"the loss is {total.item()} ({', '.join(f'{k}={v.item():.4g}' for k, v in losses.items())})")
         self.optimizer.zero_grad(set_to_none=True)
         total.backward()
+        distributed.average_gradients([p for p in model.parameters() if p.requires_grad], self.group)
         grads = [p.grad for p in model.parameters() if p.grad is not None]
         # a NaN or inf anywhere makes the sum non-finite (one pass, no temporaries); an
         # overflowing sum of finite values is told apart by the exact test
@@ -371,7 +404,7 @@ class _Run:
     def _non_finite(self, what: str) -> None:
         finite = all(torch.isfinite(p).all() for p in self.model.parameters())
         if finite:
-            self.save()
+            self.save(gather=False)
             where = f"the state before it (step {self.step}) is saved in {self.ckpt_path}"
         else:
             where = f"the last periodic checkpoint is {self.ckpt_path}" if self.ckpt_path.exists() else "no checkpoint was saved"
@@ -397,17 +430,35 @@ class _Run:
 def run_train(config: TrainConfig) -> int:
     if config.method not in METHODS:
         raise MvgnerfError(f"unknown --method {config.method}", hint=f"choose one of {', '.join(METHODS)}")
+    if config.nproc > 1 and int(os.environ.get("WORLD_SIZE", "1")) <= 1:  # launch the ranks
+        ws = Workspace(config.workspace)
+        ws.read_manifest()
+        status = distributed.launch(config.to_dict(), config.nproc, ws.root / "nerf" / ".launch" / config.resolved_run_name())
+        if status != 0:
+            raise MvgnerfError(f"data-parallel training with {config.nproc} ranks failed (exit status {status})",
+                               hint="the ranks' messages are above")
+        return 0
+    try:
+        return _train(config)
+    finally:
+        distributed.shutdown()
+
+
+def _train(config: TrainConfig) -> int:
     start = time.perf_counter()
     run = _Run(config)
     run.prepare()
+    main, group = run.group.main, run.group
     run.run_dir.mkdir(parents=True, exist_ok=True)
-    if not config.resume and (run.run_dir / "log.jsonl").exists():
-        (run.run_dir / "log.jsonl").unlink()
-    run.write_config()
+    if main:
+        if not config.resume and (run.run_dir / "log.jsonl").exists():
+            (run.run_dir / "log.jsonl").unlink()
+        run.write_config()
     total_steps = config.steps
     # the bar counts percent of the run: steps or the time budget, whichever ends it first
-    bar = tqdm(total=100.0, initial=round(100 * min(run.progress(), 1.0), 1), disable=not config.progress, unit="%",
-               desc=f"{config.method}/{config.field}", bar_format="{l_bar}{bar}| {n:.0f}% [{elapsed}<{remaining}{postfix}]")
+    bar = tqdm(total=100.0, initial=round(100 * min(run.progress(), 1.0), 1), disable=not (config.progress and main),
+               unit="%", desc=f"{config.method}/{config.field}" + (f" x{group.world}" if group.active else ""),
+               bar_format="{l_bar}{bar}| {n:.0f}% [{elapsed}<{remaining}{postfix}]")
     last_eval = {}
     try:
         clock = time.process_time if config.clock == "process" else time.perf_counter
@@ -416,10 +467,16 @@ def run_train(config: TrainConfig) -> int:
             res = run.train_step()
             run.step += 1
             run.elapsed += clock() - t0
+            if group.active:  # the slowest rank's time: every rank stops at the same step
+                run.elapsed = distributed.reduce_values([run.elapsed], group, "max")[0]
             if run.step % config.log_every == 0 or run.step == 1:
+                if group.active:  # the global batch: mean losses, summed rays and samples
+                    keys = sorted(res)
+                    res = dict(zip(keys, distributed.reduce_values([res[k] for k in keys], group)))
+                    res["rays"], res["samples"] = round(res["rays"] * group.world), round(res["samples"] * group.world)
                 run.log({"step": run.step, "time": round(run.elapsed, 3), **{k: round(v, 6) for k, v in res.items()},
                          "psnr": round(psnr(res["mse"]), 3)})
-            if config.eval_every > 0 and run.step % config.eval_every == 0 and run.eval_views:
+            if config.eval_every > 0 and run.step % config.eval_every == 0 and run.eval_views and main:
                 last_eval = run.evaluate()
                 run.log({"step": run.step, "time": round(run.elapsed, 3), **last_eval})
             if config.checkpoint_every > 0 and run.step % config.checkpoint_every == 0:
@@ -430,27 +487,47 @@ def run_train(config: TrainConfig) -> int:
                                 {"test": f"{last_eval['test_psnr']:.2f}"} if "test_psnr" in last_eval else {}))
     except KeyboardInterrupt:
         bar.close()
-        run.save()
-        print(f"interrupted at step {run.step}: checkpoint saved to {run.ckpt_path} (continue with --resume)")
+        run.save(gather=False)  # the other ranks may be gone: no collective call
+        if main:
+            print(f"interrupted at step {run.step}: checkpoint saved to {run.ckpt_path} (continue with --resume)")
         raise
     bar.close()
-    if run.eval_views:
+    distributed.assert_in_sync([p for p in run.model.parameters()], group)
+    if run.eval_views and main:
         last_eval = run.evaluate()
         run.log({"step": run.step, "time": round(run.elapsed, 3), "final": True, **last_eval})
     run.save()
+    if not main:
+        return 0
     seconds = time.perf_counter() - start
     prev = run.ws.stage("train") or {}
     runs = dict(prev.get("runs", {}))
     name = config.resolved_run_name()
-    runs[name] = {"method": config.method, "field": config.field, "steps": run.step,
+    runs[name] = {"method": config.method, "field": config.field, "steps": run.step, "ranks": group.world,
                   "train_seconds": round(run.elapsed, 1), **{k: round(v, 3) for k, v in last_eval.items()}}
     run.ws.record_stage(
         "train", config.to_dict(),
         outputs={"run": f"nerf/{name}", "checkpoint": f"nerf/{name}/{CHECKPOINT_NAME}"},
         seconds=seconds, runs=runs, latest=name,
     )
-    msg = f"trained {name} for {run.step} steps ({run.elapsed / 60:.1f} min)"
+    msg = f"trained {name} for {run.step} steps ({run.elapsed / 60:.1f} min" + (
+        f", {group.world} ranks)" if group.active else ")")
     if "test_psnr" in last_eval:
         msg += f", test PSNR {last_eval['test_psnr']:.2f} dB on {len(run.eval_views)} views (1/{config.eval_downscale} res)"
     print(f"{msg}; checkpoint {run.ckpt_path}")
     return 0
+
+
+def _main(argv: list[str]) -> int:
+    """``python -m mvgnerf.nerf.train CONFIG.json``: one rank of ``mvgnerf train --nproc N``."""
+    d = json.loads(Path(argv[0]).read_text())
+    config = TrainConfig(**{**d, "workspace": Path(d["workspace"])})
+    try:
+        return run_train(config)
+    except MvgnerfError as exc:
+        print(f"error: {exc}" + (f"\nhint: {exc.hint}" if exc.hint else ""), file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(_main(sys.argv[1:]))
