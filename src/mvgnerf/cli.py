@@ -8,11 +8,16 @@ and a hint, never a traceback.
 
 from __future__ import annotations
 
+import contextlib
 import importlib
+import os
 import sys
 from dataclasses import dataclass
 
+from pathlib import Path
+
 from mvgnerf import presets
+from mvgnerf.data.lock import workspace_lock
 from mvgnerf.errors import MvgnerfError, NotBuiltError
 
 EXIT_USER_ERROR = 2
@@ -168,8 +173,22 @@ def run_command(name: str, argv: list[str], commands: dict[str, Command] = COMMA
     if missing:
         raise MvgnerfError(f"`{prog} {name}` needs {', '.join(m.upper() for m in missing)}",
                            hint=f"`{prog} {name} --help` lists the arguments")
-    result = getattr(module, func_name)(config)
+    folder = _written_folder(config)
+    with workspace_lock(folder, f"mvgnerf {name}") if folder is not None else contextlib.nullcontext():
+        result = getattr(module, func_name)(config)
     return result if isinstance(result, int) else 0
+
+
+def _written_folder(config) -> Path | None:
+    """The folder a command writes (its workspace or output), which it locks; None for
+    the read-only evaluations and for the ranks of a data-parallel run but the first."""
+    if type(config).__name__.startswith("Eval") or int(os.environ.get("RANK", "0")) != 0:
+        return None
+    for field in ("workspace", "output"):
+        value = getattr(config, field, None)
+        if isinstance(value, Path):
+            return value
+    return None
 
 
 def main(argv: list[str] | None = None) -> int:

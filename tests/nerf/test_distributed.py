@@ -80,11 +80,11 @@ def test_rank_zero_writes_and_the_checkpoint_holds_every_rank_stream(runs):
 
 
 def test_resume_with_two_ranks_continues(runs):
-    """torchrun directly (`-m mvgnerf train`), resuming the 2-rank run to 30 steps: it
+    """torchrun directly (`-m mvgnerf.nerf.train`), resuming the 2-rank run to 30 steps: it
     continues from step 20, and the ranks stay in sync (checked at the end of the run)."""
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node=2", "-m", "mvgnerf",
-           "train", str(runs), "--run-name", "r2", "--resume", "--steps", "30", "--batch-rays", "256",
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node=2", "-m", "mvgnerf.nerf.train",
+           str(runs), "--run-name", "r2", "--resume", "--steps", "30", "--batch-rays", "256",
            "--target-samples", "8192", "--max-batch-rays", "256", "--samples", "64", "--log2-table", "12",
            "--eval-every", "0", "--eval-views", "0", "--log-every", "1", "--no-progress", "--threads", "1"]
     out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)

@@ -271,3 +271,28 @@ def test_configs_parse_like_the_cli():
             and "\n" not in nxt.value.value.strip()
         }
         assert documented == {f.name for f in dataclasses.fields(cls)}, cls
+
+
+def test_time_based_checkpoints_survive_a_kill(scene_copy):
+    """Checkpoints every --checkpoint-minutes of wall time, whatever --checkpoint-every:
+    a training run killed with SIGKILL leaves a recent checkpoint that --resume continues."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    ckpt = scene_copy / "nerf" / "mvg-nerf-fast" / CHECKPOINT_NAME
+    args = ["--steps", "100000", "--batch-rays", "256", "--target-samples", "8192", "--max-batch-rays", "512",
+            "--samples", "64", "--log2-table", "12", "--eval-every", "0", "--eval-views", "0",
+            "--checkpoint-every", "0", "--checkpoint-minutes", "0.01", "--no-progress", "--threads", "1"]
+    proc = subprocess.Popen([sys.executable, "-m", "mvgnerf", "train", str(scene_copy), *args],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.time() + 120
+    while time.time() < deadline and not (ckpt.exists() and read_checkpoint(ckpt)["step"] >= 3):
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    step = read_checkpoint(ckpt)["step"]
+    assert step >= 3, proc.stderr.read()[-2000:]
+    cfg = tiny(scene_copy, steps=step + 2, resume=True, checkpoint_every=0)
+    assert run_train(cfg) == 0 and read_checkpoint(ckpt)["step"] == step + 2

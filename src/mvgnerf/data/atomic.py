@@ -8,6 +8,7 @@ half-written file and never destroys the previous result.
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
 import shutil
 import tempfile
@@ -45,14 +46,40 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     try:
         yield tmp_path
         os.replace(tmp_path, path)
+    except OSError as exc:
+        if exc.errno == errno.ENOSPC:
+            raise _disk_full(path, _size(tmp_path)) from exc
+        raise
     finally:
         if tmp_path.exists():
             tmp_path.unlink()
 
 
+class DiskFullError(MvgnerfError):
+    """A write ran out of space (the message says which file, how much, what is left)."""
+
+
+def _size(tmp: Path) -> int:
+    if tmp.is_dir():
+        return sum(p.stat().st_size for p in tmp.rglob("*") if p.is_file())
+    return tmp.stat().st_size if tmp.exists() else 0
+
+
+def _disk_full(path: Path, written: int, needed: int | None = None) -> DiskFullError:
+    free = shutil.disk_usage(path.parent).free
+    need = (f"{needed / 1e6:.2f} MB needed" if needed else
+            f"more than the {written / 1e6:.2f} MB written before it filled")
+    return DiskFullError(f"no space left on the device writing {path} ({need}; {free / 1e6:.2f} MB free there)",
+                         hint="free some space or choose an output folder on another disk; earlier outputs are intact")
+
+
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
-    with atomic_path(path) as tmp:
-        tmp.write_bytes(data)
+    path = Path(path)
+    try:
+        with atomic_path(path) as tmp:
+            tmp.write_bytes(data)
+    except DiskFullError as exc:
+        raise _disk_full(path, 0, len(data)) from exc.__cause__
 
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:
@@ -72,7 +99,12 @@ def atomic_directory(path: str | os.PathLike) -> Iterator[Path]:
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
     os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp makes 0700
     try:
-        yield tmp
+        try:
+            yield tmp
+        except OSError as exc:
+            if exc.errno == errno.ENOSPC:
+                raise _disk_full(path, _size(tmp)) from exc
+            raise
         if path.exists():
             old = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".old", dir=path.parent))
             os.replace(path, old / path.name)

@@ -121,6 +121,8 @@ class TrainConfig:
     """Evaluate at 1/N resolution (faster); the final render uses full resolution."""
     checkpoint_every: int = 1000
     """Steps between checkpoints (also written at the end, on Ctrl-C and before a NaN)."""
+    checkpoint_minutes: float = 2.0
+    """Also write a checkpoint when this many minutes of wall time have passed since the last one (0: steps only), so a kill -9 loses at most that much training."""
     log_every: int = 50
     """Steps between lines in log.jsonl."""
     seed: int = 0
@@ -460,6 +462,7 @@ def _train(config: TrainConfig) -> int:
                unit="%", desc=f"{config.method}/{config.field}" + (f" x{group.world}" if group.active else ""),
                bar_format="{l_bar}{bar}| {n:.0f}% [{elapsed}<{remaining}{postfix}]")
     last_eval = {}
+    last_save = time.perf_counter()
     try:
         clock = time.process_time if config.clock == "process" else time.perf_counter
         while run.step < total_steps and run.progress() < 1.0:
@@ -479,8 +482,12 @@ def _train(config: TrainConfig) -> int:
             if config.eval_every > 0 and run.step % config.eval_every == 0 and run.eval_views and main:
                 last_eval = run.evaluate()
                 run.log({"step": run.step, "time": round(run.elapsed, 3), **last_eval})
-            if config.checkpoint_every > 0 and run.step % config.checkpoint_every == 0:
+            due = config.checkpoint_minutes > 0 and time.perf_counter() - last_save >= 60.0 * config.checkpoint_minutes
+            if group.active:  # rank 0's clock decides: every rank takes part in the save
+                due = distributed.reduce_values([float(due and main)], group, "max")[0] > 0
+            if (config.checkpoint_every > 0 and run.step % config.checkpoint_every == 0) or due:
                 run.save()
+                last_save = time.perf_counter()
             bar.update(round(100 * min(run.progress(), 1.0), 1) - bar.n)
             bar.set_postfix(step=run.step, loss=f"{res['total']:.4f}", psnr=f"{psnr(res['mse']):.2f}", rays=res["rays"],
                             spr=f"{res['samples'] / max(res['rays'], 1):.0f}", **(
@@ -519,9 +526,13 @@ def _train(config: TrainConfig) -> int:
 
 
 def _main(argv: list[str]) -> int:
-    """``python -m mvgnerf.nerf.train CONFIG.json``: one rank of ``mvgnerf train --nproc N``."""
-    d = json.loads(Path(argv[0]).read_text())
-    config = TrainConfig(**{**d, "workspace": Path(d["workspace"])})
+    """``python -m mvgnerf.nerf.train WS [OPTIONS]`` (what ``torchrun ... -m mvgnerf.nerf.train``
+    runs on every rank), or ``... CONFIG.json`` (how ``mvgnerf train --nproc N`` launches them)."""
+    if len(argv) == 1 and argv[0].endswith(".json"):
+        d = json.loads(Path(argv[0]).read_text())
+        config = TrainConfig(**{**d, "workspace": Path(d["workspace"])})
+    else:
+        config = tyro.cli(TrainConfig, args=argv, prog="python -m mvgnerf.nerf.train")
     try:
         return run_train(config)
     except MvgnerfError as exc:
