@@ -128,3 +128,16 @@ def test_a_handful_of_fused_points_is_a_clear_error_not_a_crash(scene_copy, tmp_
     with pytest.raises(MvgnerfError, match="too few for Poisson meshing"):
         run_baseline(BaselineConfig(ws.root, num_threads=1))
     assert not (ws.root / "baseline").exists()
+
+
+def test_colmaps_log_goes_to_the_workspace_not_the_terminal(scene_copy, tmp_path, capfd):
+    """Fusion and Poisson log through glog: by default into WS/logs/colmap-baseline.*,
+    not the terminal (their 'Fusing image' lines were half of what the demo printed)."""
+    ws = Workspace(tmp_path / "ws")
+    shutil.copytree(scene_copy.root, ws.root, ignore=shutil.ignore_patterns("baseline", "logs"))
+    capfd.readouterr()
+    assert run_baseline(BaselineConfig(ws.root, num_threads=1)) == 0
+    out = capfd.readouterr()
+    assert "fusion.cc" not in out.err + out.out and "Fusing image" not in out.err + out.out
+    logs = list((ws.root / "logs").glob("colmap-baseline.*"))
+    assert logs and any("Fusing image" in p.read_text() for p in logs)

@@ -67,6 +67,7 @@ import tyro
 
 from mvgnerf.data.atomic import atomic_directory
 from mvgnerf.data.colmap import to_colmap_dense_pixels, write_model
+from mvgnerf.data.colmap_log import colmap_log
 from mvgnerf.data.workspace import Workspace
 from mvgnerf.errors import MvgnerfError
 
@@ -101,6 +102,8 @@ class BaselineConfig:
     """CPU threads for fusion and Poisson (-1: all; on a busy machine 1 can be much faster, as Poisson's OpenMP threads spin)."""
     output: Path | None = None
     """Output folder (default: WORKSPACE/baseline), replaced only once complete."""
+    verbose: bool = False
+    """Show COLMAP's log lines in the terminal (they always go to WORKSPACE/logs/colmap-baseline.*)."""
 
 
 MAP_SUFFIX = {"geometric": "geometric", "photometric": "photometric", "gt": "geometric"}
@@ -234,7 +237,7 @@ def run_baseline(config: BaselineConfig) -> int:
     box = (norm.box_min, norm.box_max) if norm is not None else None
     out_dir = config.output if config.output is not None else ws.root / "baseline"
     timings = {}
-    with atomic_directory(out_dir) as tmp:
+    with atomic_directory(out_dir) as tmp, colmap_log(ws.root, "baseline", config.verbose):
         stage = Path(tempfile.mkdtemp(prefix=".fusion-", dir=tmp))
         stage_fusion_workspace(ws, names, config.maps, stage, move_centers=config.pixel_centers == "mvgnerf")
         t0 = time.perf_counter()

@@ -50,6 +50,7 @@ from mvgnerf.data.arrays import read_array, write_array
 from mvgnerf.data.atomic import atomic_path
 from mvgnerf.data.camera import View
 from mvgnerf.data.executor import Executor, make_executor
+from mvgnerf.data.colmap_log import colmap_log
 from mvgnerf.data.colmap import SparsePoints, to_colmap_dense_pixels, write_model
 from mvgnerf.data.images import read_image
 from mvgnerf.data.workspace import Workspace
@@ -284,7 +285,7 @@ def run_colmap(ws: Workspace, config: MvsConfig, names: list[str]) -> dict:
     for sub in ("depth_maps", "normal_maps", "consistency_graphs"):
         (ws.stereo_dir / sub).mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
-    with colmap_dense_view(ws) as dense:  # writes into ws/stereo through the link
+    with colmap_dense_view(ws) as dense, colmap_log(ws.root, "patch-match"):  # writes into ws/stereo through the link
         pycolmap.patch_match_stereo(str(dense), workspace_format="COLMAP", pmvs_option_name="option-all",
                                     options=opts, config_path="")
     report = register_existing(ws, names, "geometric" if config.geometric else "photometric")
@@ -380,7 +381,7 @@ def fuse(ws: Workspace | Path, kind: str | None = None, min_num_pixels: int = 3,
     opts.max_depth_error = max_depth_error
     opts.max_normal_error = max_normal_error
     out = ws.stereo_dir / "fused.ply"
-    with atomic_path(out) as tmp, colmap_dense_view(ws) as dense:
+    with atomic_path(out) as tmp, colmap_dense_view(ws) as dense, colmap_log(ws.root, "fusion"):
         pycolmap.stereo_fusion(str(tmp), str(dense), workspace_format="COLMAP", pmvs_option_name="option-all",
                                input_type=kind, options=opts, output_type="PLY")
         vis = Path(f"{tmp}.vis")  # pycolmap writes which images saw each point beside its output
