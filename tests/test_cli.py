@@ -73,3 +73,16 @@ def test_scene_command_writes_a_workspace(tmp_path):
                   "--num-gt-points", "2000", "--supersample", "1")
     assert out.returncode == 0, out.stderr
     assert "wrote" in out.stdout and (tmp_path / "ws" / "manifest.json").exists()
+
+
+def test_progress_bars_are_sparse_when_not_on_a_terminal(tmp_path):
+    """Redirected, a bar prints at most every 15 s (its first and last state here),
+    instead of once per item."""
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-m", "mvgnerf", "scene", "-o", str(tmp_path / "ws"), "--num-views", "12",
+                          "--width", "64", "--height", "48", "--num-gt-points", "2000"],
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert 1 <= out.stderr.count("rendering views:") <= 3, out.stderr

@@ -193,6 +193,10 @@ def _written_folder(config) -> Path | None:
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    if not sys.stderr.isatty():
+        # progress bars redirected to a file or a pipe: a line every 15 s, not every step
+        # (tqdm reads this when it is first imported, which the stages do lazily)
+        os.environ.setdefault("TQDM_MININTERVAL", "15")
     if not argv or argv[0] in ("-h", "--help", "help"):
         print(_usage())
         return 0 if argv else EXIT_USER_ERROR
