@@ -223,25 +223,32 @@ def test_normals_leave_out_saturated_points_and_keep_their_gradient_bounded():
     assert grads[-1.0] > 1e6
 
 
-def test_normals_use_each_rays_heaviest_samples_above_the_minimum():
-    """The packed selection against a per-ray loop: the ``normal_samples`` largest
-    weights above ``normal_weight_min``, on the rays that need normals."""
+def _slope_model_and_samples(seed: int, w_max: float, **normal_cfg):
+    """A model whose density is a slope along x (every point has the normal -e_x), the
+    points its central differences visit, and packed samples of 5 rays (one empty)."""
     cfg = ModelConfig(field="fast", bound=1.5, levels=2, log2_table=8, finest_resolution=32, hidden=8, samples=16,
-                      normal_samples=3, normal_weight_min=0.05)
+                      **normal_cfg)
     model = RadianceModel(cfg)
     seen = []
 
-    def density(x):  # a slope along x: every point has a normal
+    def density(x):
         seen.append(x.detach().clone())
         return torch.exp(2.0 * x[:, 0])
 
     model.field.density = density
     model.field.use_kernel = False  # the generic central differences, through density
-    g = torch.Generator().manual_seed(7)
+    g = torch.Generator().manual_seed(seed)
     lengths = [5, 0, 2, 9, 4]
     ray = torch.cat([torch.full((n,), r, dtype=torch.long) for r, n in enumerate(lengths)])
     t = torch.rand(ray.numel(), generator=g) + 1.0
-    w = torch.rand(ray.numel(), generator=g) * 0.3
+    w = torch.rand(ray.numel(), generator=g) * w_max
+    return model, seen, ray, t, w
+
+
+def test_normals_use_each_rays_heaviest_samples_above_the_minimum():
+    """The packed selection against a per-ray loop: the ``normal_samples`` largest
+    weights above ``normal_weight_min``, on the rays that need normals."""
+    model, seen, ray, t, w = _slope_model_and_samples(7, 0.3, normal_samples=3, normal_weight_min=0.05)
     w[3] = 0.05  # exactly the minimum: left out
     need = torch.tensor([True, True, True, True, False])
     o, d = torch.zeros(5, 3), torch.tensor([[0.0, 0.0, 1.0]]).expand(5, 3)
@@ -262,22 +269,8 @@ def test_normals_use_each_rays_heaviest_samples_above_the_minimum():
 def test_normals_over_every_sample():
     """The paper's N̂ = Σ w n (``--normal-points all``): every packed sample of the rays
     that need normals enters the sum (against a per-ray loop), whatever its weight."""
-    cfg = ModelConfig(field="fast", bound=1.5, levels=2, log2_table=8, finest_resolution=32, hidden=8, samples=16,
-                      normal_samples=0, normal_weight_min=0.0)
-    model = RadianceModel(cfg)
-    seen = []
-
-    def density(x):  # a slope along x: every point has a normal
-        seen.append(x.detach().clone())
-        return torch.exp(2.0 * x[:, 0])
-
-    model.field.density = density
-    model.field.use_kernel = False
-    g = torch.Generator().manual_seed(3)
-    lengths = [5, 0, 2, 9, 4]
-    ray = torch.cat([torch.full((n,), r, dtype=torch.long) for r, n in enumerate(lengths)])
-    t = torch.rand(ray.numel(), generator=g) + 1.0
-    w = torch.rand(ray.numel(), generator=g) * 1e-3  # all below the heaviest-mode minimum
+    # weights all below the heaviest mode's minimum
+    model, seen, ray, t, w = _slope_model_and_samples(3, 1e-3, normal_samples=0, normal_weight_min=0.0)
     need = torch.tensor([True, True, False, True, True])
     o, d = torch.zeros(5, 3), torch.tensor([[0.0, 0.0, 1.0]]).expand(5, 3)
     normal = model._normals(model.field, o, d, ray, t, w, 5, need, None)
