@@ -17,7 +17,7 @@ from typing import TypeVar
 C = TypeVar("C")
 
 # stands for a required field in a preset's default instance (the CLI checks it was given)
-REQUIRED = Path("\0required")
+REQUIRED = Path("<required>")
 
 
 def preset_fields(cls, name: str) -> dict:

@@ -60,7 +60,7 @@ class TrainConfig:
     workspace: tyro.conf.Positional[Path]
     """Workspace with images, poses, split and (for geometric methods) MVS maps in stereo/."""
     preset: Literal["default", "paper"] = "default"
-    """default: the settings below; paper: the paper's protocol as the defaults (options given explicitly win): --field vanilla (8x256 MLP, 64 + 128 samples), --batch-rays 1024, --steps 250000 with no time limit, --lr 5e-4 decaying to 5e-5 (--lr-final 0.1), the loss as written (--lambda-geom 0.1, --normal-points all). Meant for a GPU: days on a CPU."""
+    """default: the settings below; paper: the paper's protocol as the defaults (options given explicitly win): --field vanilla (8x256 MLP, 64 + 128 samples), --batch-rays 1024, --steps 250000 with no time limit, --lr 5e-4 decaying to 5e-5 (--lr-final 0.1), the loss as written (--lambda-geom 0.1, --normal-points all). Meant for a GPU: on 2 CPU cores one step takes tens of seconds."""
     method: MethodName = "mvg-nerf"
     """nerf: colour only; nerf-depth: + confidence-weighted depth; mvg-nerf: + depth and normals; -noconf: c = 1; -binary: 0/1 confidence maps."""
     field: Literal["fast", "vanilla"] = "fast"
