@@ -62,7 +62,7 @@ def mvs_runs(scene: Path, root: Path) -> tuple[list[list], dict]:
         same = "-" if not maps else all(np.array_equal(got[n], maps[n]) for n in maps)
         maps = maps or got
         runs.append([label, tasks, round(wall, 1), round(wall / tasks, 2), round(task_s / tasks, 2), same])
-        info[(name, threads, cpus)] = {"wall": wall, "tasks": tasks}
+        info[(name, threads, cpus)] = {"wall": wall, "tasks": tasks, "task_s": task_s}
     return runs, info
 
 
@@ -104,14 +104,18 @@ def main() -> None:
                                        height=args.height, overwrite=True)).root
     rows, info = mvs_runs(scene, args.root)
     local1, ray1, ray2 = info[("local", 1, None)], info[("ray", 1, 1)], info[("ray", 1, 2)]
-    overhead = (ray1["wall"] - local1["wall"]) / ray1["tasks"]
+    overhead = (ray1["wall"] - ray1["task_s"]) / ray1["tasks"]  # outside the tasks: scheduling, shipping, writing
+    local_overhead = (local1["wall"] - local1["task_s"]) / local1["tasks"]
     px = args.width * args.height
     per_px = local1["wall"] / local1["tasks"] / px  # s per pixel per pass, 1 thread, 6 sources
     body = (table(["executor", "tasks", "wall s", "wall s/task", "s/task (in task)", "maps equal local"], rows)
             + f"\n\nBuilt-in object scene, {args.views} views at {args.width}x{args.height}, default MVS settings "
             f"(at most 6 sources, photometric + geometric pass). Speed-up of 2 Ray workers over 1: "
-            f"**{ray1['wall'] / ray2['wall']:.2f}x**; Ray's overhead per task against the local executor at one "
-            f"thread: **{overhead:.2f} s** (worker start-up, shipping the inputs, the driver writing the maps).")
+            f"**{ray1['wall'] / ray2['wall']:.2f}x**. Time outside the tasks per task (scheduling, worker start-up, "
+            f"the driver reading, shipping and writing): **{overhead:.2f} s** with Ray on one worker, "
+            f"{local_overhead:.2f} s with the local executor. 's/task (in task)' is the PatchMatch itself, timed in "
+            "the task; a Ray worker runs it with OMP_NUM_THREADS=1 from its start, the local executor with "
+            "torch.set_num_threads in a process that started with two.")
     record("Cluster: MVS on Ray workers", body)
 
     run_confidence(ConfidenceConfig(workspace=args.root / "mvs-local-2-None"))

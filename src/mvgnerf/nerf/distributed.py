@@ -69,9 +69,13 @@ def from_env(device: str) -> tuple[Group, str]:
     return Group(rank, world, local), device
 
 
-def shutdown() -> None:
-    """Leave the process group, if this process joined one."""
+def shutdown(barrier: bool = True) -> None:
+    """Leave the process group, if this process joined one; with ``barrier`` (a run that
+    ended normally) only once every rank is done, so none exits while another still
+    talks to it (gloo aborted a rank that left early)."""
     if dist.is_available() and dist.is_initialized():
+        if barrier:
+            dist.barrier()
         dist.destroy_process_group()
 
 
@@ -139,11 +143,11 @@ def assert_in_sync(params: list[torch.nn.Parameter], group: Group) -> None:
 
 
 def launch(config: dict, nproc: int, workdir: Path) -> int:
-    """Run ``python -m mvgnerf.nerf.train CONFIG.json`` on ``nproc`` local ranks with
+    """Run ``python -m mvgnerf.nerf.rank CONFIG.json`` on ``nproc`` local ranks with
     torchrun; returns its exit status."""
     workdir.mkdir(parents=True, exist_ok=True)
     path = workdir / "distributed-config.json"
     path.write_text(json.dumps(config, indent=1))
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc-per-node={nproc}",
-           "-m", "mvgnerf.nerf.train", str(path)]
+           "-m", "mvgnerf.nerf.rank", str(path)]
     return subprocess.call(cmd)

@@ -84,7 +84,7 @@ class TrainConfig:
     lr_final: float = 0.1
     """Learning rate at the end of the run, as a fraction of --lr (exponential decay)."""
     lambda_geom: float = 0.3
-    """λ_geom: weight of L_depth + L_norm against L_rgb (which sums the three colour channels, as the paper writes it). The paper's value is 0.1 (--preset paper); 0.3, the default, weighs geometry 3x more, which measured better at a CPU budget (benchmarks/RESULTS.md, "Comparison variants side by side": on object mvg-nerf F-score 0.80 against 0.66, PSNR 26.4 against 24.8)."""
+    """λ_geom: weight of L_depth + L_norm against L_rgb (which sums the three colour channels, as the paper writes it). The paper's value is 0.1 (--preset paper); 0.3, the default, weighs geometry 3x more, which measured better at a CPU budget (benchmarks/RESULTS.md, "The paper's loss: λ_geom and normal samples side by side": mvg-nerf F-score 0.80 against 0.66 on object, 0.77 against 0.31 on truck, at 2 minutes)."""
     lambda_dist: float = 0.0
     """Weight of mip-NeRF 360's distortion loss (beyond the paper; the fast field only), 0: the paper's loss exactly. Measured only with the earlier cube-shaped field box: on the object scene 0.002 stopped mvg-nerf's floaters there (the scene-shaped box now does that without it) but made rgb-only nerf collapse (16.3 dB, F-score 0.006), so it is not the default (benchmarks/RESULTS.md, "NeRF time to quality", "Comparison")."""
     huber_delta_depth: float = 0.05
@@ -96,7 +96,7 @@ class TrainConfig:
     normal_step: float = 0.01
     """Step h of the central differences, in NeRF units."""
     normal_points: Literal["all", "heaviest"] = "heaviest"
-    """Samples whose normals enter N̂ = Σ w n: all: every sample the renderer keeps (the paper's integral, --preset paper); heaviest (the default, beyond the paper): each ray's 8 heaviest samples with w > 0.01, which measured far better at a CPU budget (on object mvg-nerf F-score 0.66 against 0.06 with all, 2.3x the steps; benchmarks/RESULTS.md, "Comparison variants side by side"). Both leave out points where the density is flat or saturated (∇σ = 0: the normal is undefined there, and its loss gradient made long runs diverge). Rendered normal maps skip samples of weight below 1e-4 either way."""
+    """Samples whose normals enter N̂ = Σ w n: all: every sample the renderer keeps (the paper's integral, --preset paper); heaviest (the default, beyond the paper): each ray's 8 heaviest samples with w > 0.01, which measured far better at a CPU budget (mvg-nerf F-score 0.66 against 0.06 with all on object, 0.31 against 0.12 on truck, with 2.4x the steps in 2 minutes; benchmarks/RESULTS.md, "The paper's loss: λ_geom and normal samples side by side"). Both leave out points where the density is flat or saturated (∇σ = 0: the normal is undefined there, and its loss gradient made long runs diverge). Rendered normal maps skip samples of weight below 1e-4 either way."""
     bound: float = 2.0
     """Half-size of the field's box as a multiple of the scene box's on each axis (the scene box, from the SfM points, has largest half-size 1 NeRF unit; the rest holds surroundings). Following the scene box's shape keeps empty air out of the box, where floaters grew in front of the test views."""
     background: Literal["learned", "envmap", "white", "black"] = "learned"
@@ -440,10 +440,13 @@ def run_train(config: TrainConfig) -> int:
             raise MvgnerfError(f"data-parallel training with {config.nproc} ranks failed (exit status {status})",
                                hint="the ranks' messages are above")
         return 0
+    ok = False
     try:
-        return _train(config)
+        status = _train(config)
+        ok = True
+        return status
     finally:
-        distributed.shutdown()
+        distributed.shutdown(barrier=ok)
 
 
 def _train(config: TrainConfig) -> int:
