@@ -122,9 +122,10 @@ def main() -> None:
     trows = train_runs(args.root / "mvs-local-2-None", args.steps)
     tbody = (table(["ranks", "threads/rank", "steps", "wall s", "rays/s", "samples/s", "final loss"], trows)
              + f"\n\nmvg-nerf, fast field, on the same workspace; rays/s and samples/s of the global batch from the "
-             f"training log after step {args.steps // 3} (the process clock of the slowest rank). 2 ranks on 2 cores "
-             "against 1 rank of 2 threads: data parallelism on one machine adds an all-reduce of every gradient "
-             "per step; it pays where each rank has its own cores or GPU.")
+             f"training log after step {args.steps // 3} (wall time of the training steps, the slowest rank's; 'wall s' "
+             "also holds the start-up: torchrun, each rank's imports and ray bank). 2 ranks of 1 thread against 1 "
+             "rank of 2 threads on the same cores: the all-reduce of every gradient per step is the difference; the "
+             "gain comes where each rank has its own cores or GPU.")
     record("Cluster: data-parallel training, 1 and 2 ranks", tbody)
 
     # the scaling model: 1,000 photos at 1600x1200
