@@ -1,8 +1,8 @@
 """One writer per workspace: an advisory lock file beside the folder.
 
 ``.NAME.lock`` in the folder's parent (so a folder that does not exist yet can be
-locked, and the workspace itself stays as COLMAP expects it) holds the writer's PID and
-command. The lock is ``flock``: the kernel drops it when its process ends, however it
+locked, and the workspace itself stays as COLMAP expects it; inside the folder where
+only it is writable) holds the writer's PID and command. The lock is ``flock``: the kernel drops it when its process ends, however it
 ends, so a killed run never leaves a stale lock.
 """
 
@@ -18,16 +18,21 @@ from mvgnerf.errors import MvgnerfError
 
 
 def lock_path(folder: str | os.PathLike) -> Path:
+    """``.NAME.lock`` beside ``folder``; inside it (``.mvgnerf.lock``) where only the
+    folder itself is writable (a workspace at the root of a mount, say)."""
     folder = Path(folder).resolve()
-    return folder.parent / f".{folder.name}.lock"
+    beside = folder.parent / f".{folder.name}.lock"
+    if folder.is_dir() and not os.access(folder.parent, os.W_OK | os.X_OK) and not beside.exists():
+        return folder / ".mvgnerf.lock"
+    return beside
 
 
 @contextlib.contextmanager
 def workspace_lock(folder: str | os.PathLike, what: str) -> Iterator[None]:
     """Hold the lock of ``folder`` while the block runs; a clear error if another process holds it."""
     path = lock_path(folder)
-    path.parent.mkdir(parents=True, exist_ok=True)
     try:
+        path.parent.mkdir(parents=True, exist_ok=True)
         fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
     except PermissionError as exc:
         raise MvgnerfError(f"cannot write to {path.parent}", hint="choose a writable output folder") from exc
