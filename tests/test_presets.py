@@ -83,3 +83,10 @@ def test_compare_paper_preset_and_its_caption():
     assert "lambda_geom 0.3, the paper: 0.1; normals at each ray's 8 heaviest samples (beyond the paper)" in default
     explicit = protocol_caption(CompareConfig(workspace=Path("ws"), lambda_geom=0.1, normal_points="all"), None)
     assert "lambda_geom 0.1, as in the paper; normals over every sample" in explicit
+
+
+def test_the_rank_entry_point_parses_presets_like_the_cli(tmp_path):
+    from mvgnerf.presets import parse
+
+    c = parse(TrainConfig, [str(tmp_path), "--preset", "paper", "--steps", "7"], "python -m mvgnerf.nerf.train")
+    assert (c.preset, c.field, c.batch_rays, c.steps) == ("paper", "vanilla", 1024, 7)

@@ -134,17 +134,6 @@ def _not_built(full_name: str, cmd: Command, argv: list[str]) -> int:
     return EXIT_NOT_BUILT
 
 
-def _option_value(argv: list[str], option: str) -> str | None:
-    """The value of ``option`` in ``argv`` (``--opt V`` or ``--opt=V``; the last one wins)."""
-    value = None
-    for i, a in enumerate(argv):
-        if a == option and i + 1 < len(argv):
-            value = argv[i + 1]
-        elif a.startswith(option + "="):
-            value = a.split("=", 1)[1]
-    return value
-
-
 def run_command(name: str, argv: list[str], commands: dict[str, Command] = COMMANDS, prog: str = "mvgnerf") -> int:
     """Parse ``argv`` for command ``name`` and run it; returns the exit status."""
     import tyro
@@ -164,15 +153,7 @@ def run_command(name: str, argv: list[str], commands: dict[str, Command] = COMMA
     module_name, config_name, func_name = cmd.target.split(":")
     module = importlib.import_module(module_name)
     config_cls = getattr(module, config_name)
-    default = None
-    preset = _option_value(argv, "--preset")
-    if preset not in (None, "default") and preset in getattr(config_cls, "PRESETS", {}):
-        default = presets.cli_default(config_cls, preset)  # the preset's values become the defaults
-    config = tyro.cli(config_cls, args=argv, prog=f"{prog} {name}", description=cmd.summary, default=default)
-    missing = presets.missing_required(config) if default is not None else []
-    if missing:
-        raise MvgnerfError(f"`{prog} {name}` needs {', '.join(m.upper() for m in missing)}",
-                           hint=f"`{prog} {name} --help` lists the arguments")
+    config = presets.parse(config_cls, argv, f"{prog} {name}", cmd.summary)
     folder = _written_folder(config)
     with workspace_lock(folder, f"mvgnerf {name}") if folder is not None else contextlib.nullcontext():
         result = getattr(module, func_name)(config)

@@ -46,6 +46,35 @@ def cli_default(cls: type[C], name: str) -> C:
     return from_preset(cls, name, **required)
 
 
+def option_value(argv: list[str], option: str) -> str | None:
+    """The value of ``option`` in ``argv`` (``--opt V`` or ``--opt=V``; the last one wins)."""
+    value = None
+    for i, a in enumerate(argv):
+        if a == option and i + 1 < len(argv):
+            value = argv[i + 1]
+        elif a.startswith(option + "="):
+            value = a.split("=", 1)[1]
+    return value
+
+
+def parse(cls: type[C], argv: list[str], prog: str, description: str | None = None) -> C:
+    """``cls`` parsed from command-line ``argv`` by tyro, with ``--preset NAME``'s values
+    as the defaults (explicit options win); a clear error when a required argument is
+    missing under a preset."""
+    import tyro
+
+    from mvgnerf.errors import MvgnerfError
+
+    name = option_value(argv, "--preset")
+    default = cli_default(cls, name) if name not in (None, "default") and name in getattr(cls, "PRESETS", {}) else None
+    config = tyro.cli(cls, args=argv, prog=prog, description=description, default=default)
+    missing = missing_required(config) if default is not None else []
+    if missing:
+        raise MvgnerfError(f"`{prog}` needs {', '.join(m.upper() for m in missing)}",
+                           hint=f"`{prog} --help` lists the arguments")
+    return config
+
+
 def missing_required(config) -> list[str]:
     """Fields of a parsed ``config`` still holding :data:`REQUIRED`."""
     return [f.name for f in dataclasses.fields(config) if getattr(config, f.name) is REQUIRED

@@ -40,3 +40,13 @@ def test_missing_ray_is_a_clear_error(monkeypatch):
     with pytest.raises(MvgnerfError, match="needs Ray") as err:
         RayExecutor(ClusterOptions(executor="ray"))
     assert ".[cluster]" in err.value.hint
+
+
+def test_a_failing_ray_task_is_a_clear_error(ray_cluster):
+    import math
+
+    ex = make_executor(ClusterOptions(executor="ray"))
+    with pytest.raises(MvgnerfError, match="a Ray task failed: ValueError: math domain error"):
+        list(ex.map(math.sqrt, [4.0, -1.0], 2, desc="t"))
+    with pytest.raises(MvgnerfError, match="asks for 1 GPUs"):
+        list(make_executor(ClusterOptions(executor="ray", num_gpus=1)).map(math.sqrt, [1.0], 1, desc="t"))

@@ -330,7 +330,8 @@ def _reprojection_maps(config, ws, views, paths, refs, out_tmp: Path, device, pm
             vals = e[defined]
             sums[ref] = float(vals.double().sum())
             samples[ref] = _sample(vals)
-            has_depth = int((np.nan_to_num(read_array(paths[ref])) > 0).sum())
+            d = read_array(paths[ref])
+            has_depth = int((np.where(np.isfinite(d), d, 0.0) > 0).sum())  # as the cache cleans it
             per_image[ref] = {
                 "sources": len(pm_sources[ref]),
                 "pixels_with_depth": has_depth,

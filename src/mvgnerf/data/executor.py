@@ -107,21 +107,43 @@ class RayExecutor(Executor):
         ray, o = self.ray, self.options
         task = ray.remote(_with_threads).options(num_cpus=o.num_cpus, num_gpus=o.num_gpus, max_retries=o.max_retries,
                                                  retry_exceptions=False)
-        cpus = ray.cluster_resources().get("CPU", 1.0)
-        window = max(2, int(2 * cpus / max(o.num_cpus, 1e-3)))
+        resources = ray.cluster_resources()
+        for kind, want in (("CPU", o.num_cpus), ("GPU", o.num_gpus)):
+            if want > resources.get(kind, 0.0):
+                raise MvgnerfError(f"each task asks for {want:g} {kind}s, the Ray cluster has {resources.get(kind, 0.0):g}",
+                                   hint="lower --num-cpus / --num-gpus, or add nodes with them")
+        window = max(2, int(2 * resources.get("CPU", 1.0) / max(o.num_cpus, 1e-3)))
         jobs = iter(jobs)
         pending: dict = {}
-        with tqdm(total=total, desc=f"{desc} (ray)", unit=unit) as bar:
-            while True:
-                while len(pending) < window and (job := next(jobs, None)) is not None:
-                    pending[task.remote(fn, max(1, int(o.num_cpus)), job)] = job
-                if not pending:
-                    break
-                done, _ = ray.wait(list(pending), num_returns=1)
-                for ref in done:
-                    job = pending.pop(ref)
-                    yield job, ray.get(ref)
-                    bar.update(1)
+        try:
+            with tqdm(total=total, desc=f"{desc} (ray)", unit=unit) as bar:
+                while True:
+                    while len(pending) < window and (job := next(jobs, None)) is not None:
+                        pending[task.remote(fn, max(1, int(o.num_cpus)), job)] = job
+                    if not pending:
+                        break
+                    done, _ = ray.wait(list(pending), num_returns=1)
+                    for ref in done:
+                        job = pending.pop(ref)
+                        yield job, self._result(ref)
+                        bar.update(1)
+        finally:  # an error or Ctrl-C here: the tasks still queued or running are dropped
+            for ref in pending:
+                ray.cancel(ref, force=True)
+
+    def _result(self, ref):
+        """A task's result; its failure (after Ray's retries) as a clear error."""
+        try:
+            return self.ray.get(ref)
+        except self.ray.exceptions.RayTaskError as exc:
+            cause = exc.cause if isinstance(getattr(exc, "cause", None), Exception) else exc
+            if isinstance(cause, MvgnerfError):
+                raise MvgnerfError(str(cause), hint=cause.hint) from None
+            raise MvgnerfError(f"a Ray task failed: {type(cause).__name__}: {cause}".splitlines()[0],
+                               hint="its worker's log is in the Ray session folder (/tmp/ray/session_latest/logs)") from exc
+        except self.ray.exceptions.RayError as exc:
+            raise MvgnerfError(f"a Ray task was lost after {self.options.max_retries} retries: {type(exc).__name__}",
+                               hint="check the cluster's nodes (`ray status`), or raise --max-retries") from exc
 
     def close(self) -> None:
         if self.started:

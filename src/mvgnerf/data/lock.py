@@ -31,15 +31,20 @@ def lock_path(folder: str | os.PathLike) -> Path:
 def workspace_lock(folder: str | os.PathLike, what: str) -> Iterator[None]:
     """Hold the lock of ``folder`` while the block runs; a clear error if another process holds it."""
     path = lock_path(folder)
+    if not path.parent.is_dir():  # a new nested output (the command makes it) or a wrong path (it says so)
+        yield
+        return
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
         fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
-    except PermissionError as exc:
-        raise MvgnerfError(f"cannot write to {path.parent}", hint="choose a writable output folder") from exc
+    except OSError as exc:
+        raise MvgnerfError(f"cannot write to {path.parent}: {exc.strerror}", hint="choose a writable output folder") from exc
     try:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
+        except OSError as exc:
+            if not isinstance(exc, BlockingIOError):
+                raise MvgnerfError(f"cannot lock {path}: {exc.strerror}",
+                                   hint="the file system does not support locks; choose another output folder") from exc
             holder = os.pread(fd, 4096, 0).decode(errors="replace").strip() or "unknown"
             raise MvgnerfError(
                 f"{Path(folder)} is being written by another mvgnerf process (PID {holder})",

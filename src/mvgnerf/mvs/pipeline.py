@@ -403,10 +403,9 @@ def run_mvs(config: MvsConfig) -> int:
         ranges = depth_ranges(views, points, ws, names, config.depth_min, config.depth_max)
         executor = make_executor(config.cluster)
         try:
+            # the local executor: the driver's views and workspace (no re-reading of the model per image)
             shared = None
-            if config.cluster.executor == "local":
-                shared = str(ws.root)
-            elif config.cluster.shared_workspace is not None:
+            if config.cluster.executor == "ray" and config.cluster.shared_workspace is not None:
                 shared = str(config.cluster.shared_workspace)
             report = run_builtin(ws, views, choices, ranges, config, executor, shared)
         finally:

@@ -24,7 +24,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import subprocess
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -59,8 +58,13 @@ def from_env(device: str) -> tuple[Group, str]:
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world <= 1:
         return SINGLE, device
+    if "RANK" not in os.environ:
+        raise MvgnerfError(f"WORLD_SIZE is {world} but RANK is not set", hint="start the ranks with torchrun")
     rank, local = int(os.environ["RANK"]), int(os.environ.get("LOCAL_RANK", "0"))
     cuda = device.startswith("cuda") or (device == "auto" and torch.cuda.is_available())
+    if cuda and local >= torch.cuda.device_count():
+        raise MvgnerfError(f"local rank {local} needs a GPU of its own; this machine has {torch.cuda.device_count()}",
+                           hint="give --nproc (or --nproc-per-node) at most the number of GPUs, or --device cpu")
     if cuda:
         device = f"cuda:{local}"
         torch.cuda.set_device(local)
@@ -142,12 +146,21 @@ def assert_in_sync(params: list[torch.nn.Parameter], group: Group) -> None:
         raise MvgnerfError(f"data-parallel ranks diverged: parameter checksums differ across {group.world} ranks")
 
 
-def launch(config: dict, nproc: int, workdir: Path) -> int:
-    """Run ``python -m mvgnerf.nerf.rank CONFIG.json`` on ``nproc`` local ranks with
-    torchrun; returns its exit status."""
+def launch(config: dict, nproc: int, workdir: Path) -> None:
+    """Run ``python -m mvgnerf.nerf.rank CONFIG.json`` on ``nproc`` local ranks, as
+    ``torchrun --standalone`` does, in this process's elastic agent (a rank's failure is a
+    clear error here, and Ctrl-C stops the ranks before this returns)."""
+    from torch.distributed.elastic.multiprocessing.errors import ChildFailedError
+    from torch.distributed.launcher.api import LaunchConfig, elastic_launch
+
     workdir.mkdir(parents=True, exist_ok=True)
     path = workdir / "distributed-config.json"
     path.write_text(json.dumps(config, indent=1))
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc-per-node={nproc}",
-           "-m", "mvgnerf.nerf.rank", str(path)]
-    return subprocess.call(cmd)
+    launch_config = LaunchConfig(min_nodes=1, max_nodes=1, nproc_per_node=nproc, run_id=f"mvgnerf-{os.getpid()}",
+                                 rdzv_backend="c10d", rdzv_endpoint="localhost:0", max_restarts=0)
+    try:
+        elastic_launch(launch_config, sys.executable)("-m", "mvgnerf.nerf.rank", str(path))
+    except ChildFailedError as exc:
+        failures = "; ".join(f"rank {f.local_rank}: exit status {f.exitcode}" for f in exc.failures.values())
+        raise MvgnerfError(f"data-parallel training with {nproc} ranks failed ({failures})",
+                           hint="the ranks' messages are above") from None

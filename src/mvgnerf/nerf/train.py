@@ -43,6 +43,7 @@ from mvgnerf.nerf.losses import METHODS, mvg_losses, psnr, ray_confidence
 from mvgnerf.nerf.model import ModelConfig, RadianceModel
 from mvgnerf.nerf.priors import check_priors
 from mvgnerf.presets import from_preset
+from mvgnerf.presets import parse as parse_config
 
 MethodName = Literal["nerf", "nerf-depth", "mvg-nerf", "mvg-nerf-noconf", "mvg-nerf-binary"]
 
@@ -435,10 +436,10 @@ def run_train(config: TrainConfig) -> int:
     if config.nproc > 1 and int(os.environ.get("WORLD_SIZE", "1")) <= 1:  # launch the ranks
         ws = Workspace(config.workspace)
         ws.read_manifest()
-        status = distributed.launch(config.to_dict(), config.nproc, ws.root / "nerf" / ".launch" / config.resolved_run_name())
-        if status != 0:
-            raise MvgnerfError(f"data-parallel training with {config.nproc} ranks failed (exit status {status})",
-                               hint="the ranks' messages are above")
+        method = METHODS[config.method]
+        if method.geometric:  # the common mistake, said once here rather than by every rank
+            check_priors(ws, list(ws.split().train), config.method, method.normal, method.confidence != "ones")
+        distributed.launch(config.to_dict(), config.nproc, ws.root / "nerf" / ".launch" / config.resolved_run_name())
         return 0
     ok = False
     try:
@@ -531,16 +532,18 @@ def _train(config: TrainConfig) -> int:
 def _main(argv: list[str]) -> int:
     """``python -m mvgnerf.nerf.train WS [OPTIONS]`` (what ``torchrun ... -m mvgnerf.nerf.train``
     runs on every rank), or ``... CONFIG.json`` (how ``mvgnerf train --nproc N`` launches them)."""
-    if len(argv) == 1 and argv[0].endswith(".json"):
-        d = json.loads(Path(argv[0]).read_text())
-        config = TrainConfig(**{**d, "workspace": Path(d["workspace"])})
-    else:
-        config = tyro.cli(TrainConfig, args=argv, prog="python -m mvgnerf.nerf.train")
     try:
+        if len(argv) == 1 and argv[0].endswith(".json"):
+            d = json.loads(Path(argv[0]).read_text())
+            config = TrainConfig(**{**d, "workspace": Path(d["workspace"])})
+        else:
+            config = parse_config(TrainConfig, argv, "python -m mvgnerf.nerf.train")
         return run_train(config)
     except MvgnerfError as exc:
         print(f"error: {exc}" + (f"\nhint: {exc.hint}" if exc.hint else ""), file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        return 130
 
 
 if __name__ == "__main__":
