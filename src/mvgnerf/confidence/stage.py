@@ -73,7 +73,7 @@ from mvgnerf.data.executor import ClusterOptions, json_ready, make_executor
 from mvgnerf.confidence.binary import fused_support_mask, read_fused_points
 from mvgnerf.confidence.inputs import depth_map_path, read_patch_match_config, resolve_depth_kind, source_views
 from mvgnerf.confidence.reprojection import confidence_from_error, pixel_errors
-from mvgnerf.data.arrays import read_array, write_array
+from mvgnerf.data.arrays import array_shape, read_array, write_array
 from mvgnerf.data.atomic import atomic_directory
 from mvgnerf.data.camera import View, compose_rigid, invert_rigid
 from mvgnerf.data.images import read_image
@@ -176,6 +176,14 @@ def scaled_intrinsics(view: View, shape: tuple[int, int]) -> np.ndarray:
     return K
 
 
+def read_depth(path: Path) -> np.ndarray:
+    """A depth map ``[H, W]`` float32 with non-finite values as 0 (no depth)."""
+    depth = read_array(path)
+    if depth.ndim != 2:
+        raise MvgnerfError(f"{path} is not a one-channel depth map (shape {depth.shape})")
+    return np.where(np.isfinite(depth), depth, 0.0).astype(np.float32)
+
+
 class _DepthCache:
     """Depth maps on the device, least recently used evicted beyond ``budget`` bytes."""
 
@@ -188,10 +196,7 @@ class _DepthCache:
         if name in self.items:
             self.items.move_to_end(name)
             return self.items[name]
-        depth = read_array(self.paths[name])
-        if depth.ndim != 2:
-            raise MvgnerfError(f"{self.paths[name]} is not a one-channel depth map (shape {depth.shape})")
-        depth = np.where(np.isfinite(depth), depth, 0.0).astype(np.float32)
+        depth = read_depth(self.paths[name])
         K = scaled_intrinsics(self.views[name], depth.shape)
         item = (torch.from_numpy(depth).to(self.device), torch.tensor(K, dtype=torch.float32, device=self.device))
         self.items[name] = item
@@ -251,38 +256,31 @@ class ErrorJob:
     shared: str | None = None
 
 
-def error_job(job: ErrorJob) -> np.ndarray:
-    """``e [H, W]`` (px², nan = undefined) of one job (a Ray task)."""
+def error_job(job: ErrorJob) -> tuple[np.ndarray, int]:
+    """``e [H, W]`` (px², nan = undefined) of one job (a Ray task), and the reference's
+    number of pixels with depth."""
     device = _resolve_device(job.device)
 
     def load(depth):
-        if isinstance(depth, str):
-            depth = read_array(Path(job.shared) / depth)
-        depth = np.where(np.isfinite(depth), depth, 0.0).astype(np.float32)
-        return torch.from_numpy(depth).to(device)
+        return torch.from_numpy(read_depth(Path(job.shared) / depth) if isinstance(depth, str) else depth).to(device)
 
     def t(x):
         return torch.tensor(x, dtype=torch.float32, device=device)
 
     with torch.no_grad():
+        depth_ref = load(job.depth)
         sources = ((load(d), t(K), t(rel)) for d, K, rel in job.sources)
-        e, _ = pixel_errors(load(job.depth), t(job.K), sources, job.k, job.min_valid, job.sampling)
-    return e.cpu().numpy()
+        e, _ = pixel_errors(depth_ref, t(job.K), sources, job.k, job.min_valid, job.sampling)
+    return e.cpu().numpy(), int((depth_ref > 0).sum())
 
 
 def _error_jobs(config, ws, views, paths, refs, pm_sources, shared: str | None):
     """The jobs of :func:`error_job`, made one at a time (maps read only as they are submitted)."""
     def depth(name):
-        if shared is not None:
-            return str(paths[name].relative_to(ws.root))
-        d = read_array(paths[name])
-        if d.ndim != 2:
-            raise MvgnerfError(f"{paths[name]} is not a one-channel depth map (shape {d.shape})")
-        return d
+        return str(paths[name].relative_to(ws.root)) if shared is not None else read_depth(paths[name])
 
     def K(name):
-        h, w = read_array(paths[name]).shape[:2] if shared is None else _map_shape(paths[name])
-        return scaled_intrinsics(views[name], (h, w))
+        return scaled_intrinsics(views[name], array_shape(paths[name]))
 
     for ref in refs:
         srcs = [(depth(s), K(s), compose_rigid(views[s].cam_from_world, invert_rigid(views[ref].cam_from_world)))
@@ -290,30 +288,25 @@ def _error_jobs(config, ws, views, paths, refs, pm_sources, shared: str | None):
         yield ErrorJob(ref, depth(ref), K(ref), srcs, config.k, config.min_valid, config.sampling, config.device, shared)
 
 
-def _map_shape(path: Path) -> tuple[int, int]:
-    """``(height, width)`` from a COLMAP array's text header (``W&H&C&``)."""
-    with open(path, "rb") as f:
-        head = f.read(64).split(b"&")
-    return int(head[1]), int(head[0])
-
-
 def _errors(config, ws, views, paths, refs, device, pm_sources, executor):
-    """``(ref, e [H, W])`` of every reference, as they finish: on the device here, or as
-    Ray tasks."""
+    """``(ref, e [H, W], pixels with depth)`` of every reference, as they finish: on the
+    device here, or as Ray tasks."""
     if config.cluster.executor == "local":
         cache = _DepthCache(paths, views, device)
 
         def local(ref):
             depth_ref, K_ref = cache.get(ref)
             sources = ((*cache.get(s), _relative_pose(views, ref, s, device)) for s in pm_sources[ref])
-            return pixel_errors(depth_ref, K_ref, sources, config.k, config.min_valid, config.sampling)[0]
+            e = pixel_errors(depth_ref, K_ref, sources, config.k, config.min_valid, config.sampling)[0]
+            return e, int((depth_ref > 0).sum())
 
-        yield from executor.map(local, refs, len(refs), desc="reprojection errors")
+        for ref, (e, has_depth) in executor.map(local, refs, len(refs), desc="reprojection errors"):
+            yield ref, e, has_depth
         return
     shared = str(config.cluster.shared_workspace) if config.cluster.shared_workspace is not None else None
     jobs = _error_jobs(config, ws, views, paths, refs, pm_sources, shared)
-    for job, e in executor.map(error_job, jobs, len(refs), desc="reprojection errors"):
-        yield job.ref, torch.tensor(e, device=device)  # Ray hands back read-only arrays
+    for job, (e, has_depth) in executor.map(error_job, jobs, len(refs), desc="reprojection errors"):
+        yield job.ref, torch.tensor(e, device=device), has_depth  # Ray hands back read-only arrays
 
 
 def _reprojection_maps(config, ws, views, paths, refs, out_tmp: Path, device, pm_sources, executor):
@@ -324,14 +317,12 @@ def _reprojection_maps(config, ws, views, paths, refs, out_tmp: Path, device, pm
     with tempfile.TemporaryDirectory(prefix=".confidence-errors.", dir=ws.stereo_dir) as scratch:
         scratch = Path(scratch)
         # Pass 1: e per image, streamed over its sources; summed for ē.
-        for ref, e in _errors(config, ws, views, paths, refs, device, pm_sources, executor):
+        for ref, e, has_depth in _errors(config, ws, views, paths, refs, device, pm_sources, executor):
             idx = index[ref]
             defined = torch.isfinite(e)  # [H, W]
             vals = e[defined]
             sums[ref] = float(vals.double().sum())
             samples[ref] = _sample(vals)
-            d = read_array(paths[ref])
-            has_depth = int((np.where(np.isfinite(d), d, 0.0) > 0).sum())  # as the cache cleans it
             per_image[ref] = {
                 "sources": len(pm_sources[ref]),
                 "pixels_with_depth": has_depth,

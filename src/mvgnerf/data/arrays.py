@@ -16,9 +16,8 @@ from mvgnerf.data.atomic import atomic_path
 from mvgnerf.errors import MvgnerfError
 
 
-def read_array(path: str | os.PathLike) -> np.ndarray:
-    """Read a COLMAP array as ``[H, W]`` (one channel) or ``[H, W, C]`` float32."""
-    data = Path(path).read_bytes()
+def _header(data: bytes, path) -> tuple[int, int, int, int]:
+    """``(width, height, channels, offset of the values)`` from the start of an array file."""
     header_end = -1
     for _ in range(3):
         header_end = data.find(b"&", header_end + 1)
@@ -28,7 +27,21 @@ def read_array(path: str | os.PathLike) -> np.ndarray:
         width, height, channels = (int(v) for v in data[:header_end].split(b"&"))
     except ValueError as exc:
         raise MvgnerfError(f"{path} has a malformed COLMAP array header") from exc
-    values = np.frombuffer(data, dtype=np.float32, offset=header_end + 1)
+    return width, height, channels, header_end + 1
+
+
+def array_shape(path: str | os.PathLike) -> tuple[int, int]:
+    """``(height, width)`` of a COLMAP array, from its header alone."""
+    with open(path, "rb") as f:
+        width, height, _, _ = _header(f.read(64), path)
+    return height, width
+
+
+def read_array(path: str | os.PathLike) -> np.ndarray:
+    """Read a COLMAP array as ``[H, W]`` (one channel) or ``[H, W, C]`` float32."""
+    data = Path(path).read_bytes()
+    width, height, channels, offset = _header(data, path)
+    values = np.frombuffer(data, dtype=np.float32, offset=offset)
     if values.size != width * height * channels:
         raise MvgnerfError(
             f"{path}: header says {width}x{height}x{channels} values, file holds {values.size}"
