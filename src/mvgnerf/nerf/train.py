@@ -204,6 +204,13 @@ def lr_at(base: float, final: float, progress: float) -> float:
     return base * final ** min(max(progress, 0.0), 1.0)
 
 
+def require_priors(ws: Workspace, config: TrainConfig) -> None:
+    """A clear error when the method's MVS priors are missing from ``ws``."""
+    method = METHODS[config.method]
+    if method.geometric:
+        check_priors(ws, list(ws.split().train), config.method, method.normal, method.confidence != "ones")
+
+
 class _Run:
     """State of one training run (kept small so tests can drive it)."""
 
@@ -234,8 +241,7 @@ class _Run:
             raise MvgnerfError(f"training images {missing[:3]} have no pose in sparse/", hint="re-run `mvgnerf sfm`")
         self.train_views = [views[n] for n in split.train]
         self.test_views = [views[n] for n in split.test if n in views]
-        if self.method.geometric:
-            check_priors(self.ws, list(split.train), cfg.method, self.method.normal, self.method.confidence != "ones")
+        require_priors(self.ws, cfg)
         state = self._existing_state()
         if state is not None:
             self.model_cfg = model_config_from(state["model_config"])
@@ -436,9 +442,7 @@ def run_train(config: TrainConfig) -> int:
     if config.nproc > 1 and int(os.environ.get("WORLD_SIZE", "1")) <= 1:  # launch the ranks
         ws = Workspace(config.workspace)
         ws.read_manifest()
-        method = METHODS[config.method]
-        if method.geometric:  # the common mistake, said once here rather than by every rank
-            check_priors(ws, list(ws.split().train), config.method, method.normal, method.confidence != "ones")
+        require_priors(ws, config)  # the common mistake, said once here rather than by every rank
         distributed.launch(config.to_dict(), config.nproc, ws.root / "nerf" / ".launch" / config.resolved_run_name())
         return 0
     ok = False
@@ -474,8 +478,10 @@ def _train(config: TrainConfig) -> int:
             res = run.train_step()
             run.step += 1
             run.elapsed += clock() - t0
-            if group.active:  # the slowest rank's time: every rank stops at the same step
-                run.elapsed = distributed.reduce_values([run.elapsed], group, "max")[0]
+            due = config.checkpoint_minutes > 0 and time.perf_counter() - last_save >= 60.0 * config.checkpoint_minutes
+            if group.active:  # one collective: the slowest rank's time (all stop at the same step), rank 0's clock
+                run.elapsed, flag = distributed.reduce_values([run.elapsed, float(due and main)], group, "max")
+                due = flag > 0
             if run.step % config.log_every == 0 or run.step == 1:
                 if group.active:  # the global batch: mean losses, summed rays and samples
                     keys = sorted(res)
@@ -486,9 +492,6 @@ def _train(config: TrainConfig) -> int:
             if config.eval_every > 0 and run.step % config.eval_every == 0 and run.eval_views and main:
                 last_eval = run.evaluate()
                 run.log({"step": run.step, "time": round(run.elapsed, 3), **last_eval})
-            due = config.checkpoint_minutes > 0 and time.perf_counter() - last_save >= 60.0 * config.checkpoint_minutes
-            if group.active:  # rank 0's clock decides: every rank takes part in the save
-                due = distributed.reduce_values([float(due and main)], group, "max")[0] > 0
             if (config.checkpoint_every > 0 and run.step % config.checkpoint_every == 0) or due:
                 run.save()
                 last_save = time.perf_counter()
