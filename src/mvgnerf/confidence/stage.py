@@ -69,7 +69,7 @@ from PIL import Image
 from tqdm import tqdm
 
 from mvgnerf.data.device import resolve_device as _resolve_device
-from mvgnerf.data.executor import ClusterOptions, json_ready, make_executor
+from mvgnerf.data.executor import ClusterOptions, make_executor
 from mvgnerf.confidence.binary import fused_support_mask, read_fused_points
 from mvgnerf.confidence.inputs import depth_map_path, read_patch_match_config, resolve_depth_kind, source_views
 from mvgnerf.confidence.reprojection import confidence_from_error, pixel_errors
@@ -78,7 +78,7 @@ from mvgnerf.data.atomic import atomic_directory
 from mvgnerf.data.camera import View, compose_rigid, invert_rigid
 from mvgnerf.data.images import read_image
 from mvgnerf.data.preview import confidence_panel, write_preview
-from mvgnerf.data.workspace import Workspace
+from mvgnerf.data.workspace import Workspace, jsonable
 from mvgnerf.errors import MvgnerfError
 
 STAGE = "confidence"
@@ -463,7 +463,7 @@ def compute_confidence(config: ConfidenceConfig) -> dict:
         _write_previews(ws, refs, paths, kind)
         outputs["previews"] = f"stereo/{PREVIEW_DIR}"
 
-    config_dict = json_ready(asdict(config))
+    config_dict = jsonable(asdict(config))
     extra = {
         "mode": config.mode,
         "depth_kind": kind,

@@ -150,15 +150,6 @@ class RayExecutor(Executor):
             self.ray.shutdown()
 
 
-def json_ready(value):
-    """``value`` (e.g. ``dataclasses.asdict`` of a config) with every ``Path`` as a string."""
-    if isinstance(value, dict):
-        return {k: json_ready(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [json_ready(v) for v in value]
-    return str(value) if isinstance(value, Path) else value
-
-
 def make_executor(options: ClusterOptions) -> Executor:
     if options.executor == "local":
         return LocalExecutor()

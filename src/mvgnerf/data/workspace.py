@@ -39,11 +39,12 @@ def _now() -> str:
     return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
 
 
-def _jsonable(value: Any) -> Any:
+def jsonable(value: Any) -> Any:
+    """``value`` with paths as strings and arrays as lists, recursively (for JSON)."""
     if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
+        return {str(k): jsonable(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
+        return [jsonable(v) for v in value]
     if isinstance(value, os.PathLike):
         return str(value)
     if hasattr(value, "tolist"):
@@ -102,7 +103,7 @@ class Workspace:
         return manifest
 
     def _write_manifest(self, manifest: dict) -> None:
-        atomic_write_text(self.manifest_path, json.dumps(_jsonable(manifest), indent=2) + "\n")
+        atomic_write_text(self.manifest_path, json.dumps(jsonable(manifest), indent=2) + "\n")
 
     def init(self) -> None:
         """Create an empty manifest if there is none."""

@@ -8,7 +8,8 @@ from typing import Literal
 
 import tyro
 
-from mvgnerf.data.executor import ClusterOptions, json_ready
+from mvgnerf.data.executor import ClusterOptions
+from mvgnerf.data.workspace import jsonable
 from mvgnerf.mvs.patchmatch import PatchMatchOptions
 
 
@@ -70,7 +71,7 @@ class MvsConfig:
     """Recompute maps that already exist (by default an interrupted run resumes, skipping images whose maps exist)."""
 
     def to_dict(self) -> dict:
-        return json_ready(asdict(self))
+        return jsonable(asdict(self))
 
     def patch_match_options(self) -> PatchMatchOptions:
         return PatchMatchOptions(
