@@ -31,6 +31,7 @@ class Command:
     target: str | None  # "module:ConfigClass:function"; None = not built yet
     planned: str = ""  # for commands not built yet: what they will do
     subcommands: dict[str, "Command"] | None = None  # e.g. `eval poses`
+    writes: bool = True  # locks its workspace (or output) while it runs
 
 
 COMMANDS: dict[str, Command] = {
@@ -72,15 +73,15 @@ COMMANDS: dict[str, Command] = {
         subcommands={
             "poses": Command(
                 "Camera poses against a reference, after a Sim(3) alignment.",
-                "mvgnerf.eval.poses:EvalPosesConfig:run_eval_poses",
+                "mvgnerf.eval.poses:EvalPosesConfig:run_eval_poses", writes=False,
             ),
             "mesh": Command(
                 "A mesh against ground-truth points or a mesh (Chamfer, accuracy, completeness, F-score).",
-                "mvgnerf.eval.geometry:EvalMeshConfig:run_eval_mesh",
+                "mvgnerf.eval.geometry:EvalMeshConfig:run_eval_mesh", writes=False,
             ),
             "images": Command(
                 "Rendered images against ground truth (PSNR, SSIM, LPIPS).",
-                "mvgnerf.eval.images:EvalImagesConfig:run_eval_images",
+                "mvgnerf.eval.images:EvalImagesConfig:run_eval_images", writes=False,
             ),
         },
     ),
@@ -154,7 +155,7 @@ def run_command(name: str, argv: list[str], commands: dict[str, Command] = COMMA
     module = importlib.import_module(module_name)
     config_cls = getattr(module, config_name)
     config = presets.parse(config_cls, argv, f"{prog} {name}", cmd.summary)
-    folder = _written_folder(config)
+    folder = _written_folder(config) if cmd.writes else None
     with workspace_lock(folder, f"mvgnerf {name}") if folder is not None else contextlib.nullcontext():
         result = getattr(module, func_name)(config)
     return result if isinstance(result, int) else 0
@@ -162,8 +163,8 @@ def run_command(name: str, argv: list[str], commands: dict[str, Command] = COMMA
 
 def _written_folder(config) -> Path | None:
     """The folder a command writes (its workspace or output), which it locks; None for
-    the read-only evaluations and for the ranks of a data-parallel run but the first."""
-    if type(config).__name__.startswith("Eval") or int(os.environ.get("RANK", "0")) != 0:
+    the ranks of a data-parallel run but the first."""
+    if int(os.environ.get("RANK", "0")) != 0:
         return None
     for field in ("workspace", "output"):
         value = getattr(config, field, None)
