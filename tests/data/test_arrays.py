@@ -46,3 +46,16 @@ def test_bad_array_file_is_a_clear_error(tmp_path):
     (tmp_path / "short.bin").write_bytes(b"4&4&1&" + b"\0" * 8)
     with pytest.raises(MvgnerfError, match="holds 2"):
         read_array(tmp_path / "short.bin")
+
+
+@pytest.mark.parametrize("src, dst", [((6, 8), (3, 4)), ((3, 4), (6, 8)), ((7, 10), (3, 4)), ((5, 5), (5, 5))])
+def test_resample_nearest_takes_the_pixel_under_each_centre(src, dst):
+    from mvgnerf.data.arrays import resample_nearest
+
+    a = np.arange(src[0] * src[1] * 2, dtype=np.float32).reshape(*src, 2)
+    out = resample_nearest(a, *dst)
+    assert out.shape == (*dst, 2)
+    for i in range(dst[0]):  # brute force: the input pixel that holds the output pixel's centre
+        for j in range(dst[1]):
+            y, x = (i + 0.5) * src[0] / dst[0], (j + 0.5) * src[1] / dst[1]
+            assert np.array_equal(out[i, j], a[int(np.floor(y)), int(np.floor(x))])

@@ -121,3 +121,34 @@ def test_skewed_camera_refuses_pycolmap():
     cam = Camera(10, 10, np.array([[10.0, 0.1, 5], [0, 10, 5], [0, 0, 1]]))
     with pytest.raises(MvgnerfError, match="skew"):
         cam.to_pycolmap()
+
+
+def test_capped_size_rounds_as_colmap_and_keeps_small_images():
+    from mvgnerf.data.camera import capped_size
+
+    assert capped_size(800, 600, 640) == (640, 480)
+    assert capped_size(1600, 1200, 640) == (640, 480)
+    assert capped_size(1080, 1920, 640) == (360, 640)
+    assert capped_size(333, 250, 100) == (100, 75)  # 75.07 rounds down
+    assert capped_size(320, 240, 640) == (320, 240)  # never enlarged
+    assert capped_size(320, 240, 0) == (320, 240)  # 0: no cap
+
+
+def test_resized_camera_sees_each_point_at_the_scaled_pixel():
+    """A point at pixel (u, v) of the image is at (u sx, v sy) of the resized image: the
+    corner-origin convention makes the pixel footprints nest exactly."""
+    from mvgnerf.data.camera import resized_view
+    from mvgnerf.errors import MvgnerfError
+
+    cam = Camera.pinhole(800, 600, 700.0, 710.0, 401.3, 298.2)
+    view = View("a.png", cam, look_at(np.array([0.0, -3.0, 1.0]), np.zeros(3), np.array([0.0, 0.0, 1.0])))
+    small = resized_view(view, 200)
+    assert (small.camera.width, small.camera.height) == (200, 150)
+    pts = np.random.default_rng(0).uniform(-1, 1, (50, 3))
+    uv, z = view.project(pts)
+    uv_s, z_s = small.project(pts)
+    assert np.allclose(uv_s, uv * [200 / 800, 150 / 600]) and np.allclose(z_s, z)
+    # the centre of small pixel (0, 0) is the centre of the 4x4 block of big pixels it covers
+    assert np.allclose(uv_s, uv / 4) and resized_view(view, 800) is view
+    with pytest.raises(MvgnerfError, match="pinhole"):
+        Camera(800, 600, cam.K, [0.1, 0, 0, 0]).resized(400, 300)

@@ -65,3 +65,19 @@ def test_colmap_dense_pixels_shift_principal_point_and_tracks():
     assert np.allclose(uv_moved, uv - 0.5)
     assert np.allclose(moved_pts.tracks[0][0][1:], uv[0] - 0.5)
     assert np.array_equal(moved[3].camera.dist, views[3].camera.dist)
+
+
+def test_colmap_dense_pixels_of_smaller_maps_are_half_a_map_pixel_off():
+    """COLMAP scales the moved K to the map's size (fusion.cc); the ray through its map
+    pixel (col, row) must be ours through (col + 0.5, row + 0.5) of the resized camera."""
+    from mvgnerf.data.colmap import to_colmap_dense_pixels
+
+    views = make_views()[:3]
+    sizes = {views[1].name: (16, 12)}  # a quarter of 64x48
+    moved, _ = to_colmap_dense_pixels(views, None, sizes)
+    s = np.diag([16 / 64, 12 / 48, 1.0])
+    colmap_K = s @ moved[1].camera.K  # what COLMAP computes for the map
+    ours = views[1].camera.resized(16, 12).K
+    for col, row in [(0, 0), (3, 7), (15, 11)]:
+        assert np.allclose(np.linalg.solve(colmap_K, [col, row, 1.0]), np.linalg.solve(ours, [col + 0.5, row + 0.5, 1.0]))
+    assert np.allclose(moved[0].camera.K, to_colmap_dense_pixels(views)[0][0].camera.K)  # full-size maps: -0.5 px

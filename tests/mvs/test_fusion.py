@@ -55,3 +55,27 @@ def test_fusion_of_our_maps_lies_near_the_mesh(tmp_path, mvs_done, quick):
     assert len(dist) > 500
     # the scene is about 2 units across; pixels there are ~0.03 units
     assert np.median(dist) < 0.02 and np.mean(dist < 0.05) > 0.85
+
+
+def test_fusion_of_exact_half_size_maps_lies_on_the_mesh(tmp_path, mvs_scene):
+    """Maps at half the image size (--max-image-size): exact maps of the resized cameras
+    are the ground truth of the same scene rendered at half size, and COLMAP's fusion
+    must lift them through our pixel centres (half a map pixel off would be ~0.008)."""
+    from mvgnerf.scenes.synthetic import SceneConfig, generate_scene
+
+    cfg = SceneConfig(output=tmp_path / "half", num_views=12, width=56, height=42, num_gt_points=2000,
+                      num_sparse_points=200, supersample=2)
+    half = generate_scene(cfg)
+    ws = Workspace(tmp_path / "ws")
+    shutil.copytree(mvs_scene.root, ws.root, ignore=shutil.ignore_patterns("stereo"))
+    views, half_views = {v.name: v for v in ws.views()}, {v.name: v for v in half.views()}
+    train = sorted(ws.split().train)
+    assert np.allclose(views[train[0]].camera.resized(56, 42).K, half_views[train[0]].camera.K)
+    ws.stereo_dir.mkdir()
+    (ws.stereo_dir / "fusion.cfg").write_text("".join(f"{n}\n" for n in train))
+    for name in train:
+        write_array(depth_path(ws, name, "geometric"), read_array(half.gt_dir / "depth_maps" / f"{name}.bin"))
+        write_array(normal_path(ws, name, "geometric"), read_array(half.gt_dir / "normal_maps" / f"{name}.bin"))
+    dist = _distances(ws, fuse(ws))
+    assert len(dist) > 250
+    assert np.median(dist) < 0.002 and np.mean(dist < 0.01) > 0.95

@@ -215,3 +215,27 @@ def test_builtin_backend_on_the_device_is_accurate(tmp_path, mvs_scene, quick, d
                          *load_ground_truth(ws, n)) for n in ws.split().train]
     s = summarize(per)
     assert s["within_1pct"] > 0.8 and s["median_normal_deg"] < 10.0, s
+
+
+def test_max_image_size_gives_smaller_maps_that_are_accurate(tmp_path, mvs_scene, quick):
+    """--max-image-size 84 on 112x84 images: 84x63 maps with the resized cameras, scored
+    against the exact depth at their own pixel centres; the manifest records the size."""
+    ws = _copy(mvs_scene, tmp_path / "ws")
+    assert run_mvs(MvsConfig(workspace=ws.root, max_image_size=84, previews=True, **quick)) == 0
+    entry = ws.stage("mvs")
+    assert entry["config"]["max_image_size"] == 84
+    assert entry["image_size"] == {"max_image_size": 84, "map_sizes": [[84, 63]], "image_sizes": [[112, 84]]}
+    per = []
+    for name in ws.split().train:
+        depth = read_array(depth_path(ws, name, "geometric"))
+        assert depth.shape == (63, 84) and read_array(normal_path(ws, name, "photometric")).shape == (63, 84, 3)
+        per.append(depth_metrics(depth, read_array(normal_path(ws, name, "geometric")),
+                                 *load_ground_truth(ws, name, depth.shape)))
+    s = summarize(per)
+    assert s["within_1pct"] > 0.7 and s["median_normal_deg"] < 12.0, s
+    from PIL import Image
+
+    with Image.open(ws.stereo_dir / "previews" / f"{ws.split().train[0]}.png") as im:
+        assert im.height == 63
+    # COLMAP's maps at a smaller max_image_size register too; a size of another aspect does not
+    assert register_existing(ws, sorted(ws.split().train))["image_size"]["map_sizes"] == [[84, 63]]

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from mvgnerf.data.arrays import read_array
+from mvgnerf.data.arrays import read_array, write_array
 from mvgnerf.data.workspace import Workspace
 from mvgnerf.errors import MvgnerfError
 from mvgnerf.nerf import RenderConfig, TrainConfig, load_field, load_priors, run_render, run_train
@@ -38,6 +38,26 @@ def test_load_priors_is_tolerant_of_missing_and_photometric_maps(scene_copy):
     assert load_priors(ws, "missing.png").depth is None
     with pytest.raises(MvgnerfError, match="is 64x48 but the image is"):
         load_priors(ws, "view_001.png", (10, 10))
+
+
+def test_load_priors_reads_smaller_maps_at_the_image_pixels(scene_copy):
+    """Maps made at a smaller --max-image-size: each image pixel takes the map pixel under its centre."""
+    from mvgnerf.data.arrays import resample_nearest
+
+    ws = Workspace(scene_copy)
+    rng = np.random.default_rng(0)
+    depth = rng.uniform(1, 2, (24, 32)).astype(np.float32)
+    normal = rng.normal(size=(24, 32, 3)).astype(np.float32)
+    write_array(ws.stereo_dir / "depth_maps" / "view_000.png.geometric.bin", depth)
+    write_array(ws.stereo_dir / "normal_maps" / "view_000.png.geometric.bin", normal)
+    write_array(ws.stereo_dir / "confidence_maps" / "view_000.png.bin", rng.uniform(0, 1, (24, 32)).astype(np.float32))
+    p = load_priors(ws, "view_000.png", (48, 64))
+    assert p.depth.shape == (48, 64) and p.normal.shape == (48, 64, 3) and p.confidence.shape == (48, 64)
+    assert np.array_equal(p.depth, resample_nearest(depth, 48, 64)) and np.array_equal(p.depth[1::2, 1::2], depth)
+    assert np.array_equal(p.normal[::2, ::2], normal)
+    write_array(ws.stereo_dir / "depth_maps" / "view_000.png.geometric.bin", np.ones((24, 24), np.float32))
+    with pytest.raises(MvgnerfError, match="not that image resized"):
+        load_priors(ws, "view_000.png", (48, 64))
 
 
 def test_geometric_method_without_mvs_is_a_clear_error(scene_copy):

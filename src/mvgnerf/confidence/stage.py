@@ -65,7 +65,6 @@ from typing import Annotated, Literal
 import numpy as np
 import torch
 import tyro
-from PIL import Image
 from tqdm import tqdm
 
 from mvgnerf.data.device import resolve_device as _resolve_device
@@ -76,7 +75,7 @@ from mvgnerf.confidence.reprojection import confidence_from_error, pixel_errors
 from mvgnerf.data.arrays import array_shape, read_array, write_array
 from mvgnerf.data.atomic import atomic_directory
 from mvgnerf.data.camera import View, compose_rigid, invert_rigid
-from mvgnerf.data.images import read_image
+from mvgnerf.data.images import read_image, resize_image
 from mvgnerf.data.preview import confidence_panel, write_preview
 from mvgnerf.data.workspace import Workspace, jsonable
 from mvgnerf.errors import MvgnerfError
@@ -165,15 +164,8 @@ def _check_config(config: ConfidenceConfig) -> None:
 
 
 def scaled_intrinsics(view: View, shape: tuple[int, int]) -> np.ndarray:
-    """``K`` of ``view`` for a depth map of ``shape = (H, W)`` (scaled if it is not the image size).
-
-    With COLMAP's corner-origin pixel coordinates, resizing by ``(sx, sy)`` is ``K' = diag(sx, sy, 1) K``.
-    """
-    K = view.camera.K.copy()
-    h, w = shape
-    if (h, w) != (view.camera.height, view.camera.width):
-        K = np.diag([w / view.camera.width, h / view.camera.height, 1.0]) @ K
-    return K
+    """``K`` of ``view`` for a depth map of ``shape = (H, W)`` (:meth:`Camera.resized`)."""
+    return view.camera.resized(shape[1], shape[0]).K
 
 
 def read_depth(path: Path) -> np.ndarray:
@@ -410,9 +402,7 @@ def _write_previews(ws: Workspace, refs: list[str], paths: dict[str, Path], kind
         if normal is None or normal.shape != (h, w, 3):
             normal = np.zeros((h, w, 3), dtype=np.float32)  # black panel: no normals to show
         rgb = read_image(ws.images_dir / name)
-        if rgb.shape[:2] != (h, w):  # PatchMatch ran at a reduced max_image_size
-            im = Image.fromarray(np.round(rgb * 255).astype(np.uint8)).resize((w, h), Image.BILINEAR)
-            rgb = np.asarray(im, dtype=np.float32) / 255.0
+        rgb = resize_image(rgb, w, h)  # maps at a reduced max_image_size
         write_preview(out / f"{name}.png", rgb, depth, normal, extra=[confidence_panel(read_confidence(ws, name))])
     return out
 

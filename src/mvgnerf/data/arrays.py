@@ -63,3 +63,16 @@ def write_array(path: str | os.PathLike, array: np.ndarray) -> None:
         with open(tmp, "wb") as f:
             f.write(header)
             f.write(np.ascontiguousarray(array.transpose(2, 0, 1)).tobytes())
+
+
+def resample_nearest(array: np.ndarray, height: int, width: int) -> np.ndarray:
+    """A map ``[H, W, ...]`` sampled at the pixel centres of a ``[height, width]`` grid over
+    the same image: output pixel ``(i, j)`` is input pixel
+    ``(floor((i + 0.5) H / height), floor((j + 0.5) W / width))`` (nearest, so "no estimate"
+    zeros are never blended into depths)."""
+    H, W = array.shape[:2]
+    if (H, W) == (height, width):
+        return array
+    rows = np.minimum(((np.arange(height) + 0.5) * (H / height)).astype(np.int64), H - 1)
+    cols = np.minimum(((np.arange(width) + 0.5) * (W / width)).astype(np.int64), W - 1)
+    return array[rows[:, None], cols[None, :]]

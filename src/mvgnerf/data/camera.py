@@ -90,6 +90,19 @@ class Camera:
         """The same focal lengths, principal point and size without skew or distortion."""
         return Camera.pinhole(self.width, self.height, self.fx, self.fy, self.cx, self.cy)
 
+    def resized(self, width: int, height: int) -> "Camera":
+        """This camera for the image resized to ``width x height``: ``K' = diag(sx, sy, 1) K``.
+
+        Exact with corner-origin pixels: pixel ``(j + 0.5, i + 0.5)`` of the resized image
+        covers image point ``((j + 0.5) / sx, (i + 0.5) / sy)``.
+        """
+        if (width, height) == (self.width, self.height):
+            return self
+        if not self.is_pinhole:
+            raise MvgnerfError("only undistorted pinhole cameras can be resized")
+        K = np.diag([width / self.width, height / self.height, 1.0]) @ self.K
+        return Camera(int(width), int(height), K)
+
     def distort(self, xy: np.ndarray) -> np.ndarray:
         """Apply OpenCV distortion to normalised image coordinates ``[N, 2]``."""
         k1, k2, p1, p2, k3 = self.dist
@@ -196,6 +209,24 @@ class View:
         """World points ``[N, 3]`` to pixels ``[N, 2]`` and z-depths ``[N]``."""
         x_cam = transform_points(self.cam_from_world, x_world)
         return self.camera.project(x_cam), x_cam[:, 2]
+
+
+def capped_size(width: int, height: int, max_image_size: int) -> tuple[int, int]:
+    """``(width, height)`` scaled so that the longest side is at most ``max_image_size``
+    (``<= 0``: no cap), rounded as COLMAP's ``max_image_size`` rounds."""
+    longest = max(width, height)
+    if max_image_size <= 0 or longest <= max_image_size:
+        return width, height
+    factor = max_image_size / longest
+    return max(1, round(width * factor)), max(1, round(height * factor))
+
+
+def resized_view(view: "View", max_image_size: int) -> "View":
+    """``view`` with its camera resized to :func:`capped_size` (the same view if it fits)."""
+    size = capped_size(view.camera.width, view.camera.height, max_image_size)
+    if size == (view.camera.width, view.camera.height):
+        return view
+    return View(view.name, view.camera.resized(*size), view.cam_from_world)
 
 
 def invert_rigid(a_from_b: np.ndarray) -> np.ndarray:

@@ -134,7 +134,7 @@ def write_model(
 
 
 def to_colmap_dense_pixels(
-    views: list[View], points: SparsePoints | None = None
+    views: list[View], points: SparsePoints | None = None, map_sizes: dict[str, tuple[int, int]] | None = None
 ) -> tuple[list[View], SparsePoints | None]:
     """Views (and tracks) moved to the pixel convention of COLMAP's dense code.
 
@@ -142,12 +142,24 @@ def to_colmap_dense_pixels(
     ``(col, row)``; mvgnerf puts it at ``(col + 0.5, row + 0.5)``. Moving the principal
     point by -0.5 px, ``K' = [[1, 0, -0.5], [0, 1, -0.5], [0, 0, 1]] K``, makes COLMAP's
     ``K' [col, row, 1]`` equal our ``K [col + 0.5, row + 0.5, 1]``; track observations
-    move the same way. This is the one place that converts between the two.
+    move the same way. A map smaller than its image (``map_sizes[name] = (w, h)``, by
+    ``s = w / W``) is a half *map* pixel off, ``0.5 / s`` image pixels, because COLMAP
+    scales ``K'`` to the map's size. This is the one place that converts between the two.
     """
-    shift = np.array([[1.0, 0.0, -0.5], [0.0, 1.0, -0.5], [0.0, 0.0, 1.0]])
-    moved = [View(v.name, Camera(v.camera.width, v.camera.height, shift @ v.camera.K, v.camera.dist), v.cam_from_world)
-             for v in views]
+    map_sizes = map_sizes or {}
+
+    def offsets(v: View) -> tuple[float, float]:
+        w, h = map_sizes.get(v.name, (v.camera.width, v.camera.height))
+        return 0.5 * v.camera.width / w, 0.5 * v.camera.height / h
+
+    moved, shifts = [], []
+    for v in views:
+        dx, dy = offsets(v)
+        shifts.append((dx, dy))
+        shift = np.array([[1.0, 0.0, -dx], [0.0, 1.0, -dy], [0.0, 0.0, 1.0]])
+        moved.append(View(v.name, Camera(v.camera.width, v.camera.height, shift @ v.camera.K, v.camera.dist),
+                          v.cam_from_world))
     if points is None:
         return moved, None
-    tracks = [[(i, u - 0.5, w - 0.5) for i, u, w in track] for track in points.tracks]
+    tracks = [[(i, u - shifts[i][0], w - shifts[i][1]) for i, u, w in track] for track in points.tracks]
     return moved, SparsePoints(points.xyz, points.rgb, tracks)

@@ -41,6 +41,19 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
     return rgb
 
 
+def resize_image(rgb: np.ndarray, width: int, height: int) -> np.ndarray:
+    """A float image ``[H, W, C]`` (or ``[H, W]``) resized to ``[height, width]`` by area
+    averaging (each output pixel is the mean over its footprint, as
+    :meth:`mvgnerf.data.camera.Camera.resized` assumes)."""
+    a = np.asarray(rgb, dtype=np.float32)
+    if a.shape[:2] == (height, width):
+        return a
+    planes = a[..., None] if a.ndim == 2 else a
+    out = np.stack([np.asarray(Image.fromarray(np.ascontiguousarray(planes[..., c]))
+                               .resize((width, height), Image.Resampling.BOX)) for c in range(planes.shape[2])], -1)
+    return out[..., 0] if a.ndim == 2 else out
+
+
 def read_mask(path: str | os.PathLike) -> np.ndarray:
     """A mask image as bool ``[H, W]`` (any channel above half intensity)."""
     path = Path(path)

@@ -65,6 +65,7 @@ from typing import Annotated, Literal
 import numpy as np
 import tyro
 
+from mvgnerf.data.arrays import array_shape
 from mvgnerf.data.atomic import atomic_directory
 from mvgnerf.data.colmap import to_colmap_dense_pixels, write_model
 from mvgnerf.data.colmap_log import colmap_log
@@ -146,7 +147,7 @@ def stage_fusion_workspace(ws: Workspace, names: list[str], maps: str, stage: Pa
     """A COLMAP dense workspace at ``stage`` that fuses exactly ``names`` from ``maps``.
 
     ``images/`` links to the workspace's; ``sparse/`` is the workspace's model with
-    the principal points moved by -0.5 px (``move_centers``, module doc) or a link to
+    the principal points moved by half a map pixel (``move_centers``, module doc) or a link to
     it; the maps are linked (or copied) under ``stereo/`` with COLMAP's names
     ``NAME.{geometric,photometric}.bin``; ``stereo/fusion.cfg`` lists ``names``. The
     workspace's own ``stereo/`` is not touched.
@@ -166,7 +167,8 @@ def stage_fusion_workspace(ws: Workspace, names: list[str], maps: str, stage: Pa
     (stage / "stereo" / "normal_maps").mkdir(parents=True)
     _link_or_copy(ws.images_dir, stage / "images")
     if move_centers:
-        write_model(stage / "sparse", *to_colmap_dense_pixels(*ws.model()))
+        sizes = {n: array_shape(map_paths(ws, n, maps)[0])[::-1] for n in names}  # maps may be smaller than images
+        write_model(stage / "sparse", *to_colmap_dense_pixels(*ws.model(), sizes))
     else:
         _link_or_copy(ws.sparse_dir, stage / "sparse")
     suffix = MAP_SUFFIX[maps]

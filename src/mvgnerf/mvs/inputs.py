@@ -2,7 +2,10 @@
 
 Map files follow COLMAP: ``stereo/depth_maps/NAME.KIND.bin`` and
 ``stereo/normal_maps/NAME.KIND.bin`` with ``NAME`` the image file name including its
-extension and ``KIND`` ``photometric`` or ``geometric``.
+extension and ``KIND`` ``photometric`` or ``geometric``. With ``max_image_size`` (as
+COLMAP's option of that name) the images are area-averaged so that their longest side
+is at most that many pixels, and the maps have that size: map pixel ``(i, j)`` lies at
+``(j + 0.5, i + 0.5)`` of the resized camera, :meth:`Camera.resized`.
 """
 
 from __future__ import annotations
@@ -14,8 +17,8 @@ import torch
 
 from mvgnerf.data.device import resolve_device
 from mvgnerf.data.arrays import read_array
-from mvgnerf.data.camera import View
-from mvgnerf.data.images import read_image
+from mvgnerf.data.camera import View, resized_view
+from mvgnerf.data.images import read_image, resize_image
 from mvgnerf.data.workspace import Workspace
 from mvgnerf.errors import MvgnerfError
 from mvgnerf.mvs.cost import pad_sources
@@ -40,8 +43,9 @@ def gray(rgb: np.ndarray) -> np.ndarray:
     return (rgb[..., 0] * 0.299 + rgb[..., 1] * 0.587 + rgb[..., 2] * 0.114).astype(np.float32)
 
 
-def load_gray(ws: Workspace, view: View) -> np.ndarray:
-    """The view's image as grey ``[H, W]``, checked against its camera size."""
+def load_gray(ws: Workspace, view: View, max_image_size: int = 0) -> np.ndarray:
+    """The view's image as grey ``[H, W]``, checked against its camera size, then resized
+    to the camera of :func:`resized_view` ``(view, max_image_size)``."""
     img = read_image(ws.images_dir / view.name)
     if img.shape[:2] != (view.camera.height, view.camera.width):
         raise MvgnerfError(
@@ -49,7 +53,8 @@ def load_gray(ws: Workspace, view: View) -> np.ndarray:
             f"{view.camera.width}x{view.camera.height}",
             hint="the images and sparse/ do not belong together; re-run `mvgnerf sfm`",
         )
-    return gray(img)
+    cam = resized_view(view, max_image_size).camera
+    return gray(resize_image(img, cam.width, cam.height))
 
 
 def check_pinhole(view: View) -> None:
@@ -67,14 +72,16 @@ def load_viewset(
     depth_range: tuple[float, float],
     device: torch.device,
     source_depth_kind: str | None = None,
+    max_image_size: int = 0,
 ) -> ViewSet:
-    """Grey images, intrinsics and relative poses (plus the sources' depth maps of
-    ``source_depth_kind`` for the geometric pass; a missing map counts as empty)."""
+    """Grey images, intrinsics and relative poses at ``max_image_size`` (plus the sources'
+    depth maps of ``source_depth_kind`` for the geometric pass; a missing map counts as empty)."""
     for v in (ref, *sources):
         check_pinhole(v)
     f32 = torch.float32
-    ref_gray = torch.from_numpy(load_gray(ws, ref)).to(device)
-    src, sizes = pad_sources([torch.from_numpy(load_gray(ws, s)).to(device) for s in sources])
+    ref_gray = torch.from_numpy(load_gray(ws, ref, max_image_size)).to(device)
+    src, sizes = pad_sources([torch.from_numpy(load_gray(ws, s, max_image_size)).to(device) for s in sources])
+    ref, sources = resized_view(ref, max_image_size), [resized_view(s, max_image_size) for s in sources]
     K_src = torch.tensor(np.stack([s.camera.K for s in sources]), dtype=f32, device=device)
     T = torch.tensor(np.stack([src_from_ref(ref, s) for s in sources]), dtype=f32, device=device)
     src_depth = None

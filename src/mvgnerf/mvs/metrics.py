@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mvgnerf.data.arrays import read_array
+from mvgnerf.data.arrays import read_array, resample_nearest
 from mvgnerf.data.images import read_mask
 from mvgnerf.data.workspace import Workspace
 from mvgnerf.errors import MvgnerfError
@@ -64,8 +64,10 @@ def depth_metrics(
     }
 
 
-def load_ground_truth(ws: Workspace, name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
-    """``gt_depth, gt_normal, object_ids, foreground, objects`` of image ``name`` of a synthetic workspace."""
+def load_ground_truth(ws: Workspace, name: str, size: tuple[int, int] | None = None
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
+    """``gt_depth, gt_normal, object_ids, foreground, objects`` of image ``name`` of a synthetic
+    workspace; ``size = (H, W)``: sampled at the pixel centres of maps of that size (nearest)."""
     from PIL import Image
 
     gt = ws.gt_dir
@@ -76,13 +78,10 @@ def load_ground_truth(ws: Workspace, name: str) -> tuple[np.ndarray, np.ndarray,
     with Image.open(gt / "object_ids" / f"{stem}.png") as im:
         ids = np.asarray(im)
     objects = ws.read_manifest().get("scene", {}).get("objects", {})
-    return (
-        read_array(path),
-        read_array(gt / "normal_maps" / f"{name}.bin"),
-        ids,
-        read_mask(gt / "masks" / f"{stem}.png"),
-        objects,
-    )
+    maps = (read_array(path), read_array(gt / "normal_maps" / f"{name}.bin"), ids, read_mask(gt / "masks" / f"{stem}.png"))
+    if size is not None:
+        maps = tuple(resample_nearest(m, *size) for m in maps)
+    return (*maps, objects)
 
 
 def summarize(per_image: list[dict]) -> dict:

@@ -46,13 +46,13 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from mvgnerf.data.arrays import read_array, write_array
+from mvgnerf.data.arrays import array_shape, read_array, write_array
 from mvgnerf.data.atomic import atomic_path
-from mvgnerf.data.camera import View
+from mvgnerf.data.camera import View, capped_size, resized_view
 from mvgnerf.data.executor import Executor, make_executor
 from mvgnerf.data.colmap_log import colmap_log
 from mvgnerf.data.colmap import SparsePoints, to_colmap_dense_pixels, write_model
-from mvgnerf.data.images import read_image
+from mvgnerf.data.images import read_image, resize_image
 from mvgnerf.data.workspace import Workspace
 from mvgnerf.errors import MvgnerfError
 from mvgnerf.mvs.config import MvsConfig
@@ -131,6 +131,20 @@ def write_maps(ws: Workspace, name: str, kind: str, depth: np.ndarray, normal: n
     write_array(depth_path(ws, name, kind), depth)
 
 
+def image_size_report(views: list[View], names: list[str], max_image_size: int) -> dict:
+    """The manifest's record of the maps' size: the cap and the sizes it gave."""
+    by_name = {v.name: v for v in views}
+    sizes = sorted({(c.width, c.height) for n in names if (c := resized_view(by_name[n], max_image_size).camera)})
+    images = sorted({(by_name[n].camera.width, by_name[n].camera.height) for n in names})
+    return {"max_image_size": max_image_size, "map_sizes": [list(x) for x in sizes],
+            "image_sizes": [list(x) for x in images]}
+
+
+def map_sizes(ws: Workspace, names: list[str], kind: str) -> dict[str, tuple[int, int]]:
+    """``(width, height)`` of each image's depth map of ``kind`` (from the file headers)."""
+    return {n: array_shape(depth_path(ws, n, kind))[::-1] for n in names}
+
+
 def map_stats(depth: np.ndarray) -> dict:
     valid = depth > 0
     stats = {"valid_fraction": round(float(valid.mean()), 4)}
@@ -158,6 +172,7 @@ class PatchMatchJob:
     sources: list[str]
     depth_range: tuple[float, float]
     shared: str | None  # workspace path as the worker sees it: it reads inputs and writes maps there
+    max_image_size: int = 0  # longest side of the maps (0: the images' size)
     viewset: ViewSet | None = None  # else: inputs read by the driver (CPU tensors)
     init: tuple[np.ndarray, np.ndarray] | None = None  # photometric depth, normal for the geometric pass
 
@@ -166,7 +181,7 @@ def _with_inputs(job: PatchMatchJob, ws: Workspace, by_name: dict[str, View]) ->
     """``job`` carrying its inputs, read here (the workers share no folder with the driver)."""
     geometric = job.kind == "geometric"
     vs = load_viewset(ws, by_name[job.name], [by_name[s] for s in job.sources], job.depth_range, torch.device("cpu"),
-                      "photometric" if geometric else None)
+                      "photometric" if geometric else None, job.max_image_size)
     init = tuple(read_array(p(ws, job.name, "photometric")) for p in (depth_path, normal_path)) if geometric else None
     return replace(job, viewset=vs, init=init)
 
@@ -227,7 +242,7 @@ def run_builtin(ws: Workspace, views: list[View], choices: dict[str, SourceChoic
             if name not in todo:
                 per_image[name][kind] = {"resumed": True, **map_stats(read_array(depth_path(ws, name, kind)))}
         jobs = (PatchMatchJob(name, kind, image_seed(config.seed, name, kind), options, config.device,
-                              list(choices[name].sources), ranges[name][:2], shared)
+                              list(choices[name].sources), ranges[name][:2], shared, config.max_image_size)
                 for name in todo)
         if shared is None:  # the driver reads the inputs and ships them; it writes what comes back
             jobs = (_with_inputs(job, ws, by_name) for job in jobs)
@@ -242,11 +257,13 @@ def run_builtin(ws: Workspace, views: list[View], choices: dict[str, SourceChoic
         for name in names:
             depth = read_array(depth_path(ws, name, final))
             normal = read_array(normal_path(ws, name, final))
-            write_preview(ws.stereo_dir / "previews" / f"{name}.png", read_image(ws.images_dir / name), depth, normal)
+            image = resize_image(read_image(ws.images_dir / name), depth.shape[1], depth.shape[0])
+            write_preview(ws.stereo_dir / "previews" / f"{name}.png", image, depth, normal)
         timings["previews"] = round(time.perf_counter() - start, 3)
     return {
         "backend": "builtin",
         "kind": final,
+        "image_size": image_size_report(views, names, config.max_image_size),
         "device": str(device),
         "cost_implementation": "cpp" if kernel is not None else "torch",
         "timings": timings,
@@ -282,10 +299,13 @@ def run_colmap(ws: Workspace, config: MvsConfig, names: list[str]) -> dict:
         opts.depth_min = config.depth_min
     if config.depth_max is not None:
         opts.depth_max = config.depth_max
+    opts.max_image_size = config.max_image_size if config.max_image_size > 0 else -1
+    views = ws.views()
+    sizes = {v.name: (c.width, c.height) for v in views if (c := resized_view(v, config.max_image_size).camera)}
     for sub in ("depth_maps", "normal_maps", "consistency_graphs"):
         (ws.stereo_dir / sub).mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
-    with colmap_dense_view(ws) as dense, colmap_log(ws.root, "patch-match"):  # writes into ws/stereo through the link
+    with colmap_dense_view(ws, sizes) as dense, colmap_log(ws.root, "patch-match"):  # writes into ws/stereo through the link
         pycolmap.patch_match_stereo(str(dense), workspace_format="COLMAP", pmvs_option_name="option-all",
                                     options=opts, config_path="")
     report = register_existing(ws, names, "geometric" if config.geometric else "photometric")
@@ -316,16 +336,21 @@ def register_existing(ws: Workspace, names: list[str], prefer: str = "geometric"
         cam = views[name].camera
         depth = read_array(depth_path(ws, name, kind))
         normal = read_array(normal_path(ws, name, kind))
-        if depth.shape != (cam.height, cam.width) or normal.shape != (cam.height, cam.width, 3):
+        w, h = capped_size(cam.width, cam.height, max(depth.shape[:2]))
+        if depth.shape != (h, w) or normal.shape != (h, w, 3):
             raise MvgnerfError(
                 f"maps of {name} are {depth.shape[1]}x{depth.shape[0]} (normal {normal.shape}), its image is "
-                f"{cam.width}x{cam.height}",
-                hint="run patch_match_stereo with max_image_size=-1 so that maps have the images' size",
+                f"{cam.width}x{cam.height}: neither that size nor that image resized",
+                hint="maps must have the image's size or the image's aspect ratio at a smaller max_image_size",
             )
         if not (np.isfinite(depth).all() and np.isfinite(normal).all()) or (depth < 0).any():
             raise MvgnerfError(f"depth_maps/{name}.{kind}.bin holds negative or non-finite values")
-        per_image[name] = {kind: map_stats(depth)}
+        per_image[name] = {kind: map_stats(depth), "size": [w, h]}
+    sizes = sorted({tuple(p["size"]) for p in per_image.values()})
     return {"backend": "existing", "kind": kind, "per_image": per_image, "timings": {},
+            "image_size": {"max_image_size": max(max(x) for x in sizes), "map_sizes": [list(x) for x in sizes],
+                           "image_sizes": [list(x) for x in sorted({(views[n].camera.width, views[n].camera.height)
+                                                                    for n in names})]},
             "pixel_convention": "COLMAP dense (map pixel (row, col) at image point (col, row)): half a pixel "
                                 "off mvgnerf's unless computed through mvgnerf.mvs.pipeline.colmap_dense_view"}
 
@@ -334,11 +359,12 @@ def register_existing(ws: Workspace, names: list[str], prefer: str = "geometric"
 
 
 @contextlib.contextmanager
-def colmap_dense_view(ws: Workspace) -> Iterator[Path]:
+def colmap_dense_view(ws: Workspace, map_sizes: dict[str, tuple[int, int]] | None = None) -> Iterator[Path]:
     """A temporary COLMAP dense workspace on ``ws`` in which COLMAP's integer pixel centres
     are ours (see the module docstring): ``images/`` and ``stereo/`` are links to the
-    workspace's, ``sparse/`` has every principal point moved by ``-0.5`` px."""
-    shifted, points = to_colmap_dense_pixels(*ws.model())
+    workspace's, ``sparse/`` has every principal point moved by half a map pixel
+    (``map_sizes``: the maps' ``(width, height)`` where smaller than the images)."""
+    shifted, points = to_colmap_dense_pixels(*ws.model(), map_sizes)
     ws.stereo_dir.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=".colmap-dense.", dir=ws.stereo_dir))
     try:
@@ -381,7 +407,8 @@ def fuse(ws: Workspace | Path, kind: str | None = None, min_num_pixels: int = 3,
     opts.max_depth_error = max_depth_error
     opts.max_normal_error = max_normal_error
     out = ws.stereo_dir / "fused.ply"
-    with atomic_path(out) as tmp, colmap_dense_view(ws) as dense, colmap_log(ws.root, "fusion"):
+    with atomic_path(out) as tmp, colmap_dense_view(ws, map_sizes(ws, names, kind)) as dense, \
+            colmap_log(ws.root, "fusion"):
         pycolmap.stereo_fusion(str(tmp), str(dense), workspace_format="COLMAP", pmvs_option_name="option-all",
                                input_type=kind, options=opts, output_type="PLY")
         vis = Path(f"{tmp}.vis")  # pycolmap writes which images saw each point beside its output

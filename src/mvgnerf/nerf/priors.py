@@ -8,7 +8,10 @@ For an image ``NAME`` (file name with extension, e.g. ``view_000.png``)::
                       /NAME.photometric.bin
     stereo/confidence_maps/NAME.bin         confidence in [0, 1]
 
-Any of them may be missing; non-finite values become "no estimate" (0).
+Any of them may be missing; non-finite values become "no estimate" (0). Maps made at a
+smaller ``max_image_size`` (the image's aspect ratio, COLMAP's rounding) are read at the
+image's pixel centres, nearest map pixel (:func:`mvgnerf.data.arrays.resample_nearest`):
+z-depth and camera-frame normals do not change with the image size.
 """
 
 from __future__ import annotations
@@ -18,7 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from mvgnerf.data.arrays import read_array
+from mvgnerf.data.arrays import read_array, resample_nearest
+from mvgnerf.data.camera import capped_size
 from mvgnerf.data.workspace import Workspace
 from mvgnerf.errors import MvgnerfError
 
@@ -45,7 +49,8 @@ def prior_paths(ws: Workspace, name: str) -> dict[str, Path | None]:
 
 
 def load_priors(ws: Workspace, name: str, size: tuple[int, int] | None = None) -> Priors:
-    """The priors of image ``name`` that exist; ``size = (H, W)`` checks their shape."""
+    """The priors of image ``name`` that exist; ``size = (H, W)``: the image's size, which
+    maps of that size or of the image resized to a smaller longest side are read at."""
     out = Priors(None, None, None)
     for kind, path in prior_paths(ws, name).items():
         if path is None:
@@ -56,10 +61,13 @@ def load_priors(ws: Workspace, name: str, size: tuple[int, int] | None = None) -
         if channels != expect:
             raise MvgnerfError(f"{path}: expected {expect} channel(s), found {channels}")
         if size is not None and a.shape[:2] != tuple(size):
-            raise MvgnerfError(
-                f"{path} is {a.shape[1]}x{a.shape[0]} but the image is {size[1]}x{size[0]}",
-                hint="re-run `mvgnerf mvs` on this workspace",
-            )
+            h, w = size
+            if capped_size(w, h, max(a.shape[:2]))[::-1] != a.shape[:2]:
+                raise MvgnerfError(
+                    f"{path} is {a.shape[1]}x{a.shape[0]} but the image is {w}x{h}, and not that image resized",
+                    hint="re-run `mvgnerf mvs` on this workspace",
+                )
+            a = resample_nearest(a, h, w)
         if kind == "normal":
             bad = ~np.isfinite(a).all(axis=-1)
             a[bad] = 0.0
