@@ -99,7 +99,10 @@ def test_manifest_records_steps_and_no_scratch_is_left(kermit_ws):
     assert set(entry["timings"]) == {"features", "matching", "mapping", "undistortion"}
     assert entry["config"]["max_image_size"] == KERMIT_SIZE and entry["poses"] == "estimated"
     assert entry["outputs"] == {"images": "images", "sparse": "sparse", "stereo": "stereo"}
-    assert sorted(p.name for p in kermit_ws.iterdir()) == ["images", "manifest.json", "sparse", "stereo"]
+    assert sorted(p.name for p in kermit_ws.iterdir()) == ["images", "logs", "manifest.json", "sparse", "stereo"]
+    # COLMAP's own log lines went to the workspace's logs/, not to the terminal
+    logs = list((kermit_ws / "logs").glob("colmap-sfm.*"))
+    assert logs and any("mvgnerf: end of the sfm stage's COLMAP log" in p.read_text(errors="replace") for p in logs)
     assert leftovers(kermit_ws.parent) == []
     json.loads((kermit_ws / "manifest.json").read_text())
 

@@ -498,7 +498,8 @@ def _train(config: TrainConfig) -> int:
             bar.update(round(100 * min(run.progress(), 1.0), 1) - bar.n)
             bar.set_postfix(step=run.step, loss=f"{res['total']:.4f}", psnr=f"{psnr(res['mse']):.2f}", rays=res["rays"],
                             spr=f"{res['samples'] / max(res['rays'], 1):.0f}", **(
-                                {"test": f"{last_eval['test_psnr']:.2f}"} if "test_psnr" in last_eval else {}))
+                                {"test": f"{last_eval['test_psnr']:.2f}"} if "test_psnr" in last_eval else {}),
+                            refresh=False)  # the bar's own rate (TQDM_MININTERVAL off a terminal), not every step
     except KeyboardInterrupt:
         bar.close()
         run.save(gather=False)  # the other ranks may be gone: no collective call

@@ -8,10 +8,8 @@ models live in a scratch folder chosen by the caller.
 
 from __future__ import annotations
 
-import contextlib
 import math
 import sys
-from collections.abc import Iterator
 from pathlib import Path
 
 import pycolmap
@@ -20,22 +18,6 @@ from tqdm import tqdm
 from mvgnerf.data.camera import View
 from mvgnerf.errors import MvgnerfError
 from mvgnerf.sfm.config import AUTO_EXHAUSTIVE_MAX_IMAGES, SfmConfig
-
-
-def set_log_level(verbose: bool) -> None:
-    """Show COLMAP's INFO lines only when ``verbose``, else only its errors."""
-    pycolmap.logging.minloglevel = 0 if verbose else 2  # glog: 0 INFO, 1 WARNING, 2 ERROR
-
-
-@contextlib.contextmanager
-def colmap_logging(verbose: bool) -> Iterator[None]:
-    """:func:`set_log_level` for the duration of the block; restore the level afterwards."""
-    old = pycolmap.logging.minloglevel
-    set_log_level(verbose)
-    try:
-        yield
-    finally:
-        pycolmap.logging.minloglevel = old
 
 
 def seed_colmap(seed: int) -> None:

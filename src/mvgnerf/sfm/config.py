@@ -84,7 +84,7 @@ class SfmConfig:
     """Keep COLMAP's database.db and the raw (distorted) models under WS/sfm/ for inspection
     (by default they live in a temporary folder that is deleted)."""
     verbose: bool = False
-    """Show COLMAP's own log lines (otherwise only its errors)."""
+    """Show COLMAP's own log lines in the terminal (they always go to OUTPUT/logs/colmap-sfm.*; otherwise only its errors show)."""
     overwrite: bool = False
     """Replace an existing workspace at --output (only once the new one is complete; later
     stages' results are dropped, since they belong to the old poses)."""

@@ -35,6 +35,7 @@ import numpy as np
 
 from mvgnerf.data.atomic import atomic_directory
 from mvgnerf.data.colmap import SparsePoints, points_from_reconstruction, write_model
+from mvgnerf.data.colmap_log import colmap_log
 from mvgnerf.data.readers import PosedImages, detect_formats, read_poses
 from mvgnerf.data.split import make_split
 from mvgnerf.data.undistort import undistort_to_workspace
@@ -164,7 +165,7 @@ def build_estimated(config: SfmConfig) -> Workspace:
         print("warning: the photos differ in size: estimating one camera per photo", file=sys.stderr)
     matcher = steps.resolve_matcher(config, n)
     progress = Progress(4)
-    with atomic_directory(config.output) as tmp:
+    with atomic_directory(config.output) as tmp, colmap_log(tmp, "sfm", config.verbose):
         scratch = tmp / SCRATCH
         scratch.mkdir()
         database = scratch / "database.db"
@@ -221,7 +222,8 @@ def build_known(config: SfmConfig) -> Workspace:
     check_output(config.output, config.overwrite, sorted({p.parent for p in posed.image_paths.values()}))
     triangulate = config.triangulate and not _has_points(posed.points)
     progress = Progress(2 if triangulate else 1)
-    with atomic_directory(config.output) as tmp:
+    with atomic_directory(config.output) as tmp, \
+            (colmap_log(tmp, "sfm", config.verbose) if triangulate else contextlib.nullcontext()):
         ws = Workspace(tmp)
         with progress.step("import", f"{len(posed.views)} posed photos ({posed.format}), undistorted to PINHOLE"):
             views = _undistort_known(posed, tmp, config)
@@ -301,10 +303,9 @@ def run_sfm(config: SfmConfig) -> int:
     check_settings(config)
     mode = resolve_poses(config)
     steps.seed_colmap(config.seed)
-    with steps.colmap_logging(config.verbose):
-        if mode == "known":
-            build_known(config)
-        else:
-            build_estimated(config)
+    if mode == "known":
+        build_known(config)
+    else:
+        build_estimated(config)
     return 0
 
