@@ -111,14 +111,34 @@ def test_compare_refuses_bad_requests(compared, tmp_path):
         run_compare(CompareConfig(workspace=copy))
 
 
-def test_run_chains_the_stages_on_photos_with_known_poses_and_resumes(small_scene, tmp_path):
-    from mvgnerf.pipeline import RunConfig, run_all
+def test_run_chains_the_stages_on_photos_with_known_poses_and_resumes(small_scene, tmp_path, capsys):
+    from mvgnerf.pipeline import ORBIT_FRAMES, RunConfig, run_all
 
     scene_ws, _ = small_scene
     out = tmp_path / "run"
-    cfg = RunConfig(images=scene_ws.root, output=out, train_minutes=0.0, steps=80, mesh_resolution=32)
+    cfg = RunConfig(images=scene_ws.root, output=out, train_minutes=0.0, steps=80, mesh_resolution=32,
+                    max_image_size=64)
     assert run_all(cfg) == 0
     ws = Workspace(out)
+    # the plan, before the long work: every later stage with a measured estimate
+    text = capsys.readouterr().out
+    plan = text[text.index("plan (estimated on this machine):"): text.index("[2/6] mvs")]
+    for stage in ("mvs", "confidence", "render", "mesh"):
+        line = next(ln for ln in plan.splitlines() if ln.strip().startswith(stage))
+        assert " s " in line or " min " in line, line
+    assert "no time budget: 80 steps" in plan and "time per stage (estimated -> actual):" in text
+    # the size budget reached MVS, and the NeRF still trains on the full photos
+    assert ws.stage("mvs")["image_size"]["map_sizes"] == [[64, 48]]
+    # the report: the figures, the scores of the held-out views (checked against the PNGs) and the timings
+    page = (out / "report.html").read_text()
+    for title in ("Cameras and sparse points", "MVS priors of training views", "Held-out views", "An orbit"):
+        assert f"<h3>{title}</h3>" in page, title
+    test = ws.split().test[0]
+    render = out / "nerf" / "mvg-nerf" / "renders" / "test" / f"{test.rsplit('.', 1)[0]}_rgb.png"
+    mse = float(np.mean((read_image(render).astype(np.float64) - read_image(ws.images_dir / test)) ** 2))
+    assert f"<td>{10 * np.log10(1 / mse):.2f}</td>" in page
+    assert len(list((out / "nerf" / "mvg-nerf" / "renders" / "path").glob("frame_*_rgb.png"))) == ORBIT_FRAMES
+    assert "<td>mvs</td>" in page and "mesh/mvg-nerf.ply" in page and 'id="viewer"' in page
     for stage in ("sfm", "mvs", "confidence", "train", "render", "mesh"):
         assert ws.stage(stage) is not None, stage
     mesh = out / ws.stage("mesh")["outputs"]["mesh"]

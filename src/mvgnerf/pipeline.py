@@ -49,6 +49,7 @@ import tyro
 from mvgnerf.data.atomic import atomic_write_text
 from mvgnerf.data.workspace import Workspace
 from mvgnerf.errors import MvgnerfError
+from mvgnerf.mvs.config import MAX_IMAGE_SIZE
 from mvgnerf.presets import from_preset
 from mvgnerf.scenes.synthetic import SceneConfig, generate_scene
 
@@ -334,7 +335,7 @@ def _claim(methods: list[dict]) -> dict | None:
 def _figures(ws: Workspace, config: CompareConfig, out: Path, methods: list[dict], gt_mesh: Path | None) -> list[tuple[str, Path, str]]:
     from mvgnerf.data.arrays import read_array
     from mvgnerf.data.images import read_image, write_png
-    from mvgnerf.data.preview import confidence_panel, depth_panel, normal_panel
+    from mvgnerf.data.preview import depth_panel, normal_panel
     from mvgnerf.report.figures import grid, load_mesh_for_figure, render_mesh
 
     figs: list[tuple[str, Path, str]] = []
@@ -371,23 +372,9 @@ def _figures(ws: Workspace, config: CompareConfig, out: Path, methods: list[dict
         figs.append((f"Test view {name}", path, "Rows: the photo with the exact depth and normals, then each method's "
                      "render. Depth: inverse depth, near = red, one colour scale per view; normals in the camera frame."))
 
-    prior_rows, prior_labels = [], []
-    for name in list(split.train)[: config.figure_views]:
-        d_path = next((p for p in (ws.stereo_dir / "depth_maps" / f"{name}.{k}.bin" for k in ("geometric", "photometric"))
-                       if p.is_file()), None)
-        if d_path is None:
-            continue
-        n_path = ws.stereo_dir / "normal_maps" / d_path.name
-        c_path = ws.stereo_dir / "confidence_maps" / f"{name}.bin"
-        prior_rows.append([read_image(ws.images_dir / name), depth_panel(read_array(d_path)),
-                           normal_panel(read_array(n_path)) if n_path.is_file() else None,
-                           confidence_panel(read_array(c_path)) if c_path.is_file() else None])
-        prior_labels.append(Path(name).stem)
-    if prior_rows:
-        path = fig_dir / "priors.png"
-        write_png(path, grid(prior_rows, prior_labels, ["image", "MVS depth", "MVS normal", "confidence"]))
-        figs.append(("MVS priors of training views", path, "PatchMatch depth and normals with the reprojection "
-                     "confidence c = exp(-(e/e_bar)^2) (white = 1); black = no estimate. The paper's Fig. 5."))
+    prior = _priors_figure(ws, list(split.train)[: config.figure_views], fig_dir / "priors.png")
+    if prior is not None:
+        figs.append(prior)
 
     cam_name = next(iter(split.test), None) or next(iter(views), None)
     if cam_name in views:
@@ -399,6 +386,60 @@ def _figures(ws: Workspace, config: CompareConfig, out: Path, methods: list[dict
             write_png(path, grid([renders], None, [n for n, _ in items]))
             figs.append(("Meshes from one camera", path, f"Every mesh ray-cast from test camera {cam_name}; grey = missing mesh."))
     return figs
+
+
+def _compare_plan(ws: Workspace, config: CompareConfig) -> list:
+    """The comparison's stages with estimates (:mod:`mvgnerf.plan`), printed; those whose results exist are left out."""
+    from mvgnerf.mvs import MvsConfig
+    from mvgnerf.plan import Estimate, estimate_mvs, estimate_nerf, format_plan
+
+    t = time.perf_counter()
+    estimates = []
+    geometric = any(m != "nerf" for m in config.methods) or config.baseline
+    if geometric and ws.stage("mvs") is None:
+        conf = ws.stage("confidence") is None and any(m.startswith(("nerf-depth", "mvg-nerf")) for m in config.methods)
+        estimates += estimate_mvs(ws, MvsConfig(workspace=ws.root, backend=mvs_backend_for(config), device=config.device),
+                                  conf)
+    todo = [m for m in config.methods if config.overwrite or not (config.output_dir() / "methods" / f"{m}.json").is_file()]
+    if todo:
+        parts = {e.stage: e for e in estimate_nerf(ws, train_config(ws.root, todo[0], config), len(ws.split().test),
+                                                   config.mesh_resolution)}
+        known = [parts[k].seconds for k in ("train", "render", "mesh") if k in parts]
+        seconds = None if any(x is None for x in known) else sum(known)
+        basis = "; ".join(f"{k} {parts[k].basis}" for k in ("train", "render", "mesh") if k in parts)
+        estimates += [Estimate(m, seconds, basis if i == 0 else "as above") for i, m in enumerate(todo)]
+    if config.baseline and (config.overwrite or not (config.output_dir() / "methods" / "colmap-poisson.json").is_file()):
+        estimates.append(Estimate("colmap-poisson", None, "not estimated (fusion + Poisson, usually well under a minute)"))
+    if estimates:
+        print(f"\n{format_plan(estimates)}\n  (calibrated in {time.perf_counter() - t:.0f} s)", flush=True)
+    return estimates
+
+
+def _priors_figure(ws: Workspace, names: list[str], path: Path) -> tuple[str, Path, str] | None:
+    """image | MVS depth | normal | confidence of ``names`` (those with maps), or None."""
+    from mvgnerf.data.arrays import read_array
+    from mvgnerf.data.images import read_image, resize_image, write_png
+    from mvgnerf.data.preview import confidence_panel, depth_panel, normal_panel
+    from mvgnerf.report.figures import grid
+
+    rows, labels = [], []
+    for name in names:
+        d_path = next((p for p in (ws.stereo_dir / "depth_maps" / f"{name}.{k}.bin" for k in ("geometric", "photometric"))
+                       if p.is_file()), None)
+        if d_path is None:
+            continue
+        n_path = ws.stereo_dir / "normal_maps" / d_path.name
+        c_path = ws.stereo_dir / "confidence_maps" / f"{name}.bin"
+        depth = read_array(d_path)
+        rows.append([resize_image(read_image(ws.images_dir / name), depth.shape[1], depth.shape[0]), depth_panel(depth),
+                     normal_panel(read_array(n_path)) if n_path.is_file() else None,
+                     confidence_panel(read_array(c_path)) if c_path.is_file() else None])
+        labels.append(Path(name).stem)
+    if not rows:
+        return None
+    write_png(path, grid(rows, labels, ["image", "MVS depth", "MVS normal", "confidence"]))
+    return ("MVS priors of training views", path, "PatchMatch depth and normals with the reprojection "
+            "confidence c = exp(-(e/e_bar)^2) (white = 1); black = no estimate. The paper's Fig. 5.")
 
 
 def _check_training_budget(train_minutes: float, steps: int) -> None:
@@ -427,6 +468,7 @@ def run_compare(config: CompareConfig) -> int:
     out = config.output_dir()
     out.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}
+    estimates = _compare_plan(ws, config)
     _ensure_priors(ws, config, timings)
 
     gt_path = config.gt if config.gt is not None else (ws.gt_dir / "points.ply" if (ws.gt_dir / "points.ply").is_file() else None)
@@ -499,6 +541,11 @@ def run_compare(config: CompareConfig) -> int:
     if results["claim"]:
         for c in results["claim"]["checks"]:
             print(f"  [{'x' if c['holds'] else ' '}] {c['text']}")
+    from mvgnerf.plan import format_actuals
+
+    actual = {**{k: v for k, v in timings.items() if k in ("mvs", "confidence")},
+              **{m["name"]: m["total_seconds"] for m in methods if "total_seconds" in m}}
+    print("\n" + format_actuals(estimates, actual))
     print(f"\ncompare finished in {total:.0f} s; report: {(out / 'report.html').resolve()}")
     return 0
 
@@ -515,10 +562,12 @@ class RunConfig:
     """Estimate the cameras with COLMAP, or import known ones (see `mvgnerf sfm --help`)."""
     method: NerfMethod = "mvg-nerf"
     """NeRF variant to train (see `mvgnerf train --help`)."""
+    max_image_size: int = MAX_IMAGE_SIZE
+    """Longest side of the MVS maps in pixels (0: the photos' size; see `mvgnerf mvs --help`): larger photos are reduced for MVS only, the NeRF trains on the full photos."""
     field: Literal["fast", "vanilla"] = "fast"
     """Radiance field (see `mvgnerf train --help`)."""
-    train_minutes: float = 10.0
-    """Training budget in minutes of wall time (0: no time limit, --steps only)."""
+    train_minutes: float = 5.0
+    """Training budget in minutes of wall time (0: no time limit, --steps only); 5 keeps 11 photos within 10 minutes end to end on 2 cores."""
     steps: int = 1_000_000
     """Upper bound on the optimisation steps (the time budget usually ends training first)."""
     mesh_resolution: int = 256
@@ -532,17 +581,23 @@ class RunConfig:
 
 
 def run_all(config: RunConfig) -> int:
-    """The stages in order on the user's photos; the report of each stage is its own output."""
+    """The stages in order on the user's photos: SfM, then the plan (each later stage with
+    an estimate, :mod:`mvgnerf.plan`), the stages, and the report ``WS/report.html``."""
     from mvgnerf.confidence import ConfidenceConfig, run_confidence
     from mvgnerf.mesh import MeshConfig, run_mesh
     from mvgnerf.mvs import MvsConfig, run_mvs
     from mvgnerf.nerf import RenderConfig, TrainConfig, run_render, run_train
+    from mvgnerf.plan import format_actuals
     from mvgnerf.sfm import SfmConfig, run_sfm
 
     start = time.perf_counter()
     _check_training_budget(config.train_minutes, config.steps)
     ws = Workspace(config.output)
     geometric = config.method != "nerf"
+    mvs = MvsConfig(workspace=ws.root, max_image_size=config.max_image_size, fuse=False, previews=True,
+                    device=config.device, overwrite=config.overwrite)
+    train = TrainConfig(workspace=ws.root, method=config.method, field=config.field, run_name=config.method,
+                        steps=config.steps, max_minutes=config.train_minutes, overwrite=True, device=config.device)
 
     def done(stage: str) -> bool:
         return not config.overwrite and ws.exists() and ws.stage(stage) is not None
@@ -550,29 +605,153 @@ def run_all(config: RunConfig) -> int:
     steps = [
         ("sfm", lambda: run_sfm(SfmConfig(images=config.images, output=config.output, poses=config.poses,
                                           overwrite=config.overwrite))),
-        ("mvs", lambda: run_mvs(MvsConfig(workspace=ws.root, fuse=False, previews=True, device=config.device,
-                                          overwrite=config.overwrite))) if geometric else None,
+        ("mvs", lambda: run_mvs(mvs)) if geometric else None,
         ("confidence", lambda: run_confidence(ConfidenceConfig(workspace=ws.root, previews=True, device=config.device,
                                                                overwrite=config.overwrite))) if geometric else None,
-        ("train", lambda: run_train(TrainConfig(workspace=ws.root, method=config.method, field=config.field,
-                                                run_name=config.method, steps=config.steps, max_minutes=config.train_minutes,
-                                                overwrite=True, device=config.device))),
-        ("render", lambda: run_render(RenderConfig(workspace=ws.root, run=config.method, views="test",
-                                                   device=config.device))),
+        ("train", lambda: run_train(train)),
+        ("render", lambda: (run_render(RenderConfig(workspace=ws.root, run=config.method, views="test",
+                                                    device=config.device)),
+                            run_render(RenderConfig(workspace=ws.root, run=config.method, views="none",
+                                                    path_frames=ORBIT_FRAMES, downscale=ORBIT_DOWNSCALE,
+                                                    device=config.device)))),
         ("mesh", lambda: run_mesh(MeshConfig(workspace=ws.root, run=config.method, resolution=config.mesh_resolution,
                                              threshold=config.threshold, device=config.device))),
     ]
     steps = [s for s in steps if s is not None]
+    actual: dict[str, float] = {}
+    estimates = []
     for k, (stage, fn) in enumerate(steps, 1):
         if done(stage):
             print(f"\n[{k}/{len(steps)}] {stage}: already done in {ws.root} (--overwrite redoes it)")
-            continue
-        print(f"\n[{k}/{len(steps)}] {stage}", flush=True)
-        fn()
+        else:
+            print(f"\n[{k}/{len(steps)}] {stage}", flush=True)
+            t = time.perf_counter()
+            fn()
+            actual[stage] = time.perf_counter() - t
+        if stage == "sfm":
+            estimates = _plan(ws, [s for s, _ in steps[k:] if not done(s)], mvs, train, config.mesh_resolution)
+        if stage == "train" and not done("render"):
+            estimates = _replan_render(ws, config, estimates)
+    report = _run_report(ws, config, estimates, actual)
+    print("\n" + format_actuals(estimates, actual))
     mesh = (ws.stage("mesh") or {}).get("outputs", {}).get("mesh")
     print(f"\nrun finished in {time.perf_counter() - start:.0f} s; workspace {ws.root.resolve()}"
-          + (f", mesh {ws.root / mesh}" if mesh else ""))
+          + (f", mesh {ws.root / mesh}" if mesh else "") + f"\n  report: {report.resolve()}")
     return 0
+
+
+ORBIT_FRAMES = 8  # renders along an orbit for the run's report, at 1/ORBIT_DOWNSCALE size
+ORBIT_DOWNSCALE = 2
+
+
+def _plan(ws: Workspace, todo: list[str], mvs, train, mesh_resolution: int) -> list:
+    """Estimate the stages in ``todo`` on this machine and print the plan."""
+    from mvgnerf.plan import estimate_mvs, estimate_nerf, format_plan
+
+    if not todo:
+        return []
+    t = time.perf_counter()
+    estimates = []
+    if "mvs" in todo:
+        estimates += estimate_mvs(ws, mvs, "confidence" in todo)
+    views = len(ws.split().test) + ORBIT_FRAMES / ORBIT_DOWNSCALE**2
+    estimates += [e for e in estimate_nerf(ws, train, views, mesh_resolution) if e.stage in todo]
+    print(f"\n{format_plan(estimates)}\n  (calibrated in {time.perf_counter() - t:.0f} s)", flush=True)
+    return estimates
+
+
+def _replan_render(ws: Workspace, config: RunConfig, estimates: list) -> list:
+    """The render estimate again, from the trained field (see :mod:`mvgnerf.plan`)."""
+    from mvgnerf.data.device import resolve_device
+    from mvgnerf.nerf import load_model
+    from mvgnerf.plan import estimate_render
+
+    device = resolve_device(config.device)
+    model, _ = load_model(ws.root, device, config.method)
+    new = estimate_render(ws, model.eval(), len(ws.split().test) + ORBIT_FRAMES / ORBIT_DOWNSCALE**2, device,
+                          "trained field")
+    if new is None:
+        return estimates
+    print(f"render: about {new.seconds:.0f} s ({new.basis})", flush=True)
+    return [new if e.stage == "render" else e for e in estimates] + ([] if any(e.stage == "render" for e in estimates)
+                                                                      else [new])
+
+
+def _run_report(ws: Workspace, config: RunConfig, estimates: list, actual: dict[str, float]) -> Path:
+    """``WS/report.html``: cameras and points, priors, test renders against the photos with
+    PSNR / SSIM, an orbit, the mesh and the time of each stage."""
+    from mvgnerf.data.images import read_image, write_png
+    from mvgnerf.data.preview import depth_panel, normal_panel
+    from mvgnerf.data.arrays import read_array
+    from mvgnerf.eval.images import evaluate_images
+    from mvgnerf.report.figures import cameras_figure, grid, load_mesh_for_figure
+    from mvgnerf.report.html import write_run_report
+
+    out = ws.root / "report"
+    figs: list[tuple[str, Path, str]] = []
+    views, points = ws.model()
+    split = ws.split()
+    centers = np.array([v.center for v in views])
+    axes = np.array([v.R[2] for v in views])
+    write_png(out / "cameras.png", cameras_figure(centers, axes, points.xyz, points.rgb))
+    figs.append(("Cameras and sparse points", out / "cameras.png",
+                 f"{len(views)} cameras (red, with their optical axes) and {len(points.xyz):,} sparse points, seen from "
+                 "above the plane of the cameras (left) and from its side (right)."))
+    prior = _priors_figure(ws, list(split.train)[:2], out / "priors.png")
+    if prior is not None:
+        figs.append(prior)
+    run_dir = ws.root / "nerf" / config.method
+    folder = run_dir / "renders" / "test"
+    pairs = [(folder / f"{Path(n).stem}_rgb.png", ws.images_dir / n) for n in split.test
+             if (folder / f"{Path(n).stem}_rgb.png").is_file()]
+    scores = evaluate_images(pairs, device="cpu", use_lpips=False) if pairs else None
+    rows, labels = [], []
+    for (render, photo), m in zip(pairs[:3], (scores or {}).get("per_image", [])):
+        stem = render.name[: -len("_rgb.png")]
+        rows.append([read_image(photo), read_image(render), depth_panel(read_array(folder / f"{stem}_depth.bin")),
+                     normal_panel(read_array(folder / f"{stem}_normal.bin"))])
+        labels.append(f"{stem}: {m['psnr']:.1f} dB")
+    if rows:
+        write_png(out / "test_views.png", grid(rows, labels, ["photo", "render", "depth", "normal"]))
+        figs.append(("Held-out views", out / "test_views.png", "Photos the NeRF never saw, beside its renders "
+                     "from their cameras (PSNR on the left)."))
+    orbit = sorted((run_dir / "renders" / "path").glob("frame_*_rgb.png"))
+    if orbit:
+        half = (len(orbit) + 1) // 2
+        cells = [[read_image(p) for p in orbit[:half]], [read_image(p) for p in orbit[half:]]]
+        write_png(out / "orbit.png", grid(cells))
+        figs.append(("An orbit", out / "orbit.png", f"{len(orbit)} renders on a circle at the cameras' mean distance."))
+    mesh_rel = (ws.stage("mesh") or {}).get("outputs", {}).get("mesh")
+    mesh = load_mesh_for_figure(ws.root / mesh_rel) if mesh_rel else None
+    by = {e.stage: e.seconds for e in estimates}
+    fmt = (lambda x: "-" if x is None else f"{x:.0f} s")
+    train = ((ws.stage("train") or {}).get("runs") or {}).get(config.method, {})
+    mvs = ws.stage("mvs") or {}
+    facts = [("photos registered", len(views)), ("sparse points", f"{len(points.xyz):,}"),
+             ("train / test views", f"{len(split.train)} / {len(split.test)}")]
+    if mvs.get("image_size"):
+        facts.append(("MVS maps", ", ".join("x".join(map(str, s)) for s in mvs["image_size"]["map_sizes"])))
+    facts += [("NeRF", f"{config.method}, {config.field} field, {train.get('steps', '?')} steps"),
+              ("test PSNR / SSIM", f"{scores['psnr']:.2f} dB / {scores['ssim']:.3f}" if scores else "-"),
+              ("mesh", f"{len(mesh.faces):,} faces ({mesh_rel})" if mesh is not None else "none")]
+    summary = {
+        "title": ws.root.name, "subtitle": f"from {config.images}; {time.strftime('%Y-%m-%d %H:%M')}",
+        "facts": facts,
+        "views": [(Path(p[0]).name[: -len("_rgb.png")], f"{m['psnr']:.2f}", f"{m['ssim']:.3f}")
+                  for p, m in zip(pairs, (scores or {}).get("per_image", []))],
+        "timings": [(s, fmt(by.get(s)), fmt(actual.get(s)) if s in actual else "done before")
+                    for s in dict.fromkeys([*actual, *by])],
+        "notes": [] if actual.keys() >= by.keys() else ["Stages done before this run kept their results."],
+        "settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(config).items()},
+    }
+    view = None
+    if split.test:
+        cam = {v.name: v for v in views}.get(split.test[0])
+        norm = ws.normalization()
+        view = (cam.cam_from_world, (norm.box_min + norm.box_max) / 2) if cam is not None else None
+    path = ws.root / "report.html"
+    write_run_report(path, summary, figs, [(config.method, mesh)] if mesh is not None else [], view=view)
+    return path
 
 
 @dataclass

@@ -12,7 +12,7 @@ import pytest
 import trimesh
 
 from mvgnerf.data.images import write_png
-from mvgnerf.report.html import cluster_vertices, simplify, write_report
+from mvgnerf.report.html import cluster_vertices, simplify, write_report, write_run_report
 
 
 def _results():
@@ -89,3 +89,43 @@ def test_report_opens_in_headless_chromium_and_the_viewer_draws(tmp_path):
     assert drawn == pytest.approx(np.pi * radius**2, rel=0.05)
     assert "Drag to orbit" in dom
     assert "<td>MVG-NeRF</td>" in dom
+
+
+def _run_report(tmp_path):
+    png = tmp_path / "orbit.png"
+    write_png(png, np.linspace(0, 1, 24 * 32 * 3).reshape(24, 32, 3))
+    sphere = trimesh.creation.icosphere(subdivisions=3)
+    cam_from_world = np.hstack([np.eye(3), np.array([[0.0], [0.0], [4.0]])])
+    summary = {"title": "photos", "subtitle": "from photos/", "facts": [("photos registered", 11)],
+               "views": [("view_003", "24.51", "0.812")], "timings": [("mvs", "40 s", "38 s"), ("train", "600 s", "612 s")],
+               "notes": ["a note"], "settings": {"method": "mvg-nerf"}}
+    out = tmp_path / "report.html"
+    write_run_report(out, summary, [("An orbit", png, "caption")], [("mvg-nerf", sphere)], view=(cam_from_world, np.zeros(3)))
+    return out
+
+
+def test_run_report_holds_the_summary_scores_timings_figures_and_mesh(tmp_path):
+    page = _run_report(tmp_path).read_text()
+    assert not re.search(r"""(src|href)\s*=\s*["']?(https?:)?//""", page), "the page must not fetch anything"
+    assert "<title>mvgnerf run: photos</title>" in page and "<h3>An orbit</h3>" in page
+    assert "<td>view_003</td><td>24.51</td><td>0.812</td>" in page
+    assert "<td>train</td><td>600 s</td><td>612 s</td>" in page and "a note" in page
+    payload = json.loads(re.search(r'<script type="application/json" id="mesh-data">(.*?)</script>', page, re.S).group(1))
+    assert payload[0]["name"] == "mvg-nerf"
+
+
+def test_run_report_opens_in_headless_chromium_and_the_viewer_draws(tmp_path):
+    exe = _chromium()
+    if exe is None:
+        pytest.skip("no Chromium found (CI installs it: scripts/install_chromium.sh)")
+    out = _run_report(tmp_path)
+    cmd = [exe, "--headless", "--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
+           "--disable-background-networking", "--disable-component-update", "--disable-sync", "--no-first-run",
+           f"--user-data-dir={tmp_path / 'profile'}", "--virtual-time-budget=10000", "--dump-dom", out.as_uri()]
+    dom = subprocess.run(cmd, capture_output=True, text=True, timeout=120).stdout
+    body = re.search(r"<body[^>]*>", dom).group(0)
+    assert 'data-viewer="ready"' in body, body
+    drawn = int(re.search(r'data-drawn-pixels="(\d+)"', body).group(1))
+    radius = np.tan(np.arcsin(0.25)) / np.tan(0.4) * 270  # as in the comparison's page: the same viewer
+    assert drawn == pytest.approx(np.pi * radius**2, rel=0.05)
+    assert "<td>view_003</td>" in dom

@@ -136,3 +136,49 @@ def load_mesh_for_figure(path: Path) -> trimesh.Trimesh | None:
         return None
     mesh = trimesh.load(path, force="mesh", process=False)
     return mesh if isinstance(mesh, trimesh.Trimesh) and len(mesh.faces) else None
+
+
+def cameras_figure(
+    centers: np.ndarray,  # [C, 3] camera centres, world
+    axes: np.ndarray,  # [C, 3] unit viewing directions, world
+    xyz: np.ndarray,  # [P, 3] sparse points, world
+    rgb: np.ndarray | None = None,  # [P, 3] uint8
+    size: int = 420,
+    max_points: int = 20000,
+) -> np.ndarray:
+    """The cameras and sparse points in two orthographic panels, ``[size, 2 size + 4, 3]``
+    in ``[0, 1]``: from "above" (the plane of the two main directions of the camera
+    centres, where a ring or turntable capture lies) and from the side. Cameras are red
+    dots with a line along their optical axis."""
+    centers, axes, xyz = (np.asarray(a, np.float64).reshape(-1, 3) for a in (centers, axes, xyz))
+    mean = centers.mean(0)
+    _, _, vt = np.linalg.svd(centers - mean) if len(centers) >= 3 else (None, None, np.eye(3))
+    if len(xyz) > max_points:
+        keep = np.random.default_rng(0).choice(len(xyz), max_points, replace=False)
+        xyz, rgb = xyz[keep], None if rgb is None else np.asarray(rgb)[keep]
+    colours = np.full((len(xyz), 3), 90, np.uint8) if rgb is None else np.asarray(rgb, np.uint8)
+    everything = np.concatenate([centers, xyz]) if len(xyz) else centers
+    reach = float(np.linalg.norm(centers - mean, axis=1).max()) if len(centers) > 1 else 1.0
+    panels = []
+    for a, b in ((0, 1), (0, 2)):
+        basis = vt[[a, b]]  # [2, 3]
+        p2 = (everything - mean) @ basis.T
+        lo, hi = p2.min(0), p2.max(0)
+        scale = 0.9 * size / max(float((hi - lo).max()), 1e-9)
+        mid = (lo + hi) / 2
+
+        def px(p, basis=basis, scale=scale, mid=mid):
+            q = ((np.asarray(p) - mean) @ basis.T - mid) * scale
+            return np.stack([size / 2 + q[..., 0], size / 2 - q[..., 1]], -1)
+
+        im = Image.new("RGB", (size, size), (255, 255, 255))
+        draw = ImageDraw.Draw(im)
+        for (u, v), c in zip(px(xyz), colours):
+            draw.point((float(u), float(v)), fill=tuple(int(x) for x in c))
+        tips = px(centers + axes * 0.25 * reach)
+        for (u, v), (tu, tv) in zip(px(centers), tips):
+            draw.line((float(u), float(v), float(tu), float(tv)), fill=(200, 40, 40), width=1)
+            draw.ellipse((u - 2.5, v - 2.5, u + 2.5, v + 2.5), fill=(200, 40, 40))
+        panels.append(np.asarray(im, np.float32) / 255.0)
+    gap = np.ones((size, 4, 3), np.float32)
+    return np.concatenate([panels[0], gap, panels[1]], axis=1)

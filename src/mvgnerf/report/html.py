@@ -229,6 +229,54 @@ def _claim_html(claim: dict | None) -> str:
     return "<ul>" + "".join(items) + "</ul>"
 
 
+def _figures_html(figures: list[tuple[str, Path, str]]) -> str:
+    return "".join(
+        f"<figure><h3>{html.escape(title)}</h3><img alt='{html.escape(title)}' src='{png_data_uri(png)}'>"
+        f"<figcaption>{html.escape(caption)}</figcaption></figure>"
+        for title, png, caption in figures if Path(png).is_file()
+    )
+
+
+def html_table(head: list[str], rows: list[list[str]], table_id: str = "") -> str:
+    trs = "".join("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in row) + "</tr>" for row in rows)
+    ident = f" id='{table_id}'" if table_id else ""
+    return (f"<table{ident}><thead><tr>" + "".join(f"<th>{html.escape(h)}</th>" for h in head)
+            + f"</tr></thead><tbody>{trs}</tbody></table>")
+
+
+def write_page(
+    path: Path,
+    title: str,
+    subtitle: str,
+    body: str,
+    meshes: list[tuple[str, trimesh.Trimesh]],
+    settings: dict,
+    max_faces: int = 30000,
+    view: tuple[np.ndarray, np.ndarray] | None = None,
+) -> None:
+    """One self-contained page: ``body`` (HTML), then the mesh viewer and the settings;
+    written atomically. ``view`` is ``(cam_from_world [3, 4], target [3])``, the viewer's first camera."""
+    payload = json.dumps([mesh_payload(name, m, max_faces) for name, m in meshes]).replace("</", "<\\/")
+    page = f"""<!DOCTYPE html>
+<html lang="en"><head><meta charset="utf-8"><title>{html.escape(title)}</title>
+<meta name="viewport" content="width=device-width, initial-scale=1"><style>{_CSS}</style></head>
+<body data-viewer="loading" data-drawn-pixels="0">
+<h1>{html.escape(title)}</h1>
+<p class="note">{html.escape(subtitle)}</p>
+{body}
+<h2>Meshes in 3-D</h2>
+<div id="viewer-box"><canvas id="viewer" width="720" height="540"></canvas>
+<div><label>mesh <select id="viewer-mesh"></select></label><p id="viewer-status" class="note">Loading the viewer...</p></div></div>
+<script type="application/json" id="mesh-data">{payload}</script>
+<script type="application/json" id="viewer-start">{json.dumps(viewer_start(view))}</script>
+<h2>Settings</h2>
+<pre>{html.escape(json.dumps(settings, indent=1))}</pre>
+<script>{_VIEWER_JS}</script>
+</body></html>
+"""
+    atomic_write_text(path, page)
+
+
 def write_report(
     path: Path,
     results: dict,
@@ -237,28 +285,11 @@ def write_report(
     max_faces: int = 30000,
     view: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> None:
-    """Write the report to ``path`` atomically. ``figures`` are ``(title, png, caption)``;
-    ``view`` is ``(cam_from_world [3, 4], target [3])``, the viewer's first camera."""
-    head = tables.header()
-    trs = "".join("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in row) + "</tr>" for row in tables.rows(results))
-    table = ("<table id='results'><thead><tr>" + "".join(f"<th>{html.escape(h)}</th>" for h in head)
-             + f"</tr></thead><tbody>{trs}</tbody></table>")
+    """The comparison's page (``mvgnerf compare``): Table 1, the claim, ``figures``
+    ``(title, png, caption)`` and ``meshes``; see :func:`write_page`."""
     notes = "".join(f"<li>{html.escape(n)}</li>" for n in results.get("notes", []))
-    figs = "".join(
-        f"<figure><h3>{html.escape(title)}</h3><img alt='{html.escape(title)}' src='{png_data_uri(png)}'>"
-        f"<figcaption>{html.escape(caption)}</figcaption></figure>"
-        for title, png, caption in figures if Path(png).is_file()
-    )
-    payload = json.dumps([mesh_payload(name, m, max_faces) for name, m in meshes]).replace("</", "<\\/")
-    settings = html.escape(json.dumps(results.get("settings", {}), indent=1))
-    page = f"""<!DOCTYPE html>
-<html lang="en"><head><meta charset="utf-8"><title>mvgnerf comparison: {html.escape(results.get('title', ''))}</title>
-<meta name="viewport" content="width=device-width, initial-scale=1"><style>{_CSS}</style></head>
-<body data-viewer="loading" data-drawn-pixels="0">
-<h1>mvgnerf comparison: {html.escape(results.get('title', ''))}</h1>
-<p class="note">{html.escape(results.get('subtitle', ''))}</p>
-<h2>Table 1</h2>
-{table}
+    body = f"""<h2>Table 1</h2>
+{html_table(tables.header(), tables.rows(results), "results")}
 <p class="caption" id="protocol">{html.escape(results.get('protocol', ''))}</p>
 <p class="note">* best of the column. CD: the paper's Chamfer distance, its equation: the sum of the two mean squared
 nearest-neighbour distances, ground-truth points against mesh vertices (world units squared; results.json keeps their
@@ -268,15 +299,35 @@ held-out test views; depth MAE (world units) and normal error on their ground-tr
 {_claim_html(results.get('claim'))}
 <ul class="note">{notes}</ul>
 <h2>Figures</h2>
-{figs}
-<h2>Meshes in 3-D</h2>
-<div id="viewer-box"><canvas id="viewer" width="720" height="540"></canvas>
-<div><label>mesh <select id="viewer-mesh"></select></label><p id="viewer-status" class="note">Loading the viewer...</p></div></div>
-<script type="application/json" id="mesh-data">{payload}</script>
-<script type="application/json" id="viewer-start">{json.dumps(viewer_start(view))}</script>
-<h2>Settings</h2>
-<pre>{settings}</pre>
-<script>{_VIEWER_JS}</script>
-</body></html>
-"""
-    atomic_write_text(path, page)
+{_figures_html(figures)}"""
+    write_page(path, f"mvgnerf comparison: {results.get('title', '')}", results.get("subtitle", ""), body, meshes,
+               results.get("settings", {}), max_faces, view)
+
+
+def write_run_report(
+    path: Path,
+    summary: dict,
+    figures: list[tuple[str, Path, str]],
+    meshes: list[tuple[str, trimesh.Trimesh]],
+    view: tuple[np.ndarray, np.ndarray] | None = None,
+) -> None:
+    """The page of ``mvgnerf run``: what was made from the photos, the held-out views'
+    scores, the time of each stage, ``figures`` and the mesh. ``summary`` holds
+    ``title``, ``subtitle``, ``facts`` [(name, value)], ``views`` [(view, PSNR, SSIM)],
+    ``timings`` [(stage, estimated, actual)], ``notes`` and ``settings``."""
+    facts = html_table(["", ""], [list(map(str, f)) for f in summary.get("facts", [])], "facts")
+    views = html_table(["test view", "PSNR (dB)", "SSIM"], [list(map(str, v)) for v in summary.get("views", [])], "views")
+    timing = html_table(["stage", "estimated", "actual"], [list(map(str, t)) for t in summary.get("timings", [])],
+                        "timings")
+    notes = "".join(f"<li>{html.escape(n)}</li>" for n in summary.get("notes", []))
+    body = f"""<h2>Summary</h2>
+{facts}
+<ul class="note">{notes}</ul>
+<h2>Held-out views</h2>
+{views}
+<h2>Time per stage</h2>
+{timing}
+<h2>Figures</h2>
+{_figures_html(figures)}"""
+    write_page(path, f"mvgnerf run: {summary.get('title', '')}", summary.get("subtitle", ""), body, meshes,
+               summary.get("settings", {}), view=view)
