@@ -71,15 +71,20 @@ def _chromium() -> str | None:
     return None
 
 
+def _dump_dom(exe: str, tmp_path, page) -> str:
+    """The page's DOM after headless Chromium ran its scripts (software WebGL)."""
+    cmd = [exe, "--headless", "--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
+           "--disable-background-networking", "--disable-component-update", "--disable-sync", "--no-first-run",
+           f"--user-data-dir={tmp_path / 'profile'}", "--virtual-time-budget=10000", "--dump-dom", page.as_uri()]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=120).stdout
+
+
 def test_report_opens_in_headless_chromium_and_the_viewer_draws(tmp_path):
     exe = _chromium()
     if exe is None:
         pytest.skip("no Chromium found (CI installs it: scripts/install_chromium.sh)")
     out, _ = _report(tmp_path)
-    cmd = [exe, "--headless", "--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
-           "--disable-background-networking", "--disable-component-update", "--disable-sync", "--no-first-run",
-           f"--user-data-dir={tmp_path / 'profile'}", "--virtual-time-budget=10000", "--dump-dom", out.as_uri()]
-    dom = subprocess.run(cmd, capture_output=True, text=True, timeout=120).stdout
+    dom = _dump_dom(exe, tmp_path, out)
     body = re.search(r"<body[^>]*>", dom).group(0)
     assert 'data-viewer="ready"' in body, body
     drawn = int(re.search(r'data-drawn-pixels="(\d+)"', body).group(1))
@@ -118,11 +123,7 @@ def test_run_report_opens_in_headless_chromium_and_the_viewer_draws(tmp_path):
     exe = _chromium()
     if exe is None:
         pytest.skip("no Chromium found (CI installs it: scripts/install_chromium.sh)")
-    out = _run_report(tmp_path)
-    cmd = [exe, "--headless", "--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
-           "--disable-background-networking", "--disable-component-update", "--disable-sync", "--no-first-run",
-           f"--user-data-dir={tmp_path / 'profile'}", "--virtual-time-budget=10000", "--dump-dom", out.as_uri()]
-    dom = subprocess.run(cmd, capture_output=True, text=True, timeout=120).stdout
+    dom = _dump_dom(exe, tmp_path, _run_report(tmp_path))
     body = re.search(r"<body[^>]*>", dom).group(0)
     assert 'data-viewer="ready"' in body, body
     drawn = int(re.search(r'data-drawn-pixels="(\d+)"', body).group(1))
