@@ -43,18 +43,9 @@ def test_every_subcommand_has_help(name, capsys):
         assert code == 0 and f"mvgnerf {name} {sub}" in out.out and cmd.summary.split()[0] in out.out
 
 
-def test_unbuilt_command_says_so_and_fails(capsys):
-    from mvgnerf.cli import EXIT_NOT_BUILT, Command, run_command
-
-    registry = {"later": Command("Something planned.", None, "It will do a thing.")}
-    assert run_command("later", ["ws"], commands=registry) == EXIT_NOT_BUILT
-    assert "not built yet" in capsys.readouterr().err
-    assert run_command("later", ["--help"], commands=registry) == 0
-    assert "It will do a thing." in capsys.readouterr().out
-
-
-def test_every_registered_command_is_built():
+def test_every_registered_command_runs_something():
     assert all(c.target is not None or c.subcommands for c in COMMANDS.values())
+    assert all(c.target is not None for c in COMMANDS.values() if c.subcommands for c in c.subcommands.values())
 
 
 def test_user_errors_print_message_and_hint_without_traceback(tmp_path):

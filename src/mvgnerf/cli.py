@@ -18,18 +18,16 @@ from pathlib import Path
 
 from mvgnerf import presets
 from mvgnerf.data.lock import workspace_lock
-from mvgnerf.errors import MvgnerfError, NotBuiltError
+from mvgnerf.errors import MvgnerfError
 
 EXIT_USER_ERROR = 2
-EXIT_NOT_BUILT = 3
 EXIT_INTERRUPTED = 130
 
 
 @dataclass(frozen=True)
 class Command:
     summary: str
-    target: str | None  # "module:ConfigClass:function"; None = not built yet
-    planned: str = ""  # for commands not built yet: what they will do
+    target: str | None  # "module:ConfigClass:function"; None for a group of subcommands
     subcommands: dict[str, "Command"] | None = None  # e.g. `eval poses`
     writes: bool = True  # locks its workspace (or output) while it runs
 
@@ -100,12 +98,6 @@ COMMANDS: dict[str, Command] = {
 }
 
 
-def _built(cmd: Command) -> bool:
-    if cmd.subcommands:
-        return any(_built(c) for c in cmd.subcommands.values())
-    return cmd.target is not None
-
-
 def _usage(commands: dict[str, Command] = COMMANDS, prog: str = "mvgnerf") -> str:
     width = max(len(n) for n in commands)
     lines = [f"usage: {prog} COMMAND [OPTIONS]", ""]
@@ -117,22 +109,9 @@ def _usage(commands: dict[str, Command] = COMMANDS, prog: str = "mvgnerf") -> st
         ]
     lines.append("commands:")
     for name, cmd in commands.items():
-        tag = "" if _built(cmd) else "  [not built yet]"
-        lines.append(f"  {name:<{width}}  {cmd.summary}{tag}")
+        lines.append(f"  {name:<{width}}  {cmd.summary}")
     lines += ["", f"Run `{prog} COMMAND --help` for a command's options."]
     return "\n".join(lines)
-
-
-def _not_built(full_name: str, cmd: Command, argv: list[str]) -> int:
-    text = (
-        f"usage: {full_name} ...\n\n{cmd.summary}\n\n{cmd.planned}\n\n"
-        f"This stage is not built in mvgnerf yet; it does nothing and exits with status {EXIT_NOT_BUILT}."
-    )
-    if any(a in ("-h", "--help") for a in argv):
-        print(text)
-        return 0
-    print(f"error: `{full_name}` is not built yet in this version of mvgnerf.", file=sys.stderr)
-    return EXIT_NOT_BUILT
 
 
 def run_command(name: str, argv: list[str], commands: dict[str, Command] = COMMANDS, prog: str = "mvgnerf") -> int:
@@ -149,8 +128,6 @@ def run_command(name: str, argv: list[str], commands: dict[str, Command] = COMMA
             print(f"error: unknown command '{sub_prog} {argv[0]}'\n\n{_usage(cmd.subcommands, sub_prog)}", file=sys.stderr)
             return EXIT_USER_ERROR
         return run_command(argv[0], argv[1:], cmd.subcommands, sub_prog)
-    if cmd.target is None:
-        return _not_built(f"{prog} {name}", cmd, argv)
     module_name, config_name, func_name = cmd.target.split(":")
     module = importlib.import_module(module_name)
     config_cls = getattr(module, config_name)
@@ -193,9 +170,6 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_USER_ERROR
     try:
         return run_command(name, rest)
-    except NotBuiltError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return EXIT_NOT_BUILT
     except MvgnerfError as exc:
         print(f"error: {exc}", file=sys.stderr)
         if exc.hint:

@@ -13,6 +13,3 @@ class MvgnerfError(Exception):
         super().__init__(message)
         self.hint = hint
 
-
-class NotBuiltError(MvgnerfError):
-    """A stage or option that this version of mvgnerf does not provide yet."""

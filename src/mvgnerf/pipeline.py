@@ -47,7 +47,7 @@ import numpy as np
 import tyro
 
 from mvgnerf.data.atomic import atomic_write_text
-from mvgnerf.data.workspace import Workspace
+from mvgnerf.data.workspace import Workspace, render_path
 from mvgnerf.errors import MvgnerfError
 from mvgnerf.mvs.config import MAX_IMAGE_SIZE
 from mvgnerf.presets import from_preset
@@ -204,11 +204,20 @@ def _ensure_priors(ws: Workspace, config: CompareConfig, timings: dict) -> None:
         t = time.perf_counter()
         run_mvs(MvsConfig(workspace=ws.root, backend=mvs_backend_for(config), device=config.device))
         timings["mvs"] = time.perf_counter() - t
-    if ws.stage("confidence") is None and any(m.startswith(("nerf-depth", "mvg-nerf")) for m in config.methods):
-        print("\n[compare] confidence: forward-backward reprojection confidence", flush=True)
+    from mvgnerf.mvs import fuse
+    from mvgnerf.nerf import METHODS
+
+    modes = {METHODS[m].confidence_mode for m in config.methods} - {None}
+    for mode in sorted(modes, key=("reprojection", "binary").index):
+        if ws.stage("confidence" if mode == "reprojection" else f"confidence-{mode}") is not None:
+            continue
+        print(f"\n[compare] confidence: {'forward-backward reprojection' if mode == 'reprojection' else mode} "
+              "confidence", flush=True)
         t = time.perf_counter()
-        run_confidence(ConfidenceConfig(workspace=ws.root, device=config.device))
-        timings["confidence"] = time.perf_counter() - t
+        if mode == "binary" and not (ws.stereo_dir / "fused.ply").is_file():
+            fuse(ws)  # the binary ablation marks the pixels that agree with the fused cloud
+        run_confidence(ConfidenceConfig(workspace=ws.root, mode=mode, device=config.device))
+        timings["confidence" if mode == "reprojection" else f"confidence-{mode}"] = time.perf_counter() - t
 
 
 def _image_and_map_metrics(ws: Workspace, run_dir: Path, config: CompareConfig) -> dict:
@@ -217,22 +226,24 @@ def _image_and_map_metrics(ws: Workspace, run_dir: Path, config: CompareConfig) 
     from mvgnerf.eval.maps import map_errors, pool_map_errors
 
     test = list(ws.split().test)
-    folder = run_dir / "renders" / "test"
-    pairs = [(folder / f"{Path(n).stem}_rgb.png", ws.images_dir / n) for n in test]
+    def render(stem: str, what: str) -> Path:
+        return render_path(run_dir, "test", stem, what)
+
+    pairs = [(render(Path(n).stem, "rgb.png"), ws.images_dir / n) for n in test]
     images = evaluate_images(pairs, device="cpu", use_lpips=config.lpips)
     out = {"psnr": images["psnr"], "ssim": images["ssim"],
            "lpips": images["lpips"]["mean"] if images["lpips"]["available"] else None,
            "lpips_status": images["lpips"], "per_view": images["per_image"]}
     per_view = []
     for n in test:
-        gt_depth = ws.gt_dir / "depth_maps" / f"{n}.bin"
+        gt_depth = ws.gt_depth_map_path(n)
         if not gt_depth.is_file():
             return out
-        gt_normal = ws.gt_dir / "normal_maps" / f"{n}.bin"
+        gt_normal = ws.gt_normal_map_path(n)
         stem = Path(n).stem
         per_view.append(map_errors(
-            read_array(folder / f"{stem}_depth.bin"), read_array(gt_depth),
-            read_array(folder / f"{stem}_normal.bin"), read_array(gt_normal) if gt_normal.is_file() else None,
+            read_array(render(stem, "depth.bin")), read_array(gt_depth),
+            read_array(render(stem, "normal.bin")), read_array(gt_normal) if gt_normal.is_file() else None,
         ))
     out.update(pool_map_errors(per_view))
     return out
@@ -255,7 +266,7 @@ def _run_nerf(ws: Workspace, method: str, config: CompareConfig, out: Path, gt, 
     t = time.perf_counter()
     run_train(train_config(ws.root, method, config))
     seconds["train"] = time.perf_counter() - t
-    run_dir = ws.root / "nerf" / method
+    run_dir = ws.run_dir(method)
     t = time.perf_counter()
     run_render(RenderConfig(workspace=ws.root, run=method, views="test", device=config.device))
     seconds["render"] = time.perf_counter() - t
@@ -350,8 +361,7 @@ def _figures(ws: Workspace, config: CompareConfig, out: Path, methods: list[dict
 
     for name in list(split.test)[: config.figure_views]:
         stem = Path(name).stem
-        gt_d = ws.gt_dir / "depth_maps" / f"{name}.bin"
-        gt_n = ws.gt_dir / "normal_maps" / f"{name}.bin"
+        gt_d, gt_n = ws.gt_depth_map_path(name), ws.gt_normal_map_path(name)
         ref_depth = read_array(gt_d) if gt_d.is_file() else None
         lo, hi = depth_range(ref_depth) if ref_depth is not None else (None, None)
         cells, labels = [], []
@@ -360,12 +370,12 @@ def _figures(ws: Workspace, config: CompareConfig, out: Path, methods: list[dict
                       normal_panel(read_array(gt_n)) if gt_n.is_file() else None])
         labels.append("ground truth")
         for m in nerfs:
-            folder = ws.root / m["run"] / "renders" / "test"
-            d = read_array(folder / f"{stem}_depth.bin")
+            run_dir = ws.root / m["run"]
+            d = read_array(render_path(run_dir, "test", stem, "depth.bin"))
             if lo is None:
                 lo, hi = depth_range(d)
-            cells.append([read_image(folder / f"{stem}_rgb.png"), depth_panel(d, lo, hi),
-                          normal_panel(read_array(folder / f"{stem}_normal.bin"))])
+            cells.append([read_image(render_path(run_dir, "test", stem, "rgb.png")), depth_panel(d, lo, hi),
+                          normal_panel(read_array(render_path(run_dir, "test", stem, "normal.bin")))])
             labels.append(m["name"])
         path = fig_dir / f"renders_{stem}.png"
         write_png(path, grid(cells, labels, ["rgb", "depth", "normal"]))
@@ -424,12 +434,11 @@ def _priors_figure(ws: Workspace, names: list[str], path: Path) -> tuple[str, Pa
 
     rows, labels = [], []
     for name in names:
-        d_path = next((p for p in (ws.stereo_dir / "depth_maps" / f"{name}.{k}.bin" for k in ("geometric", "photometric"))
-                       if p.is_file()), None)
-        if d_path is None:
+        kind = next((k for k in ("geometric", "photometric") if ws.depth_map_path(name, k).is_file()), None)
+        if kind is None:
             continue
-        n_path = ws.stereo_dir / "normal_maps" / d_path.name
-        c_path = ws.stereo_dir / "confidence_maps" / f"{name}.bin"
+        d_path, n_path = ws.depth_map_path(name, kind), ws.normal_map_path(name, kind)
+        c_path = ws.confidence_map_path(name)
         depth = read_array(d_path)
         rows.append([resize_image(read_image(ws.images_dir / name), depth.shape[1], depth.shape[0]), depth_panel(depth),
                      normal_panel(read_array(n_path)) if n_path.is_file() else None,
@@ -700,22 +709,21 @@ def _run_report(ws: Workspace, config: RunConfig, estimates: list, actual: dict[
     prior = _priors_figure(ws, list(split.train)[:2], out / "priors.png")
     if prior is not None:
         figs.append(prior)
-    run_dir = ws.root / "nerf" / config.method
-    folder = run_dir / "renders" / "test"
-    pairs = [(folder / f"{Path(n).stem}_rgb.png", ws.images_dir / n) for n in split.test
-             if (folder / f"{Path(n).stem}_rgb.png").is_file()]
+    run_dir = ws.run_dir(config.method)
+    stems = {Path(n).stem: n for n in split.test if ws.render_path(config.method, "test", Path(n).stem, "rgb.png").is_file()}
+    pairs = [(ws.render_path(config.method, "test", s, "rgb.png"), ws.images_dir / n) for s, n in stems.items()]
     scores = evaluate_images(pairs, device="cpu", use_lpips=False) if pairs else None
     rows, labels = [], []
-    for (render, photo), m in zip(pairs[:3], (scores or {}).get("per_image", [])):
-        stem = render.name[: -len("_rgb.png")]
-        rows.append([read_image(photo), read_image(render), depth_panel(read_array(folder / f"{stem}_depth.bin")),
-                     normal_panel(read_array(folder / f"{stem}_normal.bin"))])
+    for stem, (render, photo), m in zip(stems, pairs[:3], (scores or {}).get("per_image", [])):
+        rows.append([read_image(photo), read_image(render),
+                     depth_panel(read_array(ws.render_path(config.method, "test", stem, "depth.bin"))),
+                     normal_panel(read_array(ws.render_path(config.method, "test", stem, "normal.bin")))])
         labels.append(f"{stem}: {m['psnr']:.1f} dB")
     if rows:
         write_png(out / "test_views.png", grid(rows, labels, ["photo", "render", "depth", "normal"]))
         figs.append(("Held-out views", out / "test_views.png", "Photos the NeRF never saw, beside its renders "
                      "from their cameras (PSNR on the left)."))
-    orbit = sorted((run_dir / "renders" / "path").glob("frame_*_rgb.png"))
+    orbit = sorted(render_path(run_dir, "path", "frame_*", "rgb.png").parent.glob("frame_*_rgb.png"))
     if orbit:
         half = (len(orbit) + 1) // 2
         cells = [[read_image(p) for p in orbit[:half]], [read_image(p) for p in orbit[half:]]]
@@ -737,8 +745,8 @@ def _run_report(ws: Workspace, config: RunConfig, estimates: list, actual: dict[
     summary = {
         "title": ws.root.name, "subtitle": f"from {config.images}; {time.strftime('%Y-%m-%d %H:%M')}",
         "facts": facts,
-        "views": [(Path(p[0]).name[: -len("_rgb.png")], f"{m['psnr']:.2f}", f"{m['ssim']:.3f}")
-                  for p, m in zip(pairs, (scores or {}).get("per_image", []))],
+        "views": [(stem, f"{m['psnr']:.2f}", f"{m['ssim']:.3f}")
+                  for stem, m in zip(stems, (scores or {}).get("per_image", []))],
         "timings": [(s, fmt(by.get(s)), fmt(actual.get(s)) if s in actual else "done before")
                     for s in dict.fromkeys([*actual, *by])],
         "notes": [] if actual.keys() >= by.keys() else ["Stages done before this run kept their results."],

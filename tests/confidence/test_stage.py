@@ -21,10 +21,10 @@ from mvgnerf.confidence import (
     pixel_errors,
     read_confidence,
     read_fused_points,
-    read_patch_match_config,
     run_confidence,
 )
 from mvgnerf.data.arrays import read_array, write_array
+from mvgnerf.data.stereo import read_patch_match_cfg
 from mvgnerf.data.camera import backproject_depth, compose_rigid, invert_rigid
 from mvgnerf.data.images import read_image
 from mvgnerf.data.ply import write_point_ply
@@ -183,7 +183,7 @@ def test_patch_match_cfg_chooses_the_sources(tmp_path):
     (ws.stereo_dir / "patch-match.cfg").write_text(
         f"{names[0]}\n{names[1]}, {names[5]}, missing.jpg\n{names[1]}\n__auto__, 20\n{names[2]}\n{names[3]} {names[4]}\n"
     )
-    assert read_patch_match_config(ws.stereo_dir / "patch-match.cfg") == {
+    assert read_patch_match_cfg(ws.stereo_dir / "patch-match.cfg") == {
         names[0]: [names[1], names[5], "missing.jpg"], names[1]: None, names[2]: [names[3], names[4]]
     }
     result = run(ws, k=4, min_valid=1)
@@ -275,8 +275,13 @@ def test_binary_mode_marks_pixels_that_agree_with_the_fused_cloud(gt_ws):
     write_array(mvs_depth_path(gt_ws, bad), read_array(mvs_depth_path(gt_ws, bad)) * 1.05)
     result = run(gt_ws, mode="binary")
     assert result["e_bar"] is None and result["stats"]["fused_points"] == len(props["x"])
+    # each mode has its folder and its manifest record: the binary maps never stand in for the reprojection ones
+    assert result["outputs"]["confidence_maps"] == "stereo/confidence_maps_binary"
+    assert gt_ws.stage("confidence-binary") is not None and gt_ws.stage("confidence") is None
+    with pytest.raises(MvgnerfError, match="no confidence map"):
+        read_confidence(gt_ws, train[0])
     for name in train:
-        c = read_confidence(gt_ws, name)
+        c = read_confidence(gt_ws, name, "binary")
         D = read_array(mvs_depth_path(gt_ws, name))
         assert set(np.unique(c)) <= {0.0, 1.0} and np.all(c[D <= 0] == 0)
         marked = c[D > 0].mean()
@@ -293,7 +298,7 @@ def test_binary_mode_leaves_unfused_objects_out(gt_ws):
     run(gt_ws, mode="binary", binary_radius=0, binary_depth_tol=0.005)
     on_box, off_box = [], []
     for name in gt_ws.split().train:
-        c = read_confidence(gt_ws, name)
+        c = read_confidence(gt_ws, name, "binary")
         ids = np.round(read_image(gt_ws.gt_dir / "object_ids" / f"{name[:-4]}.png")[..., 0] * 255)
         D = read_array(mvs_depth_path(gt_ws, name))
         on_box.append(c[(ids == box) & (D > 0)])

@@ -68,9 +68,8 @@ def fake_nerf(monkeypatch):
     return calls
 
 
-def test_without_a_nerf_loader_says_train_first(ws, monkeypatch):
-    monkeypatch.setitem(sys.modules, "mvgnerf.nerf", types.ModuleType("mvgnerf.nerf"))  # no load_field
-    with pytest.raises(MvgnerfError, match="no trained NeRF") as err:
+def test_without_a_trained_run_says_train_first(ws):
+    with pytest.raises(MvgnerfError, match="no finished NeRF run") as err:
         run_mesh(MeshConfig(ws.root, device="cpu"))
     assert "mvgnerf train" in err.value.hint
 

@@ -11,7 +11,6 @@ from mvgnerf.data.ply import read_point_ply
 from mvgnerf.data.workspace import Workspace
 from mvgnerf.errors import MvgnerfError
 from mvgnerf.mvs import MvsConfig, fuse, run_mvs
-from mvgnerf.mvs.inputs import depth_path, normal_path
 
 
 
@@ -33,8 +32,8 @@ def test_fusion_of_exact_maps_lies_on_the_mesh(tmp_path, mvs_scene):
     (ws.stereo_dir).mkdir()
     (ws.stereo_dir / "fusion.cfg").write_text("".join(f"{n}\n" for n in train))
     for name in train:
-        write_array(depth_path(ws, name, "geometric"), read_array(ws.gt_dir / "depth_maps" / f"{name}.bin"))
-        write_array(normal_path(ws, name, "geometric"), read_array(ws.gt_dir / "normal_maps" / f"{name}.bin"))
+        write_array(ws.depth_map_path(name, "geometric"), read_array(ws.gt_dir / "depth_maps" / f"{name}.bin"))
+        write_array(ws.normal_map_path(name, "geometric"), read_array(ws.gt_dir / "normal_maps" / f"{name}.bin"))
     path = fuse(ws)
     assert path == ws.stereo_dir / "fused.ply"
     # the visibility file sits beside the final cloud, and no temporary file is left behind
@@ -74,8 +73,8 @@ def test_fusion_of_exact_half_size_maps_lies_on_the_mesh(tmp_path, mvs_scene):
     ws.stereo_dir.mkdir()
     (ws.stereo_dir / "fusion.cfg").write_text("".join(f"{n}\n" for n in train))
     for name in train:
-        write_array(depth_path(ws, name, "geometric"), read_array(half.gt_dir / "depth_maps" / f"{name}.bin"))
-        write_array(normal_path(ws, name, "geometric"), read_array(half.gt_dir / "normal_maps" / f"{name}.bin"))
+        write_array(ws.depth_map_path(name, "geometric"), read_array(half.gt_dir / "depth_maps" / f"{name}.bin"))
+        write_array(ws.normal_map_path(name, "geometric"), read_array(half.gt_dir / "normal_maps" / f"{name}.bin"))
     dist = _distances(ws, fuse(ws))
     assert len(dist) > 250
     assert np.median(dist) < 0.002 and np.mean(dist < 0.01) > 0.95

@@ -10,9 +10,9 @@ from mvgnerf.data.colmap import SparsePoints, write_model
 from mvgnerf.data.workspace import Workspace
 from mvgnerf.errors import MvgnerfError
 from mvgnerf.mvs import MvsConfig, register_existing, run_mvs
-from mvgnerf.mvs.inputs import depth_path, normal_path, resolve_device
+from mvgnerf.mvs.inputs import resolve_device
 from mvgnerf.mvs.metrics import depth_metrics, load_ground_truth, summarize
-from mvgnerf.mvs.views import read_patch_match_cfg
+from mvgnerf.data.stereo import read_patch_match_cfg
 
 
 
@@ -28,11 +28,11 @@ def test_writes_colmap_layout_for_training_images_only(mvs_done):
     for name in split.train:
         cam = views[name].camera
         for kind in ("photometric", "geometric"):
-            assert read_array(depth_path(ws, name, kind)).shape == (cam.height, cam.width)
-            assert read_array(normal_path(ws, name, kind)).shape == (cam.height, cam.width, 3)
+            assert read_array(ws.depth_map_path(name, kind)).shape == (cam.height, cam.width)
+            assert read_array(ws.normal_map_path(name, kind)).shape == (cam.height, cam.width, 3)
         assert (ws.stereo_dir / "previews" / f"{name}.png").exists()
     for name in split.test:
-        assert not depth_path(ws, name, "photometric").exists()
+        assert not ws.depth_map_path(name, "photometric").exists()
     cfg = read_patch_match_cfg(ws.stereo_dir / "patch-match.cfg")
     assert sorted(cfg) == sorted(split.train)
     assert not set(split.test) & {s for srcs in cfg.values() for s in srcs}
@@ -55,8 +55,8 @@ def test_maps_are_accurate_against_ground_truth(mvs_done):
     ws = mvs_done
     per = []
     for name in ws.split().train:
-        depth = read_array(depth_path(ws, name, "geometric"))
-        normal = read_array(normal_path(ws, name, "geometric"))
+        depth = read_array(ws.depth_map_path(name, "geometric"))
+        normal = read_array(ws.normal_map_path(name, "geometric"))
         per.append(depth_metrics(depth, normal, *load_ground_truth(ws, name)))
         valid = depth > 0
         assert np.allclose(np.linalg.norm(normal[valid], axis=-1), 1.0, atol=1e-4)
@@ -71,7 +71,7 @@ def test_maps_are_accurate_against_ground_truth(mvs_done):
 def test_normals_face_the_camera(mvs_done):
     ws = mvs_done
     view = next(v for v in ws.views() if v.name in ws.split().train)
-    normal = read_array(normal_path(ws, view.name, "geometric"))
+    normal = read_array(ws.normal_map_path(view.name, "geometric"))
     H, W = normal.shape[:2]
     v, u = np.meshgrid(np.arange(H) + 0.5, np.arange(W) + 0.5, indexing="ij")
     rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(view.camera.K).T
@@ -84,18 +84,18 @@ def test_resume_skips_finished_images_and_overwrite_recomputes(mvs_done, tmp_pat
     shutil.copytree(mvs_done.root, ws.root)
     train = sorted(ws.split().train)
     redo = train[0]
-    depth_path(ws, redo, "photometric").unlink()  # as if interrupted before this image finished
-    old_geometric = depth_path(ws, redo, "geometric").stat().st_mtime_ns
-    before = {n: depth_path(ws, n, "geometric").stat().st_mtime_ns for n in train[1:]}
+    ws.depth_map_path(redo, "photometric").unlink()  # as if interrupted before this image finished
+    old_geometric = ws.depth_map_path(redo, "geometric").stat().st_mtime_ns
+    before = {n: ws.depth_map_path(n, "geometric").stat().st_mtime_ns for n in train[1:]}
     run_mvs(MvsConfig(workspace=ws.root, **quick))
-    assert depth_path(ws, redo, "photometric").exists()
-    assert depth_path(ws, redo, "geometric").stat().st_mtime_ns > old_geometric  # follows its new input
-    assert {n: depth_path(ws, n, "geometric").stat().st_mtime_ns for n in train[1:]} == before
+    assert ws.depth_map_path(redo, "photometric").exists()
+    assert ws.depth_map_path(redo, "geometric").stat().st_mtime_ns > old_geometric  # follows its new input
+    assert {n: ws.depth_map_path(n, "geometric").stat().st_mtime_ns for n in train[1:]} == before
     per = ws.stage("mvs")["per_image"]
     assert per[train[1]]["photometric"]["resumed"] and per[train[1]]["geometric"]["resumed"]
     assert "seconds" in per[redo]["photometric"] and "seconds" in per[redo]["geometric"]
     run_mvs(MvsConfig(workspace=ws.root, overwrite=True, geometric=False, **quick))
-    assert all(depth_path(ws, n, "photometric").stat().st_mtime_ns > before[train[1]] for n in train[1:])
+    assert all(ws.depth_map_path(n, "photometric").stat().st_mtime_ns > before[train[1]] for n in train[1:])
     assert ws.stage("mvs")["kind"] == "photometric"
 
 
@@ -189,18 +189,18 @@ def test_existing_backend_registers_colmap_maps(tmp_path, mvs_scene):
     ws = _copy(mvs_scene, tmp_path / "ws")
     train = sorted(ws.split().train)
     for name in train:
-        write_array(depth_path(ws, name, "geometric"), read_array(ws.gt_dir / "depth_maps" / f"{name}.bin"))
-        write_array(normal_path(ws, name, "geometric"), read_array(ws.gt_dir / "normal_maps" / f"{name}.bin"))
+        write_array(ws.depth_map_path(name, "geometric"), read_array(ws.gt_dir / "depth_maps" / f"{name}.bin"))
+        write_array(ws.normal_map_path(name, "geometric"), read_array(ws.gt_dir / "normal_maps" / f"{name}.bin"))
     assert run_mvs(MvsConfig(workspace=ws.root, backend="existing")) == 0
     entry = ws.stage("mvs")
     assert entry["backend"] == "existing" and entry["kind"] == "geometric"
     assert entry["per_image"][train[0]]["geometric"]["valid_fraction"] > 0.3
     # a map of the wrong size
-    write_array(depth_path(ws, train[1], "geometric"), np.ones((10, 10), np.float32))
+    write_array(ws.depth_map_path(train[1], "geometric"), np.ones((10, 10), np.float32))
     with pytest.raises(MvgnerfError, match="its image is"):
         register_existing(ws, train)
     # a missing map
-    depth_path(ws, train[1], "geometric").unlink()
+    ws.depth_map_path(train[1], "geometric").unlink()
     with pytest.raises(MvgnerfError, match="lacks depth or normal maps"):
         register_existing(ws, train)
 
@@ -211,7 +211,7 @@ def test_builtin_backend_on_the_device_is_accurate(tmp_path, mvs_scene, quick, d
     against the scene's exact depth and normals."""
     ws = _copy(mvs_scene, tmp_path / "ws")
     assert run_mvs(MvsConfig(workspace=ws.root, device=str(device), **quick)) == 0
-    per = [depth_metrics(read_array(depth_path(ws, n, "geometric")), read_array(normal_path(ws, n, "geometric")),
+    per = [depth_metrics(read_array(ws.depth_map_path(n, "geometric")), read_array(ws.normal_map_path(n, "geometric")),
                          *load_ground_truth(ws, n)) for n in ws.split().train]
     s = summarize(per)
     assert s["within_1pct"] > 0.8 and s["median_normal_deg"] < 10.0, s
@@ -227,9 +227,9 @@ def test_max_image_size_gives_smaller_maps_that_are_accurate(tmp_path, mvs_scene
     assert entry["image_size"] == {"max_image_size": 84, "map_sizes": [[84, 63]], "image_sizes": [[112, 84]]}
     per = []
     for name in ws.split().train:
-        depth = read_array(depth_path(ws, name, "geometric"))
-        assert depth.shape == (63, 84) and read_array(normal_path(ws, name, "photometric")).shape == (63, 84, 3)
-        per.append(depth_metrics(depth, read_array(normal_path(ws, name, "geometric")),
+        depth = read_array(ws.depth_map_path(name, "geometric"))
+        assert depth.shape == (63, 84) and read_array(ws.normal_map_path(name, "photometric")).shape == (63, 84, 3)
+        per.append(depth_metrics(depth, read_array(ws.normal_map_path(name, "geometric")),
                                  *load_ground_truth(ws, name, depth.shape)))
     s = summarize(per)
     assert s["within_1pct"] > 0.7 and s["median_normal_deg"] < 12.0, s

@@ -6,11 +6,11 @@ import pytest
 from mvgnerf.data.camera import Camera, View, look_at
 from mvgnerf.data.colmap import SparsePoints
 from mvgnerf.data.normalization import Normalization
+from mvgnerf.data.stereo import read_patch_match_cfg
 from mvgnerf.errors import MvgnerfError
 from mvgnerf.mvs.views import (
     angle_weight,
     depth_range,
-    read_patch_match_cfg,
     scale_weight,
     select_sources,
     write_stereo_configs,

@@ -12,7 +12,7 @@ import torch
 from mvgnerf.data.arrays import read_array, write_array
 from mvgnerf.data.workspace import Workspace
 from mvgnerf.errors import MvgnerfError
-from mvgnerf.nerf import RenderConfig, TrainConfig, load_field, load_priors, run_render, run_train
+from mvgnerf.nerf import METHODS, RenderConfig, TrainConfig, load_field, load_priors, run_render, run_train
 from mvgnerf.nerf import train as train_mod
 from mvgnerf.nerf.checkpoint import CHECKPOINT_NAME, read_checkpoint
 
@@ -67,6 +67,27 @@ def test_geometric_method_without_mvs_is_a_clear_error(scene_copy):
     assert "mvgnerf mvs" in err.value.hint
     shutil.rmtree(scene_copy / "nerf", ignore_errors=True)
     assert run_train(tiny(scene_copy, method="nerf", steps=2)) == 0  # colour only needs no MVS
+
+
+def test_each_method_reads_the_confidence_maps_of_its_own_mode(scene_copy):
+    """The binary ablation reads `mvgnerf confidence --mode binary`'s maps, never the continuous ones."""
+    from mvgnerf.nerf.train import require_priors
+
+    ws = Workspace(scene_copy)
+    assert METHODS["mvg-nerf-binary"].priors == ("depth", "normal", "confidence")
+    assert METHODS["mvg-nerf-noconf"].confidence_mode is None and METHODS["nerf"].priors == ()
+    require_priors(ws, tiny(scene_copy, method="mvg-nerf"))  # the reprojection maps are there
+    with pytest.raises(MvgnerfError, match="needs binary confidence maps") as err:
+        require_priors(ws, tiny(scene_copy, method="mvg-nerf-binary"))
+    assert "--mode binary" in err.value.hint
+    shutil.copytree(ws.confidence_dir("reprojection"), ws.confidence_dir("binary"))
+    name = ws.split().train[0]
+    binary = (read_array(ws.confidence_map_path(name)) <= 0.5).astype(np.float32)  # unlike the continuous map
+    write_array(ws.confidence_map_path(name, "binary"), binary)
+    require_priors(ws, tiny(scene_copy, method="mvg-nerf-binary"))
+    size = read_array(ws.depth_map_path(name, "geometric")).shape
+    assert np.array_equal(load_priors(ws, name, size, "binary").confidence, binary)
+    assert not np.array_equal(load_priors(ws, name, size).confidence, binary)
 
 
 def test_training_decreases_the_loss_and_records_the_stage(scene_copy):

@@ -7,7 +7,7 @@ for the math (pure torch functions), :mod:`mvgnerf.confidence.binary` for the bi
 """
 
 from mvgnerf.confidence.binary import fused_support_mask, read_fused_points
-from mvgnerf.confidence.inputs import read_patch_match_config, source_views
+from mvgnerf.confidence.inputs import source_views
 from mvgnerf.confidence.reprojection import (
     aggregate_k_smallest,
     confidence_from_error,
@@ -37,7 +37,6 @@ __all__ = [
     "pixel_errors",
     "read_confidence",
     "read_fused_points",
-    "read_patch_match_config",
     "run_confidence",
     "sample_depth",
     "source_views",

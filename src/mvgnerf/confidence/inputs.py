@@ -1,35 +1,27 @@
 """Finding the confidence stage's inputs in a workspace: MVS depth maps and source views.
 
-Depth maps follow COLMAP's dense layout, ``stereo/depth_maps/NAME.KIND.bin`` with
-``NAME`` the image name including its extension and ``KIND`` ``geometric`` or
-``photometric``. Source views come from ``stereo/patch-match.cfg``, pairs of lines (a
-reference image name, then its sources separated by commas as COLMAP writes them, or
-by spaces); ``__auto__, N`` and ``__all__`` (COLMAP's automatic choices) and references
-the file does not list fall back to every other training view with a depth map.
+Depth maps are the workspace's (:meth:`Workspace.depth_map_path`), ``KIND`` ``geometric``
+or ``photometric``. Source views come from ``stereo/patch-match.cfg``
+(:func:`mvgnerf.data.stereo.read_patch_match_cfg`); ``__auto__, N`` and ``__all__``
+(COLMAP's automatic choices) and references the file does not list fall back to every
+other training view with a depth map.
 """
 
 from __future__ import annotations
 
-import os
-from pathlib import Path
-
+from mvgnerf.data.workspace import Workspace
 from mvgnerf.errors import MvgnerfError
 
-DEPTH_KINDS = ("geometric", "photometric")
+DEPTH_KINDS = ("geometric", "photometric")  # the preferred first
 
 
-def depth_map_path(stereo_dir: str | os.PathLike, name: str, kind: str) -> Path:
-    """``stereo/depth_maps/NAME.KIND.bin``."""
-    return Path(stereo_dir) / "depth_maps" / f"{name}.{kind}.bin"
-
-
-def resolve_depth_kind(stereo_dir: str | os.PathLike, names: list[str], kind: str) -> str:
+def resolve_depth_kind(ws: Workspace, names: list[str], kind: str) -> str:
     """``geometric`` or ``photometric``; ``auto`` picks geometric when any of ``names`` has one.
 
     Raises :class:`MvgnerfError` when none of ``names`` has a depth map of that kind.
     """
-    stereo_dir = Path(stereo_dir)
-    have = {k: [n for n in names if depth_map_path(stereo_dir, n, k).exists()] for k in DEPTH_KINDS}
+    stereo_dir = ws.stereo_dir
+    have = {k: [n for n in names if ws.depth_map_path(n, k).exists()] for k in DEPTH_KINDS}
     hint = "run `mvgnerf mvs WS` first: it writes stereo/depth_maps/NAME.geometric.bin for the training images"
     if not any(have.values()):
         where = stereo_dir / "depth_maps"
@@ -47,30 +39,6 @@ def resolve_depth_kind(stereo_dir: str | os.PathLike, names: list[str], kind: st
             hint=f"pass --depth-kind {other} or --depth-kind auto",
         )
     return kind
-
-
-def read_patch_match_config(path: str | os.PathLike) -> dict[str, list[str] | None]:
-    """Parse COLMAP's ``patch-match.cfg``: reference name -> source names (``None`` = automatic).
-
-    Blank lines and lines starting with ``#`` are ignored.
-    """
-    path = Path(path)
-    lines = [ln.strip() for ln in path.read_text().splitlines()]
-    lines = [ln for ln in lines if ln and not ln.startswith("#")]
-    if len(lines) % 2:
-        raise MvgnerfError(
-            f"{path}: expected pairs of lines (reference image, source images), got {len(lines)} lines",
-            hint="fix or delete the file; without it every other training view is a source",
-        )
-    config: dict[str, list[str] | None] = {}
-    for ref, src in zip(lines[::2], lines[1::2]):
-        if src.startswith("__auto__") or src.startswith("__all__"):
-            config[ref] = None
-        elif "," in src:
-            config[ref] = [s.strip() for s in src.split(",") if s.strip()]
-        else:
-            config[ref] = src.split()
-    return config
 
 
 def source_views(

@@ -2,7 +2,7 @@
 
 Reads ``stereo/depth_maps/NAME.geometric.bin`` (or ``.photometric.bin``) of the training
 images (manifest split; test images are never read), the poses in ``sparse/`` and the
-source views in ``stereo/patch-match.cfg``; writes ``stereo/confidence_maps/NAME.bin``,
+source views in ``stereo/patch-match.cfg``; writes ``stereo/confidence_maps/NAME.bin`` (``--mode binary``: ``stereo/confidence_maps_binary/``),
 one float32 COLMAP array per training image with a depth map, same ``NAME`` (image name
 with its extension, e.g. ``view_000.png.bin``) and same size as its depth map.
 
@@ -70,7 +70,8 @@ from tqdm import tqdm
 from mvgnerf.data.device import resolve_device as _resolve_device
 from mvgnerf.data.executor import ClusterOptions, make_executor
 from mvgnerf.confidence.binary import fused_support_mask, read_fused_points
-from mvgnerf.confidence.inputs import depth_map_path, read_patch_match_config, resolve_depth_kind, source_views
+from mvgnerf.confidence.inputs import resolve_depth_kind, source_views
+from mvgnerf.data.stereo import read_patch_match_cfg
 from mvgnerf.confidence.reprojection import confidence_from_error, pixel_errors
 from mvgnerf.data.arrays import array_shape, read_array, write_array
 from mvgnerf.data.atomic import atomic_directory
@@ -80,8 +81,7 @@ from mvgnerf.data.preview import confidence_panel, write_preview
 from mvgnerf.data.workspace import Workspace, jsonable
 from mvgnerf.errors import MvgnerfError
 
-STAGE = "confidence"
-CONFIDENCE_DIR = "confidence_maps"
+STAGE = {"reprojection": "confidence", "binary": "confidence-binary"}  # the manifest's record of each mode
 PREVIEW_DIR = "previews"
 
 
@@ -90,7 +90,7 @@ class ConfidenceConfig:
     """Per-pixel confidence of the MVS depth maps (MVG-NeRF): c = exp(-(e/ē)^2)."""
 
     workspace: Annotated[tyro.conf.Positional[Path], tyro.conf.arg(metavar="WS")]
-    """Workspace with MVS depth maps in stereo/depth_maps/ (from `mvgnerf mvs`); maps go to stereo/confidence_maps/NAME.bin."""
+    """Workspace with MVS depth maps in stereo/depth_maps/ (from `mvgnerf mvs`); maps go to stereo/confidence_maps/NAME.bin (--mode binary: stereo/confidence_maps_binary/)."""
     mode: Literal["reprojection", "binary"] = "reprojection"
     """'reprojection': c = exp(-(e/ē)^2) from the forward-backward reprojection error e (the paper); 'binary': c = 1 where the pixel agrees with stereo/fused.ply, else 0 (the paper's ablation)."""
     k: int = 4
@@ -110,7 +110,7 @@ class ConfidenceConfig:
     previews: bool = False
     """Write stereo/previews/NAME.png per image: image | depth | normal | confidence (Fig. 5 of the paper)."""
     overwrite: bool = False
-    """Replace existing stereo/confidence_maps/ (only once the new maps are complete)."""
+    """Replace existing confidence maps of this --mode (only once the new maps are complete)."""
     device: str = "auto"
     """Torch device to compute on ('auto': cuda if available, else cpu)."""
     cluster: tyro.conf.OmitArgPrefixes[ClusterOptions] = field(default_factory=ClusterOptions)
@@ -120,19 +120,19 @@ class ConfidenceConfig:
 # ------------------------------------------------------------------ reading the output
 
 
-def confidence_path(ws: Workspace | str | Path, name: str) -> Path:
-    """``stereo/confidence_maps/NAME.bin`` of image ``NAME`` (with its extension)."""
+def confidence_path(ws: Workspace | str | Path, name: str, mode: str = "reprojection") -> Path:
+    """The confidence map of image ``NAME`` (with its extension) made in ``mode`` (:meth:`Workspace.confidence_map_path`)."""
     ws = ws if isinstance(ws, Workspace) else Workspace(ws)
-    return ws.stereo_dir / CONFIDENCE_DIR / f"{name}.bin"
+    return ws.confidence_map_path(name, mode)
 
 
-def read_confidence(ws: Workspace | str | Path, name: str) -> np.ndarray:
+def read_confidence(ws: Workspace | str | Path, name: str, mode: str = "reprojection") -> np.ndarray:
     """The confidence map of image ``name`` as float32 ``[H, W]`` in ``[0, 1]`` (0 = no depth).
 
     ``[H, W]`` is the size of the image's depth map: the image size unless PatchMatch
     ran at a reduced ``max_image_size``. Only training images with a depth map have one.
     """
-    path = confidence_path(ws, name)
+    path = confidence_path(ws, name, mode)
     if not path.exists():
         root = ws.root if isinstance(ws, Workspace) else Path(ws)
         raise MvgnerfError(
@@ -212,8 +212,8 @@ def _gather_inputs(config: ConfidenceConfig, ws: Workspace):
     train = [n for n in split.train if n in views]
     if not train:
         raise MvgnerfError(f"workspace {ws.root} has no registered training image", hint="run `mvgnerf sfm` first")
-    kind = resolve_depth_kind(ws.stereo_dir, train, config.depth_kind)
-    paths = {n: depth_map_path(ws.stereo_dir, n, kind) for n in train}
+    kind = resolve_depth_kind(ws, train, config.depth_kind)
+    paths = {n: ws.depth_map_path(n, kind) for n in train}
     refs = [n for n in train if paths[n].exists()]
     skipped = [n for n in train if n not in refs]
     return views, kind, {n: paths[n] for n in refs}, refs, skipped
@@ -390,7 +390,7 @@ def _check_preview_images(ws: Workspace, refs: list[str]) -> None:
         )
 
 
-def _write_previews(ws: Workspace, refs: list[str], paths: dict[str, Path], kind: str) -> Path:
+def _write_previews(ws: Workspace, refs: list[str], paths: dict[str, Path], kind: str, mode: str) -> Path:
     """image | depth | normal | confidence for every confidence map, one image at a time."""
     out = ws.stereo_dir / PREVIEW_DIR
     for name in tqdm(refs, desc="previews", unit="image"):
@@ -403,7 +403,7 @@ def _write_previews(ws: Workspace, refs: list[str], paths: dict[str, Path], kind
             normal = np.zeros((h, w, 3), dtype=np.float32)  # black panel: no normals to show
         rgb = read_image(ws.images_dir / name)
         rgb = resize_image(rgb, w, h)  # maps at a reduced max_image_size
-        write_preview(out / f"{name}.png", rgb, depth, normal, extra=[confidence_panel(read_confidence(ws, name))])
+        write_preview(out / f"{name}.png", rgb, depth, normal, extra=[confidence_panel(read_confidence(ws, name, mode))])
     return out
 
 
@@ -427,7 +427,7 @@ def compute_confidence(config: ConfidenceConfig) -> dict:
     ws.read_manifest()  # a clear error if this is not a workspace
     device = _resolve_device(config.device)
     views, kind, paths, refs, skipped = _gather_inputs(config, ws)
-    out_dir = ws.stereo_dir / CONFIDENCE_DIR
+    out_dir = ws.confidence_dir(config.mode)
     _check_output(config, out_dir)
     for name in skipped:
         print(f"warning: training image {name} has no {kind} depth map; it gets no confidence map", file=sys.stderr)
@@ -437,7 +437,7 @@ def compute_confidence(config: ConfidenceConfig) -> dict:
     with torch.no_grad(), atomic_directory(out_dir) as out_tmp:
         if config.mode == "reprojection":
             pm_file = ws.stereo_dir / "patch-match.cfg"
-            pm = read_patch_match_config(pm_file) if pm_file.exists() else None
+            pm = read_patch_match_cfg(pm_file) if pm_file.exists() else None
             sources = source_views(refs, set(refs), pm)
             executor = make_executor(config.cluster)
             try:
@@ -448,9 +448,9 @@ def compute_confidence(config: ConfidenceConfig) -> dict:
             result = _binary_maps(config, ws, views, paths, refs, out_tmp, device)
         else:
             raise MvgnerfError(f"--mode must be reprojection or binary, got {config.mode!r}")
-    outputs = {"confidence_maps": f"stereo/{CONFIDENCE_DIR}"}
+    outputs = {"confidence_maps": str(out_dir.relative_to(ws.root))}
     if config.previews:
-        _write_previews(ws, refs, paths, kind)
+        _write_previews(ws, refs, paths, kind, config.mode)
         outputs["previews"] = f"stereo/{PREVIEW_DIR}"
 
     config_dict = jsonable(asdict(config))
@@ -465,7 +465,7 @@ def compute_confidence(config: ConfidenceConfig) -> dict:
         "device": str(device),
     }
     ws.record_stage(
-        STAGE,
+        STAGE[config.mode],
         config_dict,
         outputs=outputs,
         seconds=time.perf_counter() - start,
@@ -478,7 +478,7 @@ def run_confidence(config: ConfidenceConfig) -> int:
     """The ``mvgnerf confidence`` command."""
     result = compute_confidence(config)
     stats = result["stats"]
-    out = Workspace(config.workspace).stereo_dir / CONFIDENCE_DIR
+    out = Workspace(config.workspace).confidence_dir(config.mode)
     line = f"wrote {stats['images']} confidence maps ({config.mode}, {result['depth_kind']} depth) to {out}: "
     line += f"mean c = {stats['mean_confidence']:.3f} over pixels with depth"
     if result["e_bar"] is not None:

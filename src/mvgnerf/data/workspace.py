@@ -6,7 +6,10 @@ pycolmap open it as an undistorted dense workspace)::
     WS/
       images/              undistorted PINHOLE images
       sparse/              COLMAP model (cameras, images, points3D; .bin)
-      stereo/              depth_maps/, normal_maps/, confidence_maps/, *.cfg
+      stereo/              depth_maps/NAME.KIND.bin, normal_maps/NAME.KIND.bin (KIND photometric
+                           or geometric), confidence_maps/NAME.bin (reprojection confidence),
+                           confidence_maps_binary/NAME.bin (the binary ablation's), *.cfg
+      nerf/RUN/            a trained run: checkpoint, renders/SUBSET/STEM_{rgb,depth,normal}.*
       gt/                  ground truth of synthetic scenes (depth_maps/, normal_maps/,
                            masks/, mesh.ply, points.ply)
       manifest.json        which stages ran, with which settings, what they wrote;
@@ -32,6 +35,8 @@ from mvgnerf.data.split import Split
 from mvgnerf.errors import MvgnerfError
 
 MANIFEST_FORMAT = "mvgnerf-workspace"
+MAP_KINDS = ("photometric", "geometric")
+CONFIDENCE_MODES = ("reprojection", "binary")
 MANIFEST_VERSION = 1
 
 
@@ -50,6 +55,12 @@ def jsonable(value: Any) -> Any:
     if hasattr(value, "tolist"):
         return value.tolist()
     return value
+
+
+def render_path(run_dir: Path, subset: str, stem: str, what: str) -> Path:
+    """``RUN_DIR/renders/SUBSET/STEM_WHAT``: ``what`` is ``rgb.png``, ``depth.png``, ``depth.bin``,
+    ``normal.png`` or ``normal.bin``, ``STEM`` the image name without its extension (or a frame's)."""
+    return Path(run_dir) / "renders" / subset / f"{stem}_{what}"
 
 
 class Workspace:
@@ -78,6 +89,38 @@ class Workspace:
     @property
     def manifest_path(self) -> Path:
         return self.root / "manifest.json"
+
+    def depth_map_path(self, name: str, kind: str) -> Path:
+        """``stereo/depth_maps/NAME.KIND.bin`` (COLMAP's name; ``NAME`` with its extension)."""
+        return self.stereo_dir / "depth_maps" / f"{name}.{kind}.bin"
+
+    def normal_map_path(self, name: str, kind: str) -> Path:
+        return self.stereo_dir / "normal_maps" / f"{name}.{kind}.bin"
+
+    def confidence_dir(self, mode: str = "reprojection") -> Path:
+        """The confidence maps of ``mode``: each mode has its own folder, so a method reads
+        the maps it was made for."""
+        if mode not in CONFIDENCE_MODES:
+            raise MvgnerfError(f"confidence mode must be one of {', '.join(CONFIDENCE_MODES)}, got {mode!r}")
+        return self.stereo_dir / ("confidence_maps" if mode == "reprojection" else f"confidence_maps_{mode}")
+
+    def confidence_map_path(self, name: str, mode: str = "reprojection") -> Path:
+        return self.confidence_dir(mode) / f"{name}.bin"
+
+    def gt_depth_map_path(self, name: str) -> Path:
+        """``gt/depth_maps/NAME.bin``: a synthetic scene's exact z-depth."""
+        return self.gt_dir / "depth_maps" / f"{name}.bin"
+
+    def gt_normal_map_path(self, name: str) -> Path:
+        return self.gt_dir / "normal_maps" / f"{name}.bin"
+
+    def run_dir(self, run: str) -> Path:
+        """``nerf/RUN``: one training run."""
+        return self.root / "nerf" / run
+
+    def render_path(self, run: str, subset: str, stem: str, what: str) -> Path:
+        """``nerf/RUN/renders/SUBSET/STEM_WHAT`` (:func:`render_path`)."""
+        return render_path(self.run_dir(run), subset, stem, what)
 
     # manifest
     def exists(self) -> bool:

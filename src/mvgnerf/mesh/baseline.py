@@ -131,9 +131,8 @@ def fusion_names(ws: Workspace, which: str) -> list[str]:
 def map_paths(ws: Workspace, name: str, maps: str) -> tuple[Path, Path]:
     """Depth and normal map of image ``name`` for ``maps`` (see :class:`BaselineConfig`)."""
     if maps == "gt":
-        return ws.gt_dir / "depth_maps" / f"{name}.bin", ws.gt_dir / "normal_maps" / f"{name}.bin"
-    suffix = f"{name}.{MAP_SUFFIX[maps]}.bin"
-    return ws.stereo_dir / "depth_maps" / suffix, ws.stereo_dir / "normal_maps" / suffix
+        return ws.gt_depth_map_path(name), ws.gt_normal_map_path(name)
+    return ws.depth_map_path(name, MAP_SUFFIX[maps]), ws.normal_map_path(name, MAP_SUFFIX[maps])
 
 
 def _link_or_copy(src: Path, dst: Path) -> None:

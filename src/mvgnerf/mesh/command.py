@@ -73,18 +73,8 @@ def load_trained_field(path: Path, device: torch.device) -> tuple[Any, Normaliza
     Returns ``(field, normalization, metadata)`` with ``field.density(x_nerf [N, 3]) ->
     [N]`` and, optionally, ``field.forward(x, d) -> (sigma, rgb)``.
     """
-    try:
-        from mvgnerf.nerf import load_field  # type: ignore[attr-defined]
-    except ImportError as exc:
-        # Only "the nerf stage has no loader yet" means "train first"; any other import
-        # failure inside the nerf stage is a bug to see in full.
-        missing = getattr(exc, "name", None) in ("mvgnerf.nerf", None) or "load_field" in str(exc)
-        if not missing:
-            raise
-        raise MvgnerfError(
-            "no trained NeRF can be loaded: this mvgnerf has no NeRF loader (mvgnerf.nerf.load_field)",
-            hint="train first with `mvgnerf train WORKSPACE`",
-        ) from exc
+    from mvgnerf.nerf import load_field
+
     return load_field(path, device)
 
 
@@ -96,7 +86,7 @@ def run_path(ws: Workspace, run: str | None) -> Path:
     """
     if run is None:
         return ws.root
-    for candidate in (ws.root / "nerf" / run, ws.root / run, Path(run)):
+    for candidate in (ws.run_dir(run), ws.root / run, Path(run)):
         if candidate.exists():
             return candidate
     raise MvgnerfError(f"training run {run!r} not found in {ws.root / 'nerf'} nor as a path", hint="check --run")

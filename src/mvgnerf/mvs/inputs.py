@@ -19,23 +19,15 @@ from mvgnerf.data.device import resolve_device
 from mvgnerf.data.arrays import read_array
 from mvgnerf.data.camera import View, resized_view
 from mvgnerf.data.images import read_image, resize_image
-from mvgnerf.data.workspace import Workspace
+from mvgnerf.data.workspace import MAP_KINDS, Workspace
 from mvgnerf.errors import MvgnerfError
 from mvgnerf.mvs.cost import pad_sources
 from mvgnerf.mvs.geometry import src_from_ref
 from mvgnerf.mvs.patchmatch import ViewSet
 
-KINDS = ("photometric", "geometric")
+KINDS = MAP_KINDS
 
 
-
-
-def depth_path(ws: Workspace, name: str, kind: str) -> Path:
-    return ws.stereo_dir / "depth_maps" / f"{name}.{kind}.bin"
-
-
-def normal_path(ws: Workspace, name: str, kind: str) -> Path:
-    return ws.stereo_dir / "normal_maps" / f"{name}.{kind}.bin"
 
 
 def gray(rgb: np.ndarray) -> np.ndarray:
@@ -88,7 +80,7 @@ def load_viewset(
     if source_depth_kind is not None:
         maps = []
         for s in sources:
-            p = depth_path(ws, s.name, source_depth_kind)
+            p = ws.depth_map_path(s.name, source_depth_kind)
             d = read_array(p) if p.exists() else np.zeros((s.camera.height, s.camera.width), np.float32)
             if d.shape != (s.camera.height, s.camera.width):
                 raise MvgnerfError(f"{p} is {d.shape[1]}x{d.shape[0]}, its image {s.camera.width}x{s.camera.height}")

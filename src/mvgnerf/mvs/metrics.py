@@ -72,13 +72,13 @@ def load_ground_truth(ws: Workspace, name: str, size: tuple[int, int] | None = N
 
     gt = ws.gt_dir
     stem = Path(name).stem
-    path = gt / "depth_maps" / f"{name}.bin"
+    path = ws.gt_depth_map_path(name)
     if not path.exists():
         raise MvgnerfError(f"{ws.root} has no ground truth for {name}", hint="use a workspace from `mvgnerf scene`")
     with Image.open(gt / "object_ids" / f"{stem}.png") as im:
         ids = np.asarray(im)
     objects = ws.read_manifest().get("scene", {}).get("objects", {})
-    maps = (read_array(path), read_array(gt / "normal_maps" / f"{name}.bin"), ids, read_mask(gt / "masks" / f"{stem}.png"))
+    maps = (read_array(path), read_array(ws.gt_normal_map_path(name)), ids, read_mask(gt / "masks" / f"{stem}.png"))
     if size is not None:
         maps = tuple(resample_nearest(m, *size) for m in maps)
     return (*maps, objects)

@@ -56,7 +56,7 @@ from mvgnerf.data.images import read_image, resize_image
 from mvgnerf.data.workspace import Workspace
 from mvgnerf.errors import MvgnerfError
 from mvgnerf.mvs.config import MvsConfig
-from mvgnerf.mvs.inputs import KINDS, depth_path, load_viewset, normal_path, resolve_device
+from mvgnerf.mvs.inputs import KINDS, load_viewset, resolve_device
 from mvgnerf.mvs.patchmatch import PatchMatchOptions, ViewSet, patch_match, resolve_kernel
 from mvgnerf.data.preview import write_preview
 from mvgnerf.mvs.views import SourceChoice, depth_range, observed_points, select_sources, write_stereo_configs
@@ -122,13 +122,13 @@ def depth_ranges(views: list[View], points: SparsePoints, ws: Workspace, names: 
 
 
 def maps_exist(ws: Workspace, name: str, kind: str) -> bool:
-    return depth_path(ws, name, kind).exists() and normal_path(ws, name, kind).exists()
+    return ws.depth_map_path(name, kind).exists() and ws.normal_map_path(name, kind).exists()
 
 
 def write_maps(ws: Workspace, name: str, kind: str, depth: np.ndarray, normal: np.ndarray) -> None:
     # Normal first: a map pair counts as present only once the depth (checked too) is written.
-    write_array(normal_path(ws, name, kind), normal)
-    write_array(depth_path(ws, name, kind), depth)
+    write_array(ws.normal_map_path(name, kind), normal)
+    write_array(ws.depth_map_path(name, kind), depth)
 
 
 def image_size_report(views: list[View], names: list[str], max_image_size: int) -> dict:
@@ -142,7 +142,7 @@ def image_size_report(views: list[View], names: list[str], max_image_size: int) 
 
 def map_sizes(ws: Workspace, names: list[str], kind: str) -> dict[str, tuple[int, int]]:
     """``(width, height)`` of each image's depth map of ``kind`` (from the file headers)."""
-    return {n: array_shape(depth_path(ws, n, kind))[::-1] for n in names}
+    return {n: array_shape(ws.depth_map_path(n, kind))[::-1] for n in names}
 
 
 def map_stats(depth: np.ndarray) -> dict:
@@ -182,7 +182,8 @@ def _with_inputs(job: PatchMatchJob, ws: Workspace, by_name: dict[str, View]) ->
     geometric = job.kind == "geometric"
     vs = load_viewset(ws, by_name[job.name], [by_name[s] for s in job.sources], job.depth_range, torch.device("cpu"),
                       "photometric" if geometric else None, job.max_image_size)
-    init = tuple(read_array(p(ws, job.name, "photometric")) for p in (depth_path, normal_path)) if geometric else None
+    init = (tuple(read_array(p(job.name, "photometric")) for p in (ws.depth_map_path, ws.normal_map_path))
+            if geometric else None)
     return replace(job, viewset=vs, init=init)
 
 
@@ -240,7 +241,7 @@ def run_builtin(ws: Workspace, views: list[View], choices: dict[str, SourceChoic
                   "skipping them (--overwrite recomputes)", flush=True)
         for name in names:
             if name not in todo:
-                per_image[name][kind] = {"resumed": True, **map_stats(read_array(depth_path(ws, name, kind)))}
+                per_image[name][kind] = {"resumed": True, **map_stats(read_array(ws.depth_map_path(name, kind)))}
         jobs = (PatchMatchJob(name, kind, image_seed(config.seed, name, kind), options, config.device,
                               list(choices[name].sources), ranges[name][:2], shared, config.max_image_size)
                 for name in todo)
@@ -255,8 +256,8 @@ def run_builtin(ws: Workspace, views: list[View], choices: dict[str, SourceChoic
     if config.previews:
         start = time.perf_counter()
         for name in names:
-            depth = read_array(depth_path(ws, name, final))
-            normal = read_array(normal_path(ws, name, final))
+            depth = read_array(ws.depth_map_path(name, final))
+            normal = read_array(ws.normal_map_path(name, final))
             image = resize_image(read_image(ws.images_dir / name), depth.shape[1], depth.shape[0])
             write_preview(ws.stereo_dir / "previews" / f"{name}.png", image, depth, normal)
         timings["previews"] = round(time.perf_counter() - start, 3)
@@ -334,8 +335,8 @@ def register_existing(ws: Workspace, names: list[str], prefer: str = "geometric"
     per_image = {}
     for name in names:
         cam = views[name].camera
-        depth = read_array(depth_path(ws, name, kind))
-        normal = read_array(normal_path(ws, name, kind))
+        depth = read_array(ws.depth_map_path(name, kind))
+        normal = read_array(ws.normal_map_path(name, kind))
         w, h = capped_size(cam.width, cam.height, max(depth.shape[:2]))
         if depth.shape != (h, w) or normal.shape != (h, w, 3):
             raise MvgnerfError(

@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 from scipy import sparse
 
-from mvgnerf.data.atomic import atomic_write_text
+from mvgnerf.data import stereo
 from mvgnerf.data.camera import View
 from mvgnerf.data.colmap import SparsePoints
 from mvgnerf.data.normalization import Normalization
@@ -145,23 +145,8 @@ def select_sources(
 
 
 def write_stereo_configs(stereo_dir: Path, choices: dict[str, SourceChoice]) -> None:
-    """COLMAP's ``patch-match.cfg`` (reference line, then its sources comma-separated, as COLMAP
-    parses them) and ``fusion.cfg`` (one reference per line)."""
-    names = sorted(choices)
-    atomic_write_text(stereo_dir / "patch-match.cfg", "".join(f"{n}\n{', '.join(choices[n].sources)}\n" for n in names))
-    atomic_write_text(stereo_dir / "fusion.cfg", "".join(f"{n}\n" for n in names))
-
-
-def read_patch_match_cfg(path: Path) -> dict[str, list[str]]:
-    """Parse a ``patch-match.cfg`` (sources split on ``,`` / ``;`` as COLMAP does)."""
-    lines = [ln.strip() for ln in Path(path).read_text().splitlines()]
-    lines = [ln for ln in lines if ln and not ln.startswith("#")]
-    if len(lines) % 2:
-        raise MvgnerfError(f"{path}: expected pairs of lines (reference, sources)")
-    out = {}
-    for ref, srcs in zip(lines[::2], lines[1::2]):
-        out[ref] = [s.strip() for s in srcs.replace(";", ",").split(",") if s.strip()]
-    return out
+    """``patch-match.cfg`` with each reference's chosen sources, and ``fusion.cfg``."""
+    stereo.write_stereo_configs(stereo_dir, {n: list(c.sources) for n, c in choices.items()})
 
 
 def depth_range(

@@ -83,13 +83,13 @@ def resolve_run_dir(path: str | os.PathLike, run: str | None = None) -> Path:
             if entry is None or "latest" not in entry:
                 runs = sorted(p.parent.name for p in (path / "nerf").glob(f"*/{CHECKPOINT_NAME}"))
                 if len(runs) == 1:
-                    return path / "nerf" / runs[0]
+                    return ws.run_dir(runs[0])
                 raise MvgnerfError(
                     f"workspace {path} has no finished NeRF run" + (f" (runs: {', '.join(runs)})" if runs else ""),
                     hint="train one with `mvgnerf train WS`, or name one with --run",
                 )
             run = entry["latest"]
-        run_dir = path / "nerf" / run
+        run_dir = ws.run_dir(run)
         if not (run_dir / CHECKPOINT_NAME).exists():
             raise MvgnerfError(f"workspace {path} has no NeRF run '{run}'", hint="see WS/nerf/ for the runs")
         return run_dir

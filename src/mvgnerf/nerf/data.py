@@ -90,8 +90,10 @@ class RayBank:
         return RayBank(*(getattr(self, f).to(device) for f in self.__dataclass_fields__))
 
 
-def build_ray_bank(ws: Workspace, views: list[View], norm: Normalization, priors: bool) -> tuple[RayBank, dict]:
-    """Rays of ``views`` with colours and (if ``priors``) MVS priors; plus statistics."""
+def build_ray_bank(ws: Workspace, views: list[View], norm: Normalization, priors: bool,
+                   confidence_mode: str = "reprojection") -> tuple[RayBank, dict]:
+    """Rays of ``views`` with colours and (if ``priors``) MVS priors, the confidence maps of
+    ``confidence_mode``; plus statistics."""
     parts: dict[str, list[torch.Tensor]] = {k: [] for k in ("o", "d", "rgb", "depth", "normal", "conf", "view")}
     rotations, stats = [], {"rays": 0, "rays_with_depth": 0, "rays_with_normal": 0, "conf_nonbinary": 0, "conf_values": 0}
     for v_idx, view in enumerate(views):
@@ -102,7 +104,7 @@ def build_ray_bank(ws: Workspace, views: list[View], norm: Normalization, priors
         normal = torch.zeros(n, 3)
         conf = torch.zeros(n)
         if priors:
-            p = load_priors(ws, view.name, (vr.height, vr.width))
+            p = load_priors(ws, view.name, (vr.height, vr.width), confidence_mode)
             if p.depth is not None:
                 depth = torch.from_numpy(p.depth).reshape(-1) * norm.scale
             if p.normal is not None:

@@ -39,9 +39,11 @@ method                    depth term   normal term    confidence c
 ``mvg-nerf-binary``       yes          yes            the confidence map, expected binary
 ========================  ===========  =============  ===================================
 
-``mvg-nerf-binary`` reads the same ``stereo/confidence_maps/NAME.bin`` and expects it
-to hold 0/1 values, as written by ``mvgnerf confidence --mode binary``; it uses the
-values as they are (a warning says when they are not binary).
+Each method declares the priors it reads (:attr:`Method.priors`,
+:attr:`Method.confidence_mode`): ``mvg-nerf`` and ``nerf-depth`` the reprojection
+confidence ``stereo/confidence_maps/``, ``mvg-nerf-binary`` the binary maps of
+``mvgnerf confidence --mode binary`` in ``stereo/confidence_maps_binary/``, so no
+method trains on maps made for another (a warning says when binary maps are not 0/1).
 """
 
 from __future__ import annotations
@@ -61,6 +63,19 @@ class Method:
     @property
     def geometric(self) -> bool:
         return self.depth or self.normal
+
+    @property
+    def confidence_mode(self) -> str | None:
+        """Which confidence maps the method reads (``mvgnerf confidence --mode``), None: none."""
+        if not self.geometric or self.confidence == "ones":
+            return None
+        return {"map": "reprojection", "binary": "binary"}[self.confidence]
+
+    @property
+    def priors(self) -> tuple[str, ...]:
+        """The MVS priors the method needs: ``depth``, ``normal``, ``confidence``."""
+        return tuple(k for k, need in (("depth", self.depth), ("normal", self.normal),
+                                       ("confidence", self.confidence_mode is not None)) if need)
 
 
 METHODS: dict[str, Method] = {

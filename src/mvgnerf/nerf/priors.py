@@ -6,7 +6,8 @@ For an image ``NAME`` (file name with extension, e.g. ``view_000.png``)::
                      /NAME.photometric.bin  (used when there is no geometric map)
     stereo/normal_maps/NAME.geometric.bin   camera-frame unit normals facing the camera
                       /NAME.photometric.bin
-    stereo/confidence_maps/NAME.bin         confidence in [0, 1]
+    stereo/confidence_maps/NAME.bin         confidence in [0, 1] (`mvgnerf confidence`)
+    stereo/confidence_maps_binary/NAME.bin  0/1 confidence (`mvgnerf confidence --mode binary`)
 
 Any of them may be missing; non-finite values become "no estimate" (0). Maps made at a
 smaller ``max_image_size`` (the image's aspect ratio, COLMAP's rounding) are read at the
@@ -39,20 +40,20 @@ def _first(paths: list[Path]) -> Path | None:
     return next((p for p in paths if p.exists()), None)
 
 
-def prior_paths(ws: Workspace, name: str) -> dict[str, Path | None]:
-    stereo = ws.stereo_dir
+def prior_paths(ws: Workspace, name: str, confidence_mode: str = "reprojection") -> dict[str, Path | None]:
     return {
-        "depth": _first([stereo / "depth_maps" / f"{name}.{k}.bin" for k in ("geometric", "photometric")]),
-        "normal": _first([stereo / "normal_maps" / f"{name}.{k}.bin" for k in ("geometric", "photometric")]),
-        "confidence": _first([stereo / "confidence_maps" / f"{name}.bin"]),
+        "depth": _first([ws.depth_map_path(name, k) for k in ("geometric", "photometric")]),
+        "normal": _first([ws.normal_map_path(name, k) for k in ("geometric", "photometric")]),
+        "confidence": _first([ws.confidence_map_path(name, confidence_mode)]),
     }
 
 
-def load_priors(ws: Workspace, name: str, size: tuple[int, int] | None = None) -> Priors:
+def load_priors(ws: Workspace, name: str, size: tuple[int, int] | None = None,
+                confidence_mode: str = "reprojection") -> Priors:
     """The priors of image ``name`` that exist; ``size = (H, W)``: the image's size, which
     maps of that size or of the image resized to a smaller longest side are read at."""
     out = Priors(None, None, None)
-    for kind, path in prior_paths(ws, name).items():
+    for kind, path in prior_paths(ws, name, confidence_mode).items():
         if path is None:
             continue
         a = read_array(path).astype(np.float32)
@@ -80,11 +81,13 @@ def load_priors(ws: Workspace, name: str, size: tuple[int, int] | None = None) -
     return out
 
 
-def check_priors(ws: Workspace, names: list[str], method_name: str, need_normal: bool, need_conf: bool) -> None:
-    """Raise a clear error when a geometric method finds no MVS maps for ``names``."""
+def check_priors(ws: Workspace, names: list[str], method_name: str, need_normal: bool,
+                 confidence_mode: str | None) -> None:
+    """Raise a clear error when a geometric method finds no MVS maps for ``names``
+    (``confidence_mode``: the confidence maps it needs, None: none)."""
     found = {"depth": 0, "normal": 0, "confidence": 0}
     for name in names:
-        for kind, path in prior_paths(ws, name).items():
+        for kind, path in prior_paths(ws, name, confidence_mode or "reprojection").items():
             found[kind] += path is not None
     hint_mvs = "run `mvgnerf mvs` (and `mvgnerf confidence`) first, or train with --method nerf"
     if found["depth"] == 0:
@@ -98,8 +101,10 @@ def check_priors(ws: Workspace, names: list[str], method_name: str, need_normal:
             f"--method {method_name} needs MVS normal maps, but {ws.stereo_dir / 'normal_maps'} has none",
             hint=hint_mvs,
         )
-    if need_conf and found["confidence"] == 0:
+    if confidence_mode is not None and found["confidence"] == 0:
+        flag = "" if confidence_mode == "reprojection" else f" --mode {confidence_mode}"
         raise MvgnerfError(
-            f"--method {method_name} needs confidence maps, but {ws.stereo_dir / 'confidence_maps'} has none",
-            hint="run `mvgnerf confidence` first, or use --method mvg-nerf-noconf",
+            f"--method {method_name} needs {confidence_mode} confidence maps, but {ws.confidence_dir(confidence_mode)} "
+            "has none",
+            hint=f"run `mvgnerf confidence WS{flag}` first, or use --method mvg-nerf-noconf",
         )

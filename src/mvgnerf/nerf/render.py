@@ -30,7 +30,7 @@ from mvgnerf.data.atomic import atomic_write_text
 from mvgnerf.data.camera import View
 from mvgnerf.data.images import write_png
 from mvgnerf.data.normalization import Normalization
-from mvgnerf.data.workspace import Workspace
+from mvgnerf.data.workspace import Workspace, render_path
 from mvgnerf.errors import MvgnerfError
 from mvgnerf.nerf.checkpoint import load_model, resolve_run_dir
 from mvgnerf.nerf.data import ViewRays, orbit_path, resize_view, view_rays
@@ -92,14 +92,17 @@ def _depth_png(depth: np.ndarray) -> np.ndarray:
     return np.where(valid, np.clip(0.1 + 0.9 * img, 0, 1), 0.0)
 
 
-def write_outputs(folder: Path, stem: str, res: dict, norm: Normalization) -> None:
+def write_outputs(run_dir: Path, subset: str, stem: str, res: dict, norm: Normalization) -> None:
+    def path(what: str) -> Path:
+        return render_path(run_dir, subset, stem, what)
+
     depth = depth_to_world(res["depth"], res["opacity"], norm)
-    write_png(folder / f"{stem}_rgb.png", res["rgb"])
-    write_png(folder / f"{stem}_depth.png", _depth_png(depth))
-    write_array(folder / f"{stem}_depth.bin", depth)
+    write_png(path("rgb.png"), res["rgb"])
+    write_png(path("depth.png"), _depth_png(depth))
+    write_array(path("depth.bin"), depth)
     normal = np.where((res["opacity"] > 0.5)[..., None], res["normal"], 0.0)
-    write_png(folder / f"{stem}_normal.png", np.where((res["opacity"] > 0.5)[..., None], (normal + 1) / 2, 0.0))
-    write_array(folder / f"{stem}_normal.bin", normal)
+    write_png(path("normal.png"), np.where((res["opacity"] > 0.5)[..., None], (normal + 1) / 2, 0.0))
+    write_array(path("normal.bin"), normal)
 
 
 def run_render(config: RenderConfig) -> int:
@@ -130,7 +133,7 @@ def run_render(config: RenderConfig) -> int:
     for subset, stem, vr in tqdm(jobs, desc="rendering", unit="view"):
         folder = run_dir / "renders" / subset
         res = render_view(model, vr, device, config.chunk)
-        write_outputs(folder, stem, res, norm)
+        write_outputs(run_dir, subset, stem, res, norm)
         outputs[subset] = str(folder.relative_to(ws.root))
         if vr.rgb is not None:
             mse = float(((torch.from_numpy(res["rgb"]) - vr.rgb) ** 2).mean())

@@ -208,7 +208,7 @@ def require_priors(ws: Workspace, config: TrainConfig) -> None:
     """A clear error when the method's MVS priors are missing from ``ws``."""
     method = METHODS[config.method]
     if method.geometric:
-        check_priors(ws, list(ws.split().train), config.method, method.normal, method.confidence != "ones")
+        check_priors(ws, list(ws.split().train), config.method, method.normal, method.confidence_mode)
 
 
 class _Run:
@@ -221,7 +221,7 @@ class _Run:
         self.method = METHODS[config.method]
         self.group, device = distributed.from_env(config.device)
         self.device = resolve_device(device)
-        self.run_dir = self.ws.root / "nerf" / config.resolved_run_name()
+        self.run_dir = self.ws.run_dir(config.resolved_run_name())
         self.ckpt_path = self.run_dir / CHECKPOINT_NAME
 
     # ---------------------------------------------------------------- set-up
@@ -257,7 +257,8 @@ class _Run:
         if self.group.active:
             self.ray_generator = torch.Generator(device=self.device).manual_seed(
                 distributed.rank_seed(cfg.seed, self.group.rank))
-        bank, self.bank_stats = build_ray_bank(self.ws, self.train_views, self.norm, priors=self.method.geometric)
+        bank, self.bank_stats = build_ray_bank(self.ws, self.train_views, self.norm, priors=self.method.geometric,
+                                               confidence_mode=self.method.confidence_mode or "reprojection")
         if self.method.confidence == "binary" and self.bank_stats["conf_nonbinary"] > 0.01 * max(self.bank_stats["conf_values"], 1):
             tqdm.write(
                 f"warning: --method mvg-nerf-binary expects 0/1 confidence maps (`mvgnerf confidence --mode binary`); "

@@ -162,8 +162,8 @@ def generate_scene(config: SceneConfig) -> Workspace:
             buf = render_view(scene, view.camera, view.cam_from_world, ss=config.supersample, shadows=config.shadows)
             stem = Path(view.name).stem
             write_png(ws.images_dir / view.name, buf.rgb)
-            write_array(ws.gt_dir / "depth_maps" / f"{view.name}.bin", buf.depth)
-            write_array(ws.gt_dir / "normal_maps" / f"{view.name}.bin", buf.normal)
+            write_array(ws.gt_depth_map_path(view.name), buf.depth)
+            write_array(ws.gt_normal_map_path(view.name), buf.normal)
             write_png(ws.gt_dir / "masks" / f"{stem}.png", _foreground(spec, buf.object_id))
             write_png(ws.gt_dir / "object_ids" / f"{stem}.png", buf.object_id)
         timings["render"] = time.perf_counter() - t0

@@ -36,6 +36,7 @@ import numpy as np
 from mvgnerf.data.atomic import atomic_directory
 from mvgnerf.data.colmap import SparsePoints, points_from_reconstruction, write_model
 from mvgnerf.data.colmap_log import colmap_log
+from mvgnerf.data.stereo import write_stereo_configs as write_patch_match_and_fusion
 from mvgnerf.data.readers import PosedImages, detect_formats, read_poses
 from mvgnerf.data.split import make_split
 from mvgnerf.data.undistort import undistort_to_workspace
@@ -75,14 +76,11 @@ def _size_text(config: SfmConfig) -> str:
 
 
 def write_stereo_configs(stereo: Path, names: list[str], num_sources: int = 20) -> None:
-    """``patch-match.cfg`` and ``fusion.cfg`` as COLMAP's undistorter writes them.
-
-    ``__auto__, N``: PatchMatch picks the N images sharing most sparse points.
-    """
+    """COLMAP's dense layout as its undistorter writes it: the map folders, ``patch-match.cfg``
+    with ``__auto__, N`` (PatchMatch picks the N images sharing most sparse points) and ``fusion.cfg``."""
     for sub in ("depth_maps", "normal_maps", "consistency_graphs"):
         (stereo / sub).mkdir(parents=True, exist_ok=True)
-    (stereo / "patch-match.cfg").write_text("".join(f"{n}\n__auto__, {num_sources}\n" for n in names))
-    (stereo / "fusion.cfg").write_text("".join(f"{n}\n" for n in names))
+    write_patch_match_and_fusion(stereo, {n: None for n in names}, num_sources)
 
 
 def _bounds_and_split(ws: Workspace, config: SfmConfig, hint: dict | None = None) -> tuple[SceneBounds, object, int]:
