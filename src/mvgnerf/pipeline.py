@@ -622,7 +622,7 @@ def run_all(config: RunConfig) -> int:
                                                     device=config.device)),
                             run_render(RenderConfig(workspace=ws.root, run=config.method, views="none",
                                                     path_frames=ORBIT_FRAMES, downscale=ORBIT_DOWNSCALE,
-                                                    device=config.device)))),
+                                                    normals=False, device=config.device)))),
         ("mesh", lambda: run_mesh(MeshConfig(workspace=ws.root, run=config.method, resolution=config.mesh_resolution,
                                              threshold=config.threshold, device=config.device))),
     ]
@@ -650,7 +650,7 @@ def run_all(config: RunConfig) -> int:
 
 
 ORBIT_FRAMES = 8  # renders along an orbit for the run's report, at 1/ORBIT_DOWNSCALE size
-ORBIT_DOWNSCALE = 2
+ORBIT_DOWNSCALE = 4  # colour only: the report shows the orbit's colour
 
 
 def _plan(ws: Workspace, todo: list[str], mvs, train, mesh_resolution: int) -> list:

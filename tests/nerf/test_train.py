@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from mvgnerf.data.arrays import read_array, write_array
+from mvgnerf.data.images import read_image
 from mvgnerf.data.workspace import Workspace
 from mvgnerf.errors import MvgnerfError
 from mvgnerf.nerf import METHODS, RenderConfig, TrainConfig, load_field, load_priors, run_render, run_train
@@ -271,6 +272,12 @@ def test_load_field_and_render(scene_copy):
     assert read_array(out / "test" / f"{test_name}_depth.bin").shape == (24, 32)
     assert (out / "path" / "frame_0001_rgb.png").exists()
     assert "mean_psnr" in json.loads((out / "test" / "metrics.json").read_text())
+    # without normals: the same colour and depth, and zero normals
+    rgb, depth = read_image(out / "test" / f"{test_name}_rgb.png"), read_array(out / "test" / f"{test_name}_depth.bin")
+    assert run_render(RenderConfig(scene_copy, downscale=2, normals=False)) == 0
+    assert np.array_equal(read_image(out / "test" / f"{test_name}_rgb.png"), rgb)
+    assert np.allclose(read_array(out / "test" / f"{test_name}_depth.bin"), depth, atol=1e-5)
+    assert not read_array(out / "test" / f"{test_name}_normal.bin").any()
 
 
 @pytest.mark.device

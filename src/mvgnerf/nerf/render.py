@@ -55,20 +55,23 @@ class RenderConfig:
     """Render at 1/N resolution."""
     chunk: int = 8192
     """Rays rendered at once."""
+    normals: bool = True
+    """Also render normal maps (central-difference density gradients: about a fifth of the time); without, the normal outputs are zero."""
     device: str = "auto"
     """torch device: auto, cpu, cuda, ..."""
 
 
 @torch.no_grad()
-def render_view(model: RadianceModel, vr: ViewRays, device, chunk: int = 8192) -> dict[str, np.ndarray]:
+def render_view(model: RadianceModel, vr: ViewRays, device, chunk: int = 8192,
+                normals: bool = True) -> dict[str, np.ndarray]:
     """``rgb [H, W, 3]``, ``depth [H, W]`` (NeRF z-depth, normalised by opacity),
-    ``normal [H, W, 3]`` (camera frame, unit), ``opacity [H, W]``."""
+    ``normal [H, W, 3]`` (camera frame, unit; zeros without ``normals``), ``opacity [H, W]``."""
     o, d = vr.rays(device)
     R = vr.cam_from_nerf[:, :3].to(device)
-    out = model.render_chunked(o, d, chunk=chunk, normals=True, R_cam=R)
+    out = model.render_chunked(o, d, chunk=chunk, normals=normals, R_cam=R)
     h, w = vr.height, vr.width
     acc = out["opacity"].clamp_min(1e-6)
-    normal = out["normal"]
+    normal = out["normal"] if normals else torch.zeros(h * w, 3)
     normal = normal / normal.norm(dim=-1, keepdim=True).clamp_min(1e-6)
     return {
         "rgb": out["rgb"].reshape(h, w, 3).clamp(0, 1).numpy(),
@@ -132,7 +135,7 @@ def run_render(config: RenderConfig) -> int:
             jobs.append(("path", v.name, resize_view(view_rays(v, norm, False), config.downscale)))
     for subset, stem, vr in tqdm(jobs, desc="rendering", unit="view"):
         folder = run_dir / "renders" / subset
-        res = render_view(model, vr, device, config.chunk)
+        res = render_view(model, vr, device, config.chunk, config.normals)
         write_outputs(run_dir, subset, stem, res, norm)
         outputs[subset] = str(folder.relative_to(ws.root))
         if vr.rgb is not None:
