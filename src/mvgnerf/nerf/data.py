@@ -149,8 +149,10 @@ def resize_view(vr: ViewRays, factor: int) -> ViewRays:
 
 
 def orbit_path(views: list[View], norm: Normalization, frames: int) -> list[np.ndarray]:
-    """``cam_from_world`` poses on a circle at the cameras' mean distance and height
-    around the NeRF origin, looking at it (the scene's up: the mean camera -y axis)."""
+    """``cam_from_world`` poses at the cameras' mean distance and height around the scene
+    centre, looking at it (the scene's up: the mean camera -y axis): a full circle when
+    the cameras go all around, else the arc they span (a front-facing capture has
+    nothing to show behind the scene)."""
     from mvgnerf.data.camera import look_at
 
     centers = np.stack([v.center for v in views])
@@ -163,9 +165,16 @@ def orbit_path(views: list[View], norm: Normalization, frames: int) -> list[np.n
     radius = float(np.mean(np.linalg.norm(horiz, axis=1)))
     a = horiz[0] / max(np.linalg.norm(horiz[0]), 1e-9)
     b = np.cross(up, a)
+    azimuth = np.sort(np.arctan2(horiz @ b, horiz @ a) % (2 * np.pi))
+    gaps = np.diff(np.concatenate([azimuth, azimuth[:1] + 2 * np.pi]))
+    widest = int(np.argmax(gaps))
+    if gaps[widest] > np.pi / 2:  # an arc: from the end of the widest gap round to its start
+        start, span = azimuth[(widest + 1) % len(azimuth)], 2 * np.pi - gaps[widest]
+        angles = start + span * np.arange(frames) / max(frames - 1, 1)
+    else:
+        angles = 2 * np.pi * np.arange(frames) / max(frames, 1)
     poses = []
-    for k in range(frames):
-        phi = 2 * np.pi * k / max(frames, 1)
+    for phi in angles:
         eye = target + height * up + radius * (np.cos(phi) * a + np.sin(phi) * b)
         poses.append(look_at(eye, target, up))
     return poses
