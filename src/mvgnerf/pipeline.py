@@ -718,11 +718,11 @@ def _run_report(ws: Workspace, config: RunConfig, estimates: list, actual: dict[
         rows.append([read_image(photo), read_image(render),
                      depth_panel(read_array(ws.render_path(config.method, "test", stem, "depth.bin"))),
                      normal_panel(read_array(ws.render_path(config.method, "test", stem, "normal.bin")))])
-        labels.append(f"{stem}: {m['psnr']:.1f} dB")
+        labels.append(f"{m['psnr']:.1f} dB")
     if rows:
         write_png(out / "test_views.png", grid(rows, labels, ["photo", "render", "depth", "normal"]))
-        figs.append(("Held-out views", out / "test_views.png", "Photos the NeRF never saw, beside its renders "
-                     "from their cameras (PSNR on the left)."))
+        figs.append(("Held-out views", out / "test_views.png", f"Photos the NeRF never saw ({', '.join(list(stems)[:3])}), "
+                     "beside its renders from their cameras (PSNR on the left)."))
     orbit = sorted(render_path(run_dir, "path", "frame_*", "rgb.png").parent.glob("frame_*_rgb.png"))
     if orbit:
         half = (len(orbit) + 1) // 2
