@@ -42,7 +42,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import record, table  # noqa: E402
 
 from mvgnerf.confidence import ConfidenceConfig, compute_confidence, read_confidence  # noqa: E402
-from mvgnerf.confidence.inputs import depth_map_path, resolve_depth_kind  # noqa: E402
+from mvgnerf.confidence.inputs import resolve_depth_kind  # noqa: E402
 from mvgnerf.data.arrays import read_array, write_array  # noqa: E402
 from mvgnerf.data.atomic import atomic_write_text  # noqa: E402
 from mvgnerf.data.images import read_image  # noqa: E402
@@ -138,7 +138,7 @@ def prepare_synthetic(src: Workspace, dst: Path, seed: int, num_sources: int) ->
         gt = read_array(ws.gt_dir / "depth_maps" / f"{name}.bin")
         ids = read_ids(ws, name)
         cls = class_map(ids, classes)
-        write_array(depth_map_path(ws.stereo_dir, name, "geometric"), corrupt(gt, cls, rng))
+        write_array(ws.depth_map_path(name, "geometric"), corrupt(gt, cls, rng))
     write_patch_match_cfg(ws, train, num_sources)
     return ws
 
@@ -149,7 +149,7 @@ def gather(ws: Workspace, kind: str):
     cs, errs, cls = [], [], []
     no_gt = 0
     for name in ws.split().train:
-        p = depth_map_path(ws.stereo_dir, name, kind)
+        p = ws.depth_map_path(name, kind)
         if not p.exists():
             continue
         d = read_array(p)
@@ -249,7 +249,7 @@ def main() -> None:
                 config = {k: entry["config"].get(k) for k in config}
             if result.get("mode") != "reprojection":
                 sys.exit("error: the workspace's confidence maps are not --mode reprojection; pass --recompute")
-        kind = resolve_depth_kind(ws.stereo_dir, list(ws.split().train), "auto")
+        kind = resolve_depth_kind(ws, list(ws.split().train), "auto")
         manifest = ws.read_manifest()
         c, err, cls, no_gt = gather(ws, kind)
 

@@ -74,7 +74,6 @@ def run_worker(src: str, dst: str, options: str) -> dict:
     from mvgnerf.data.ply import read_point_ply
     from mvgnerf.data.workspace import Workspace
     from mvgnerf.mvs import MvsConfig, fuse, run_mvs
-    from mvgnerf.mvs.inputs import depth_path, normal_path
     from mvgnerf.mvs.metrics import depth_metrics, load_ground_truth, summarize
 
     shutil.rmtree(dst, ignore_errors=True)
@@ -93,7 +92,7 @@ def run_worker(src: str, dst: str, options: str) -> dict:
               "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
               "cost_implementation": entry["cost_implementation"]}
     for kind in ("photometric", "geometric") if opts.get("geometric", True) else ("photometric",):
-        per = [depth_metrics(read_array(depth_path(ws, n, kind)), read_array(normal_path(ws, n, kind)),
+        per = [depth_metrics(read_array(ws.depth_map_path(n, kind)), read_array(ws.normal_map_path(n, kind)),
                              *load_ground_truth(ws, n)) for n in names]
         result[kind] = summarize(per)
     t0 = time.perf_counter()
@@ -194,7 +193,6 @@ def dtu_worker(data: str, dst: str, max_image_size: int, options: str, reuse: st
     from mvgnerf.data.ply import read_point_ply
     from mvgnerf.data.workspace import Workspace
     from mvgnerf.mvs import MvsConfig, fuse, run_mvs
-    from mvgnerf.mvs.inputs import depth_path
     from mvgnerf.sfm import SfmConfig, run_sfm
 
     root = Path(dst)
@@ -211,7 +209,7 @@ def dtu_worker(data: str, dst: str, max_image_size: int, options: str, reuse: st
 
     reused = (reuse == "1" and entry is not None
               and settings(entry["config"]) == settings(MvsConfig(workspace=root, **opts).to_dict())
-              and all(depth_path(ws, n, "geometric").exists() for n in train))
+              and all(ws.depth_map_path(n, "geometric").exists() for n in train))
     if reused:  # timings are those of the run that wrote the maps
         per = entry["per_image"]
         wall = entry["seconds"]
@@ -230,7 +228,7 @@ def dtu_worker(data: str, dst: str, max_image_size: int, options: str, reuse: st
     # completeness inside the masks, and depth on the background
     per_image = {}
     for n in names:
-        has = read_array(depth_path(ws, n, "geometric")) > 0
+        has = read_array(ws.depth_map_path(n, "geometric")) > 0
         m = dtu_mask(data, n, has.shape)
         per_image[n] = {"mask_px": int(m.sum()), "mask_with_depth": int(has[m].sum()),
                         "bg_px": int((~m).sum()), "bg_with_depth": int(has[~m].sum())}
@@ -258,7 +256,7 @@ def dtu_worker(data: str, dst: str, max_image_size: int, options: str, reuse: st
     c_in, c_out, n_in, n_out = 0.0, 0.0, 0, 0
     for n in names:
         c = read_confidence(ws, n)
-        has = read_array(depth_path(ws, n, "geometric")) > 0
+        has = read_array(ws.depth_map_path(n, "geometric")) > 0
         m = dtu_mask(data, n, has.shape)
         c_in, n_in = c_in + float(c[m & has].sum()), n_in + int((m & has).sum())
         c_out, n_out = c_out + float(c[~m & has].sum()), n_out + int((~m & has).sum())

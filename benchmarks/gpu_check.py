@@ -55,7 +55,6 @@ def mvs_backends(scene: Path, root: Path, device: str, quick: bool) -> tuple[lis
     from mvgnerf.data.arrays import read_array
     from mvgnerf.data.workspace import Workspace
     from mvgnerf.mvs import MvsConfig, run_mvs
-    from mvgnerf.mvs.inputs import depth_path, normal_path
     from mvgnerf.mvs.metrics import depth_metrics, load_ground_truth, summarize
 
     quick_opts = dict(max_src=4, num_iterations=1, num_scales=1, geom_iterations=1, window_radius=4) if quick else {}
@@ -78,7 +77,7 @@ def mvs_backends(scene: Path, root: Path, device: str, quick: bool) -> tuple[lis
         entry = ws.stage("mvs")
         names = sorted(ws.split().train)
         kind = entry.get("kind", "geometric")
-        per = [depth_metrics(read_array(depth_path(ws, n, kind)), read_array(normal_path(ws, n, kind)),
+        per = [depth_metrics(read_array(ws.depth_map_path(n, kind)), read_array(ws.normal_map_path(n, kind)),
                              *load_ground_truth(ws, n)) for n in names]
         s = summarize(per)
         rows.append([backend, where, kind, len(names), round(seconds / len(names), 2), round(s["within_1pct"], 3),
