@@ -116,7 +116,7 @@ def main() -> None:
             f"{local_overhead:.2f} s with the local executor. 's/task (in task)' is the PatchMatch itself, timed in "
             "the task; a Ray worker runs it with OMP_NUM_THREADS=1 from its start, the local executor with "
             "torch.set_num_threads in a process that started with two.")
-    record("Cluster: MVS on Ray workers", body)
+    record("Cluster: MVS on Ray workers", body, id="cluster-mvs-ray")
 
     run_confidence(ConfidenceConfig(workspace=args.root / "mvs-local-2-None"))
     trows = train_runs(args.root / "mvs-local-2-None", args.steps)
@@ -126,7 +126,7 @@ def main() -> None:
              "also holds the start-up: torchrun, each rank's imports and ray bank). 2 ranks of 1 thread against 1 "
              "rank of 2 threads on the same cores: the all-reduce of every gradient per step is the difference; the "
              "gain comes where each rank has its own cores or GPU.")
-    record("Cluster: data-parallel training, 1 and 2 ranks", tbody)
+    record("Cluster: data-parallel training, 1 and 2 ranks", tbody, id="cluster-data-parallel")
 
     # the scaling model: 1,000 photos at 1600x1200
     n, big = 1000, 1600 * 1200
@@ -148,7 +148,7 @@ def main() -> None:
         "`--shared-workspace` lets the workers read and write the workspace themselves and the driver only "
         "schedules; the confidence stage ships depth maps only (smaller), and ē is one sum on the driver.",
     ]
-    record("Cluster: scaling model for 1,000 photos at 1600x1200", "\n".join(lines))
+    record("Cluster: scaling model for 1,000 photos at 1600x1200", "\n".join(lines), id="cluster-scaling-model")
 
 
 if __name__ == "__main__":

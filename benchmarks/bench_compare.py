@@ -180,7 +180,7 @@ def variants_side_by_side(args, preset: str) -> None:
             f"{args.clock}, {args.threads or 'default'} torch thread(s), "
             f"{args.train_minutes or DemoConfig().train_minutes:g} min per NeRF. CD is the paper's sum of the two "
             "mean squared distances for every variant; rays/s and samples/s are means over the logged training steps.")
-    record(f"Comparison variants side by side on '{preset}'", body)
+    record(f"Comparison variants side by side on '{preset}'", body, id=f"compare-variants-{preset}")
 
 
 def tau_sweep(ws_root: Path, taus: list[float]) -> None:
@@ -210,7 +210,7 @@ def tau_sweep(ws_root: Path, taus: list[float]) -> None:
     body = (table(["method", "tau", "CD", "F-score", "recall", "precision"], rows)
             + f"\n\nThe NeRF runs of the comparison in `{ws_root.name}` ({results['subtitle']}) re-meshed at fixed "
             "density levels (NeRF units; 'auto' is the comparison's own level), scored like Table 1.")
-    record("Comparison meshes at fixed density thresholds", body)
+    record("Comparison meshes at fixed density thresholds", body, id="compare-thresholds")
 
 
 def record_results(results: dict, preset: str, scene_s: float, compare_s: float | None, note: str) -> None:
@@ -239,7 +239,7 @@ def record_results(results: dict, preset: str, scene_s: float, compare_s: float 
         "Geometry inside the scene box against gt/points.ply; image metrics on the held-out views. "
         + " ".join(results.get("notes", []))
     )
-    record(f"Comparison (Table 1) on the built-in '{preset}' scene", body)
+    record(f"Comparison (Table 1) on the built-in '{preset}' scene", body, id=f"compare-{preset}")
 
 
 if __name__ == "__main__":

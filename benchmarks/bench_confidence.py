@@ -313,7 +313,9 @@ def main() -> None:
     if args.no_record:
         print(f"\n## {title}\n\n{body}")
     else:
-        record(title, body)
+        depth_id = "synthetic" if args.depth == "synthetic" else "mvs" if origin == "MVS" else "unknown-depth"
+        suffix = f"-min-valid-{config['min_valid']}" if config.get("min_valid") not in (None, 1) else ""
+        record(title, body, id=f"confidence-{depth_id}{suffix}")
 
 
 if __name__ == "__main__":

@@ -157,10 +157,10 @@ def main() -> None:
         child_extract(*args.child)
         return
     if not args.skip_extraction:
-        record("Mesh extraction (marching cubes in slabs)", bench_extraction(args.resolutions))
+        record("Mesh extraction (marching cubes in slabs)", bench_extraction(args.resolutions), id="mesh-extraction")
     if not args.skip_baseline:
         record("Classical baseline on exact maps (COLMAP fusion + Poisson)",
-               bench_baseline(args.num_views, args.width, args.height))
+               bench_baseline(args.num_views, args.width, args.height), id="mesh-baseline-exact-maps")
 
 
 if __name__ == "__main__":

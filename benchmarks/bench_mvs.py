@@ -468,7 +468,8 @@ def main() -> None:
         sys.path.insert(0, str(REPO / "benchmarks"))
         from common import record
 
-        record("MVS on real photos (DTU scan 24)" if args.only_dtu else "MVS stage (builtin PatchMatch)", body)
+        record("MVS on real photos (DTU scan 24)" if args.only_dtu else "MVS stage (builtin PatchMatch)", body,
+               id="mvs-real-dtu" if args.only_dtu else "mvs-stage")
 
 
 if __name__ == "__main__":

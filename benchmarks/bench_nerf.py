@@ -277,7 +277,7 @@ def mode_throughput(args) -> None:
         f"normal offsets). 'CPU share' = process CPU time / wall time: below the thread count, other jobs held the "
         f"cores. {PRIOR_LABEL}" + (f"\n\n{args.note}" if args.note else "")
     )
-    record("NeRF training throughput", body)
+    record("NeRF training throughput", body, id="nerf-throughput")
 
 
 def mode_quality(args) -> None:
@@ -313,7 +313,7 @@ def mode_quality(args) -> None:
             + f"\n\nmvg-nerf, fast field, object scene 320x240, {args.threads} thread(s), budgets in {CLOCK} time "
             f"(lr schedule over each budget). The reference run is within 1 dB of its end-of-run PSNR (2 views, 1/4 res) "
             f"first at {first}. {PRIOR_LABEL}")
-    record("NeRF time to quality", body)
+    record("NeRF time to quality", body, id="nerf-time-to-quality")
 
 
 def mode_batch(args) -> None:
@@ -327,7 +327,7 @@ def mode_batch(args) -> None:
     body = (table(["samples/step", "steps", "test PSNR", "depth MAE (world)", "normal mean deg", "normal median deg"], rows)
             + f"\n\nmvg-nerf, fast field, {args.minutes:g} min ({CLOCK} time) each, {args.threads} thread(s), object scene "
             f"320x240; test views rendered at 1/2 resolution. {PRIOR_LABEL}")
-    record("NeRF samples per step at a fixed budget", body)
+    record("NeRF samples per step at a fixed budget", body, id="nerf-samples-per-step")
 
 
 def mode_geometry(args) -> None:
@@ -350,7 +350,8 @@ def mode_geometry(args) -> None:
             f"depth normalised by opacity). "
             f"{PRIOR_LABEL}")
     title = "MVS priors" if PRIOR_LABEL == MVS_LABEL else "corrupted GT priors, not MVS"
-    record(f"NeRF geometry supervision ({title})", body)
+    priors = "mvs" if PRIOR_LABEL == MVS_LABEL else "gt"
+    record(f"NeRF geometry supervision ({title})", body, id=f"nerf-geometry-{priors}-{'-'.join(args.methods)}")
     (args.ws / "geometry_results.json").write_text(json.dumps(results, indent=2))
 
 
@@ -379,7 +380,9 @@ def mode_floaters(args) -> None:
             + "\n\n" + means
             + f"\n\nmvg-nerf, fast field, {args.train_steps} steps each, {args.threads or 1} thread(s), object scene "
             f"320x240 (27 train / 3 test views), test views rendered at 1/2 resolution. {PRIOR_LABEL}")
-    record("NeRF floaters: background model and distortion loss across seeds", body)
+    distortion = any(float(spec.split(":")[1]) != 0 for spec in args.configs)
+    record("NeRF floaters: background model and distortion loss across seeds", body,
+           id="nerf-floaters-distortion" if distortion else "nerf-floaters")
 
 
 def mode_occupancy(args) -> None:
@@ -422,7 +425,7 @@ def mode_occupancy(args) -> None:
             + f"\n\nmvg-nerf, fast field, 1 thread, occupancy grid {model.cfg.occ_resolution}^3 updated every "
             f"{cfg.occ_update_every} steps (a fraction of the cells at random plus as many occupied ones); renders "
             f"without jitter. {PRIOR_LABEL}")
-    record("NeRF occupancy-grid update fraction", body)
+    record("NeRF occupancy-grid update fraction", body, id="nerf-occupancy-update")
 
 
 def mode_normals(args) -> None:
@@ -468,7 +471,7 @@ def mode_normals(args) -> None:
             + f"\n\nmvg-nerf, fast field, object scene, after {steps} training steps (1 thread); 2000 training rays, "
             f"{int(normal_rays.sum())} with an MVS normal; N̂_all sums over every kept sample (mean |N̂_all| "
             f"{ref.norm(dim=-1).mean().item():.3f}). {PRIOR_LABEL}")
-    record("NeRF normal samples", body)
+    record("NeRF normal samples", body, id="nerf-normal-samples")
 
 
 def mode_longrun(args) -> None:
@@ -524,7 +527,7 @@ def mode_longrun(args) -> None:
             + f"\n\nmvg-nerf, fast field, {args.train_steps} steps (learning rate decayed over them), "
             f"{args.threads or 1} thread(s), object scene 320x240. g0 on the normal points of a fixed batch of "
             f"4096 training rays. {PRIOR_LABEL}" + (f"\n\n{args.note}" if args.note else ""))
-    record("NeRF long-run divergence", body)
+    record("NeRF long-run divergence", body, id="nerf-longrun")
 
 
 def main() -> None:

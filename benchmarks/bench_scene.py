@@ -45,7 +45,7 @@ def main() -> None:
     body = table(
         ["scene", "size", "views", "total s", "render s/view", "ground truth s", "primary Mrays/s", "GT points"], rows
     ) + f"\n\nPeak memory (max RSS): {peak:.0f} MiB. Primary rays count the supersampled colour rays plus the centre ray; shadow rays come on top."
-    record("Synthetic scene generator", body)
+    record("Synthetic scene generator", body, id="scene-generator")
 
 
 if __name__ == "__main__":

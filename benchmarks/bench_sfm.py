@@ -341,7 +341,8 @@ def main() -> None:
     if args.no_record:
         print(body)
     else:
-        record("SfM stage (pycolmap)", body)
+        record("SfM stage (pycolmap)", body,
+               id="sfm-camera-models" if study else "sfm-vs-pycolmap" if baseline_rows else "sfm-real")
 
 
 if __name__ == "__main__":

@@ -43,7 +43,7 @@ def main() -> None:
     body += ("\n\n30 views at 320x240 per preset, `mvgnerf sfm --poses estimate` defaults, against the exact cameras "
              "after Umeyama Sim(3) alignment; centre errors in % of the camera-centre diameter. "
              "Targets: median rotation < 0.2 deg, median centre error < 0.5 %.")
-    record("SfM on the synthetic scenes", body)
+    record("SfM on the synthetic scenes", body, id="sfm-synthetic")
 
 
 if __name__ == "__main__":

@@ -131,11 +131,11 @@ def main() -> None:
     p.add_argument("--device", default="cuda", help="torch device (cuda, cuda:1, cpu)")
     p.add_argument("--quick", action="store_true", help="tiny sizes: seconds on a CPU (tests this script)")
     p.add_argument("--root", type=Path, default=Path("/tmp/mvgnerf-gpu-check"))
-    p.add_argument("--results", type=Path, default=None, help="file the sections are appended to (default RESULTS.md)")
+    p.add_argument("--results", type=Path, default=None, help="file whose sections are written or replaced (default RESULTS.md)")
     p.add_argument("--paper-steps", type=int, default=None, help="steps per NeRF of the --preset paper comparison")
     args = p.parse_args()
-    if args.results is not None:
-        common.RESULTS = args.results
+    if args.results is not None:  # sections it replaces there are logged beside it, not in the repository
+        common.RESULTS, common.LOG_DIR = args.results, args.results.parent / "log"
     import torch
 
     gpu = torch.cuda.get_device_name(args.device) if args.device.startswith("cuda") else "no GPU"

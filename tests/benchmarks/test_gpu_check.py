@@ -19,7 +19,7 @@ def test_gpu_check_script_runs_on_the_cpu_and_writes_its_sections(tmp_path):
     assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-3000:]
     text = results.read_text()
     for title in ("GPU check: MVS backends", "GPU check: field throughput", "GPU check: --preset paper comparison"):
-        assert f"## {title}" in text
+        assert f": {title}\n" in text and text.count(f": {title}\n") == 1  # "## ID: TITLE", one section each
     assert "| builtin | cpu | geometric |" in text
     assert "| fast | cpu |" in text and "| vanilla | cpu |" in text
     import pycolmap
