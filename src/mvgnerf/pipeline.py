@@ -25,7 +25,7 @@ where its camera rays become half opaque, see ``mvgnerf mesh --help``). A common
 is the paper's protocol and the fairer one: with ``auto`` the sharp density of
 ``mvg-nerf`` got a high level (76) that cut holes in its mesh, while the diffuse
 density of ``nerf`` got a low one (11) that turned its fog into surfaces
-(``benchmarks/RESULTS.md``, "Comparison meshes at fixed density thresholds").
+(``benchmarks/RESULTS.md``, ``compare-thresholds``).
 
 The demo renders the built-in scene and runs ``compare`` on it. Its scene workspace has
 exact cameras, so depth, normals and meshes compare with the ground truth in one frame

@@ -15,7 +15,7 @@ from mvgnerf.mvs.patchmatch import PatchMatchOptions
 
 # The size budget of dense work. On DTU scan 24, 480 px took 0.37x the time of the full
 # 800 px and lost 1 % of the object's pixels; 320 px lost 3 % (benchmarks/RESULTS.md,
-# "MVS size budget").
+# `mvs-size-budget`).
 MAX_IMAGE_SIZE = 480
 
 
@@ -28,9 +28,9 @@ class MvsConfig:
     backend: Literal["builtin", "colmap", "existing"] = "builtin"
     """'builtin': mvgnerf's PatchMatch (PyTorch, any device); 'colmap': pycolmap.patch_match_stereo (needs a CUDA build of pycolmap); 'existing': validate and register maps COLMAP already wrote to stereo/."""
     max_image_size: int = MAX_IMAGE_SIZE
-    """Longest image side of the maps in pixels (COLMAP's max_image_size; 0: the images' size). Larger images are area-averaged to it and the maps keep that size, with their cameras scaled to match. On DTU scan 24 (800x600) 480 took 0.37x the time of full size and kept 96 % of its depths, 99 % of them within 1 %; see benchmarks/RESULTS.md, "MVS size budget"."""
+    """Longest image side of the maps in pixels (COLMAP's max_image_size; 0: the images' size). Larger images are area-averaged to it and the maps keep that size, with their cameras scaled to match. On DTU scan 24 (800x600) 480 took 0.37x the time of full size and kept 96 % of its depths, 99 % of them within 1 %; see benchmarks/RESULTS.md, `mvs-size-budget`."""
     max_src: int = 6
-    """Most source views per reference image, chosen from shared sparse points, triangulation angle and scale (6 vs 4: +6 % completeness for +40 % time, see benchmarks/RESULTS.md)."""
+    """Most source views per reference image, chosen from shared sparse points, triangulation angle and scale (6 vs 4: +6 % completeness for +40 % time, see benchmarks/RESULTS.md, `mvs-sweeps`, `mvs-stage`)."""
     window_radius: int = 5
     """Half size of the matching window in pixels (COLMAP's window_radius)."""
     window_step: int = 2

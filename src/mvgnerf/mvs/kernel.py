@@ -5,7 +5,7 @@
 
 On CPU the vectorised torch cost spends most of its time writing and reading
 ``[N, V, S]`` temporaries; this kernel computes each window in registers (6-19x
-faster on 2 cores, see benchmarks/RESULTS.md). It is a torch C++ extension,
+faster on 2 cores, see benchmarks/RESULTS.md, `mvs-stage`, `mvs-real-dtu`). It is a torch C++ extension,
 JIT-compiled once with ``torch.utils.cpp_extension.load_inline`` into
 ``$XDG_CACHE_HOME/mvgnerf/torch_extensions`` (``~/.cache/...``), parallel over
 hypotheses with OpenMP (dynamic scheduling, ``num_threads`` threads). Without a C++

@@ -17,7 +17,7 @@ A :class:`Field` maps NeRF-frame points to density and colour::
   with its true gradient, ``σ`` below the clamp and 0 on it. (instant-ngp's trunc_exp
   passes ``exp(15)`` through the clamp; there the loss on the central-difference normals
   kept pushing ``g_0`` up at saturated points, which cannot change ``σ``, until the run
-  diverged: benchmarks/RESULTS.md, "NeRF long-run divergence".)
+  diverged: benchmarks/RESULTS.md, `nerf-longrun-before-fix`, `nerf-longrun`.)
 * :class:`OccupancyGrid`: a binary grid of cells that may hold density (EMA of the
   field's density, as in instant-ngp / nerfacc), used to skip empty space.
 """

@@ -9,7 +9,7 @@ The field's box is centred on the scene box (the normalisation's, largest half-s
 and ``bound`` times its half-size on each axis (a half-size below a quarter of the
 largest counts as a quarter): a cube around a flat scene left empty air next to the
 cameras, where floaters grew that only the held-out views saw (benchmarks/RESULTS.md,
-"NeRF floaters").
+`nerf-floaters`).
 
 Samplers:
 
@@ -29,7 +29,7 @@ Samplers:
   (NerfingMVS-style), evaluated whatever the grid says; the union renders as one
   sorted sample set. ``mvgnerf train`` leaves this off by default: on the object
   scene it cost throughput and made the finite-difference normals worse
-  (benchmarks/RESULTS.md, "NeRF geometry supervision").
+  (benchmarks/RESULTS.md, `nerf-geometry-gt-nerf-mvg-nerf`, `nerf-geometry-gt-nerf-depth-mvg-nerf-noguided`).
 
 Normals ``n = -∇σ/|∇σ|`` and ``N̂ = Σ w n`` (packed samples for both fields):
 
@@ -111,7 +111,7 @@ class ModelConfig:
     normals: str = "finite-difference"
     normal_step: float = 0.01
     # 0: every kept sample (the paper's); k > 0: each ray's k heaviest above normal_weight_min,
-    # where 1e-2 gave 28% fewer points than 1e-3 for |ΔN̂| ≈ 0.01 (benchmarks/RESULTS.md, "NeRF normal samples");
+    # where 1e-2 gave 28% fewer points than 1e-3 for |ΔN̂| ≈ 0.01 (benchmarks/RESULTS.md, `nerf-normal-samples`);
     # set from TrainConfig.normal_points
     normal_samples: int = 8
     normal_weight_min: float = 1e-2

@@ -85,9 +85,9 @@ class TrainConfig:
     lr_final: float = 0.1
     """Learning rate at the end of the run, as a fraction of --lr (exponential decay)."""
     lambda_geom: float = 0.3
-    """λ_geom: weight of L_depth + L_norm against L_rgb (which sums the three colour channels, as the paper writes it). The paper's value is 0.1 (--preset paper); 0.3, the default, weighs geometry 3x more, which measured better at a CPU budget (benchmarks/RESULTS.md, "The paper's loss: λ_geom and normal samples side by side": mvg-nerf F-score 0.80 against 0.66 on object, 0.77 against 0.31 on truck, at 2 minutes)."""
+    """λ_geom: weight of L_depth + L_norm against L_rgb (which sums the three colour channels, as the paper writes it). The paper's value is 0.1 (--preset paper); 0.3, the default, weighs geometry 3x more, which measured better at a CPU budget (benchmarks/RESULTS.md, `compare-loss-balance-object`, `compare-loss-balance-truck`: mvg-nerf F-score 0.80 against 0.66 on object, 0.77 against 0.31 on truck, at 2 minutes)."""
     lambda_dist: float = 0.0
-    """Weight of mip-NeRF 360's distortion loss (beyond the paper; the fast field only), 0: the paper's loss exactly. Measured only with the earlier cube-shaped field box: on the object scene 0.002 stopped mvg-nerf's floaters there (the scene-shaped box now does that without it) but made rgb-only nerf collapse (16.3 dB, F-score 0.006), so it is not the default (benchmarks/RESULTS.md, "NeRF time to quality", "Comparison")."""
+    """Weight of mip-NeRF 360's distortion loss (beyond the paper; the fast field only), 0: the paper's loss exactly. Measured only with the earlier cube-shaped field box: on the object scene 0.002 stopped mvg-nerf's floaters there (the scene-shaped box now does that without it) but made rgb-only nerf collapse (16.3 dB, F-score 0.006), so it is not the default (benchmarks/log/2026-12-17-results-history.md, "NeRF time to quality" of 2026-12-14 04:35 UTC; benchmarks/RESULTS.md, `compare-object-lambda-dist`)."""
     huber_delta_depth: float = 0.05
     """Huber δ of the depth term, in NeRF units (the scene box has half-size 1)."""
     huber_delta_normal: float = 0.1
@@ -97,13 +97,13 @@ class TrainConfig:
     normal_step: float = 0.01
     """Step h of the central differences, in NeRF units."""
     normal_points: Literal["all", "heaviest"] = "heaviest"
-    """Samples whose normals enter N̂ = Σ w n: all: every sample the renderer keeps (the paper's integral, --preset paper); heaviest (the default, beyond the paper): each ray's 8 heaviest samples with w > 0.01, which measured far better at a CPU budget (mvg-nerf F-score 0.66 against 0.06 with all on object, 0.31 against 0.12 on truck, with 2.4x the steps in 2 minutes; benchmarks/RESULTS.md, "The paper's loss: λ_geom and normal samples side by side"). Both leave out points where the density is flat or saturated (∇σ = 0: the normal is undefined there, and its loss gradient made long runs diverge). Rendered normal maps skip samples of weight below 1e-4 either way."""
+    """Samples whose normals enter N̂ = Σ w n: all: every sample the renderer keeps (the paper's integral, --preset paper); heaviest (the default, beyond the paper): each ray's 8 heaviest samples with w > 0.01, which measured far better at a CPU budget (mvg-nerf F-score 0.66 against 0.06 with all on object, 0.31 against 0.12 on truck, with 2.4x the steps in 2 minutes; benchmarks/RESULTS.md, `compare-loss-balance-object`, `compare-loss-balance-truck`). Both leave out points where the density is flat or saturated (∇σ = 0: the normal is undefined there, and its loss gradient made long runs diverge). Rendered normal maps skip samples of weight below 1e-4 either way."""
     bound: float = 2.0
     """Half-size of the field's box as a multiple of the scene box's on each axis (the scene box, from the SfM points, has largest half-size 1 NeRF unit; the rest holds surroundings). Following the scene box's shape keeps empty air out of the box, where floaters grew in front of the test views."""
     background: Literal["learned", "envmap", "white", "black"] = "learned"
     """Colour of rays leaving the box by direction: a small MLP (learned), learned equirectangular textures (envmap), or fixed."""
     guided_sampling: bool = False
-    """Fast field, geometric methods: add samples around the MVS depth, spread growing as confidence falls (off: it hurt normals in benchmarks/RESULTS.md)."""
+    """Fast field, geometric methods: add samples around the MVS depth, spread growing as confidence falls (off: it hurt normals in benchmarks/RESULTS.md, `nerf-geometry-gt-nerf-mvg-nerf`, `nerf-geometry-gt-nerf-depth-mvg-nerf-noguided`)."""
     guided_samples: int = 24
     """Number of MVS-guided samples per ray."""
     samples: int = 256

@@ -191,7 +191,7 @@ def refine_principal_point(config: SfmConfig, reconstruction):
     Mapping keeps the principal point at the image centre (COLMAP's default, stable
     while few images are registered); once the model is complete, a real lens's
     off-centre principal point is well determined by all views of a shared camera
-    and freeing it removes a constant rotation bias (benchmarks/RESULTS.md). Only for
+    and freeing it removes a constant rotation bias (benchmarks/RESULTS.md, `sfm-camera-models`). Only for
     a shared camera. Returns ``(reconstruction, status)``: the input unchanged when the
     refinement is off, fails, or moves the principal point implausibly far
     (:data:`MAX_PRINCIPAL_POINT_SHIFT`), with a warning.

@@ -43,7 +43,7 @@ class SfmConfig:
     camera_model: CameraModel = "SIMPLE_RADIAL"
     """COLMAP camera model estimated for the photos (the workspace is always undistorted to
     PINHOLE). SIMPLE_RADIAL (f, cx, cy, k) suits most photos and was the most accurate in
-    benchmarks/RESULTS.md; with more distortion terms (RADIAL, OPENCV) templeRing's narrow
+    benchmarks/RESULTS.md, `sfm-camera-models`; with more distortion terms (RADIAL, OPENCV) templeRing's narrow
     field of view failed to register and with separate fx, fy (PINHOLE) it drifted.
     SIMPLE_PINHOLE for already undistorted images."""
     single_camera: bool = True
@@ -54,7 +54,7 @@ class SfmConfig:
     """Refine the principal point in the final global bundle adjustment (after mapping with
     it fixed at the image centre). Measured on DTU and templeRing against calibration: it
     removes a constant rotation bias of a real lens's off-centre principal point (see
-    benchmarks/RESULTS.md). Applies to --single-camera only; per-photo principal points
+    benchmarks/RESULTS.md, `sfm-camera-models`). Applies to --single-camera only; per-photo principal points
     are too weakly constrained and stay fixed."""
     refine_focal_length: bool = True
     """Refine the focal length(s) in bundle adjustment."""
