@@ -117,7 +117,7 @@ def test_run_chains_the_stages_on_photos_with_known_poses_and_resumes(small_scen
     scene_ws, _ = small_scene
     out = tmp_path / "run"
     cfg = RunConfig(images=scene_ws.root, output=out, train_minutes=0.0, steps=80, mesh_resolution=32,
-                    max_image_size=64)
+                    max_image_size=64, render_downscale=2)
     assert run_all(cfg) == 0
     ws = Workspace(out)
     # the plan, before the long work: every later stage with a measured estimate
@@ -135,7 +135,10 @@ def test_run_chains_the_stages_on_photos_with_known_poses_and_resumes(small_scen
         assert f"<h3>{title}</h3>" in page, title
     test = ws.split().test[0]
     render = out / "nerf" / "mvg-nerf" / "renders" / "test" / f"{test.rsplit('.', 1)[0]}_rgb.png"
-    mse = float(np.mean((read_image(render).astype(np.float64) - read_image(ws.images_dir / test)) ** 2))
+    pred, photo = read_image(render).astype(np.float64), read_image(ws.images_dir / test).astype(np.float64)
+    assert pred.shape[:2] == (photo.shape[0] // 2, photo.shape[1] // 2)  # --render-downscale 2
+    photo = photo[: 2 * pred.shape[0], : 2 * pred.shape[1]].reshape(pred.shape[0], 2, pred.shape[1], 2, 3).mean((1, 3))
+    mse = float(np.mean((pred - photo) ** 2))
     assert f"<td>{10 * np.log10(1 / mse):.2f}</td>" in page
     assert len(list((out / "nerf" / "mvg-nerf" / "renders" / "path").glob("frame_*_rgb.png"))) == ORBIT_FRAMES
     assert "<td>mvs</td>" in page and "mesh/mvg-nerf.ply" in page and 'id="viewer"' in page

@@ -583,6 +583,8 @@ class RunConfig:
     """Marching-cubes grid along the longest side of the scene box."""
     threshold: float | Literal["auto"] = "auto"
     """Density level of the mesh: a number (the paper's 50) or auto (see `mvgnerf mesh --help`)."""
+    render_downscale: int = 2
+    """Render the held-out views at 1/N of the photos' size for the report, scored against the photos averaged down to it (1: full size, which on DTU's 800x600 takes 4x as long: about 3 minutes a view on 2 cores)."""
     overwrite: bool = False
     """Redo every stage (by default a rerun resumes after the last finished stage)."""
     device: str = "auto"
@@ -619,7 +621,7 @@ def run_all(config: RunConfig) -> int:
                                                                overwrite=config.overwrite))) if geometric else None,
         ("train", lambda: run_train(train)),
         ("render", lambda: (run_render(RenderConfig(workspace=ws.root, run=config.method, views="test",
-                                                    device=config.device)),
+                                                    downscale=config.render_downscale, device=config.device)),
                             run_render(RenderConfig(workspace=ws.root, run=config.method, views="none",
                                                     path_frames=ORBIT_FRAMES, downscale=ORBIT_DOWNSCALE,
                                                     normals=False, device=config.device)))),
@@ -638,7 +640,8 @@ def run_all(config: RunConfig) -> int:
             fn()
             actual[stage] = time.perf_counter() - t
         if stage == "sfm":
-            estimates = _plan(ws, [s for s, _ in steps[k:] if not done(s)], mvs, train, config.mesh_resolution)
+            estimates = _plan(ws, [s for s, _ in steps[k:] if not done(s)], mvs, train, config.mesh_resolution,
+                              config.render_downscale)
         if stage == "train" and not done("render"):
             estimates = _replan_render(ws, config, estimates)
     report = _run_report(ws, config, estimates, actual)
@@ -653,7 +656,7 @@ ORBIT_FRAMES = 8  # renders along an orbit for the run's report, at 1/ORBIT_DOWN
 ORBIT_DOWNSCALE = 4  # colour only: the report shows the orbit's colour
 
 
-def _plan(ws: Workspace, todo: list[str], mvs, train, mesh_resolution: int) -> list:
+def _plan(ws: Workspace, todo: list[str], mvs, train, mesh_resolution: int, render_downscale: int) -> list:
     """Estimate the stages in ``todo`` on this machine and print the plan."""
     from mvgnerf.plan import estimate_mvs, estimate_nerf, format_plan
 
@@ -663,7 +666,7 @@ def _plan(ws: Workspace, todo: list[str], mvs, train, mesh_resolution: int) -> l
     estimates = []
     if "mvs" in todo:
         estimates += estimate_mvs(ws, mvs, "confidence" in todo)
-    views = len(ws.split().test) + ORBIT_FRAMES / ORBIT_DOWNSCALE**2
+    views = len(ws.split().test) / render_downscale**2 + ORBIT_FRAMES / ORBIT_DOWNSCALE**2
     estimates += [e for e in estimate_nerf(ws, train, views, mesh_resolution) if e.stage in todo]
     print(f"\n{format_plan(estimates)}\n  (calibrated in {time.perf_counter() - t:.0f} s)", flush=True)
     return estimates
@@ -677,8 +680,8 @@ def _replan_render(ws: Workspace, config: RunConfig, estimates: list) -> list:
 
     device = resolve_device(config.device)
     model, _ = load_model(ws.root, device, config.method)
-    new = estimate_render(ws, model.eval(), len(ws.split().test) + ORBIT_FRAMES / ORBIT_DOWNSCALE**2, device,
-                          "trained field")
+    views = len(ws.split().test) / config.render_downscale**2 + ORBIT_FRAMES / ORBIT_DOWNSCALE**2
+    new = estimate_render(ws, model.eval(), views, device, "trained field")
     if new is None:
         return estimates
     print(f"render: about {new.seconds:.0f} s ({new.basis})", flush=True)
@@ -692,7 +695,8 @@ def _run_report(ws: Workspace, config: RunConfig, estimates: list, actual: dict[
     from mvgnerf.data.images import read_image, write_png
     from mvgnerf.data.preview import depth_panel, normal_panel
     from mvgnerf.data.arrays import read_array
-    from mvgnerf.eval.images import evaluate_images
+    from mvgnerf.data.images import resize_image
+    from mvgnerf.eval.images import psnr, ssim
     from mvgnerf.report.figures import cameras_figure, grid, load_mesh_for_figure
     from mvgnerf.report.html import write_run_report
 
@@ -712,10 +716,18 @@ def _run_report(ws: Workspace, config: RunConfig, estimates: list, actual: dict[
     run_dir = ws.run_dir(config.method)
     stems = {Path(n).stem: n for n in split.test if ws.render_path(config.method, "test", Path(n).stem, "rgb.png").is_file()}
     pairs = [(ws.render_path(config.method, "test", s, "rgb.png"), ws.images_dir / n) for s, n in stems.items()]
-    scores = evaluate_images(pairs, device="cpu", use_lpips=False) if pairs else None
+    per_view = []
+    for render, photo in pairs:  # the photo averaged down to the render's size (--render-downscale)
+        pred = read_image(render)
+        h, w = pred.shape[:2]
+        f = read_image(photo)
+        gt = resize_image(f[: h * (f.shape[0] // h), : w * (f.shape[1] // w)], w, h)
+        per_view.append({"psnr": psnr(pred, gt), "ssim": ssim(pred, gt), "photo": gt})
+    scores = ({"psnr": float(np.mean([m["psnr"] for m in per_view])), "ssim": float(np.mean([m["ssim"] for m in per_view])),
+               "per_image": per_view} if per_view else None)
     rows, labels = [], []
-    for stem, (render, photo), m in zip(stems, pairs[:3], (scores or {}).get("per_image", [])):
-        rows.append([read_image(photo), read_image(render),
+    for stem, (render, _), m in zip(stems, pairs[:3], per_view):
+        rows.append([m["photo"], read_image(render),
                      depth_panel(read_array(ws.render_path(config.method, "test", stem, "depth.bin"))),
                      normal_panel(read_array(ws.render_path(config.method, "test", stem, "normal.bin")))])
         labels.append(f"{m['psnr']:.1f} dB")
@@ -741,6 +753,7 @@ def _run_report(ws: Workspace, config: RunConfig, estimates: list, actual: dict[
         facts.append(("MVS maps", ", ".join("x".join(map(str, s)) for s in mvs["image_size"]["map_sizes"])))
     facts += [("NeRF", f"{config.method}, {config.field} field, {train.get('steps', '?')} steps"),
               ("test PSNR / SSIM", f"{scores['psnr']:.2f} dB / {scores['ssim']:.3f}" if scores else "-"),
+              ("held-out renders", "full size" if config.render_downscale <= 1 else f"1/{config.render_downscale} size"),
               ("mesh", f"{len(mesh.faces):,} faces ({mesh_rel})" if mesh is not None else "none")]
     summary = {
         "title": ws.root.name, "subtitle": f"from {config.images}; {time.strftime('%Y-%m-%d %H:%M')}",
