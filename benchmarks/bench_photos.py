@@ -75,21 +75,36 @@ def dtu_iou(data: Path, run: Path, calibrated: Path) -> dict:
     return {"iou": res["iou"], "per_view": res["per_view"], "views": len(views), "faces_in_box": res["faces_after_clip"]}
 
 
-def run_set(data: Path, name: str, work: Path, run_args: list[str]) -> dict:
+def stage_seconds(log: str) -> dict[str, float]:
+    """The "time per stage (estimated -> actual)" block `mvgnerf run` prints, in seconds."""
+    out = {}
+    block = log[log.rindex("time per stage (estimated -> actual):"):]
+    for m in re.finditer(r"^  (\w+) +\S+(?: \w+)? -> ([\d.]+) (s|min|h)$", block, re.M):
+        out[m.group(1)] = float(m.group(2)) * {"s": 1, "min": 60, "h": 3600}[m.group(3)]
+    return out
+
+
+def run_set(data: Path, name: str, work: Path, run_args: list[str], reuse: bool) -> dict:
     from mvgnerf.data.workspace import Workspace
     from mvgnerf.eval.poses import evaluate_poses
 
     out = work / name
     cmd = [str(Path(sys.executable).with_name("mvgnerf")), "run", str(data / SETS[name]), "-o", str(out),
            "--poses", "estimate", "--overwrite", *run_args]
-    t0 = time.perf_counter()
-    proc = subprocess.run(cmd, capture_output=True, text=True)
-    wall = time.perf_counter() - t0
-    (work / f"{name}.log").write_text(proc.stdout + proc.stderr)
-    if proc.returncode != 0:
-        return {"error": (proc.stdout + proc.stderr)[-2000:], "wall_s": wall, "command": shlex.join(cmd)}
+    log_path = work / f"{name}.log"
+    if reuse and log_path.is_file() and "run finished in" in log_path.read_text():
+        log = log_path.read_text()
+        wall = float(re.search(r"run finished in (\d+) s", log).group(1))
+    else:
+        t0 = time.perf_counter()
+        proc = subprocess.run(cmd, capture_output=True, text=True)
+        wall = time.perf_counter() - t0
+        log = proc.stdout + proc.stderr
+        log_path.write_text(log)
+        if proc.returncode != 0:
+            return {"error": log[-2000:], "wall_s": wall, "command": shlex.join(cmd)}
     ws = Workspace(out)
-    result = {"wall_s": wall, "command": shlex.join(cmd), "stages": {s: (ws.stage(s) or {}).get("seconds") for s in STAGES}}
+    result = {"wall_s": wall, "command": shlex.join(cmd), "stages": stage_seconds(log)}
     page = (out / "report.html").read_text()
     m = re.search(r"<td>test PSNR / SSIM</td><td>([\d.]+) dB / ([\d.]+)</td>", page)
     result["psnr"], result["ssim"] = (float(m.group(1)), float(m.group(2))) if m else (None, None)
@@ -112,11 +127,13 @@ def main() -> None:
     ap.add_argument("--work", type=Path, default=Path("/tmp/mvgnerf-bench-photos"))
     ap.add_argument("--sets", nargs="+", default=list(SETS), choices=list(SETS))
     ap.add_argument("--run-args", default="", help="extra options of `mvgnerf run`, one string")
+    ap.add_argument("--reuse", nargs="*", default=[], choices=list(SETS),
+                    help="sets whose finished run in --work is scored again instead of rerun")
     args = ap.parse_args()
     args.work.mkdir(parents=True, exist_ok=True)
     rows, details = [], {}
     for name in args.sets:
-        r = run_set(args.data, name, args.work, shlex.split(args.run_args))
+        r = run_set(args.data, name, args.work, shlex.split(args.run_args), name in args.reuse)
         details[name] = r
         print(name, json.dumps(r)[:600], flush=True)
         if "error" in r:

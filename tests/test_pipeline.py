@@ -127,6 +127,9 @@ def test_run_chains_the_stages_on_photos_with_known_poses_and_resumes(small_scen
         line = next(ln for ln in plan.splitlines() if ln.strip().startswith(stage))
         assert " s " in line or " min " in line, line
     assert "no time budget: 80 steps" in plan and "time per stage (estimated -> actual):" in text
+    recorded = ws.stage("run")
+    assert set(recorded["stage_seconds"]) == {"sfm", "mvs", "confidence", "train", "render", "mesh"}
+    assert {e["stage"] for e in recorded["estimates"]} >= {"mvs", "confidence", "render", "mesh"}
     # the size budget reached MVS, and the NeRF still trains on the full photos
     assert ws.stage("mvs")["image_size"]["map_sizes"] == [[64, 48]]
     # the report: the figures, the scores of the held-out views (checked against the PNGs) and the timings

@@ -645,6 +645,10 @@ def run_all(config: RunConfig) -> int:
         if stage == "train" and not done("render"):
             estimates = _replan_render(ws, config, estimates)
     report = _run_report(ws, config, estimates, actual)
+    ws.record_stage("run", {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(config).items()},
+                    outputs={"report": "report.html"}, seconds=time.perf_counter() - start,
+                    stage_seconds={k: round(v, 1) for k, v in actual.items()},
+                    estimates=[e.to_dict() for e in estimates])
     print("\n" + format_actuals(estimates, actual))
     mesh = (ws.stage("mesh") or {}).get("outputs", {}).get("mesh")
     print(f"\nrun finished in {time.perf_counter() - start:.0f} s; workspace {ws.root.resolve()}"
