@@ -20,7 +20,6 @@
 #include <torch/library.h>
 
 #include <algorithm>
-#include <chrono>
 #include <cstdio>
 #include <cstdlib>
 #include <cmath>
@@ -654,7 +653,6 @@ std::vector<at::Tensor> field_backward(const at::Tensor& x01, const at::Tensor& 
                                        const at::Tensor& res, int64_t T, const c10::List<at::Tensor>& dens_w,
                                        const c10::List<at::Tensor>& dens_b, const c10::List<at::Tensor>& col_w,
                                        const c10::List<at::Tensor>& col_b, bool color) {
-  const auto t_start = std::chrono::steady_clock::now();
   check_grid(x01, table, res, T);
   const int64_t N = x01.size(0);
   const Grid grid = make_grid(table, res, T);
@@ -738,7 +736,6 @@ std::vector<at::Tensor> field_backward(const at::Tensor& x01, const at::Tensor& 
     }
   });
 
-  const auto t_mid = std::chrono::steady_clock::now();
   // scatter d_enc into the table, one level per thread (levels interleaved over the
   // threads to balance cheap coarse and expensive fine levels): deterministic, no atomics.
   // Plain read-modify-writes: merging runs of samples in one cell cost more than it saved.
@@ -794,12 +791,6 @@ std::vector<at::Tensor> field_backward(const at::Tensor& x01, const at::Tensor& 
       }
   });
 
-  if (std::getenv("MVGNERF_PROFILE") != nullptr) {
-    const auto t_end = std::chrono::steady_clock::now();
-    std::fprintf(stderr, "field_backward: mlp %.1f ms, scatter %.1f ms\n",
-                 std::chrono::duration<double, std::milli>(t_mid - t_start).count(),
-                 std::chrono::duration<double, std::milli>(t_end - t_mid).count());
-  }
   // reduce per-thread weight gradients in thread order (deterministic)
   std::vector<float> total(n_dens + n_col, 0.0f);
   for (int t = 0; t < n_threads; ++t)
@@ -953,15 +944,6 @@ std::vector<at::Tensor> march(const at::Tensor& origins, const at::Tensor& dirs,
                               int64_t width, const at::Tensor& table, const at::Tensor& res, int64_t T,
                               const c10::List<at::Tensor>& dens_w, const c10::List<at::Tensor>& dens_b, bool save) {
   check_rays(origins, dirs, t, aabb);
-  const bool prof = std::getenv("MVGNERF_PROFILE") != nullptr;
-  double ms[6] = {0, 0, 0, 0, 0, 0};  // alloc, collect, points, density, accumulate, keep
-  auto clock = std::chrono::steady_clock::now();
-  auto tick = [&](int k) {
-    if (!prof) return;
-    const auto now = std::chrono::steady_clock::now();
-    ms[k] += std::chrono::duration<double, std::milli>(now - clock).count();
-    clock = now;
-  };
   const int64_t R = t.size(0), S = t.size(1);
   for (const at::Tensor* a : {&near, &far, &dnorm})
     TORCH_CHECK(a->is_contiguous() && a->scalar_type() == at::kFloat && a->numel() == R, "near, far, dnorm must be float32 [R]");
@@ -1023,7 +1005,6 @@ std::vector<at::Tensor> march(const at::Tensor& origins, const at::Tensor& dirs,
   };
   const float log_eps = eps > 0 ? -std::log(static_cast<float>(eps)) : INFINITY;
   const int64_t w = std::min(width, S);
-  tick(0);
   for (;;) {
     // this round's occupied samples of each active ray, in order (per ray, in parallel)
     buf.resize(static_cast<size_t>(R * w));
@@ -1052,7 +1033,6 @@ std::vector<at::Tensor> march(const at::Tensor& origins, const at::Tensor& dirs,
     offset[0] = 0;
     for (int64_t ray = 0; ray < R; ++ray) offset[ray + 1] = offset[ray] + count[ray];
     const int64_t M = offset[R];
-    tick(1);
     if (M == 0) break;
     where.resize(M);
     const int32_t round = static_cast<int32_t>(round_x01.size());
@@ -1078,7 +1058,6 @@ std::vector<at::Tensor> march(const at::Tensor& origins, const at::Tensor& dirs,
           dl[k] = delta(ray, k - ray * S);
         }
     });
-    tick(2);
     at::Tensor sigma_r = at::empty({M}, t.options());
     std::vector<float*> ptrs;
     if (save) {
@@ -1086,7 +1065,6 @@ std::vector<at::Tensor> march(const at::Tensor& origins, const at::Tensor& dirs,
       for (size_t l = 0; l < nl; ++l) ptrs.push_back(store[l].data_ptr<float>() + used * dens.in[l]);
     }
     field_forward_into(grid, dens, nullptr, xp, M, nullptr, 0, sigma_r.data_ptr<float>(), nullptr, ptrs);
-    tick(3);
     const float* sp = sigma_r.data_ptr<float>();
     at::parallel_for(0, R, 64, [&](int64_t b, int64_t e) {
       for (int64_t ray = b; ray < e; ++ray) {
@@ -1099,7 +1077,6 @@ std::vector<at::Tensor> march(const at::Tensor& origins, const at::Tensor& dirs,
         if (active[ray] && !(optical[ray] < log_eps)) active[ray] = 0;
       }
     });
-    tick(4);
     round_x01.push_back(x01);
     round_inside.push_back(inside_t);
     round_base.push_back(used);
@@ -1149,10 +1126,6 @@ std::vector<at::Tensor> march(const at::Tensor& origins, const at::Tensor& dirs,
       }
     }
   });
-  tick(5);
-  if (prof)
-    std::fprintf(stderr, "march: alloc %.1f collect %.1f points %.1f density %.1f accumulate %.1f keep %.1f ms\n", ms[0], ms[1],
-                 ms[2], ms[3], ms[4], ms[5]);
   std::vector<at::Tensor> result{idx, dk, x01, inside, rows};
   for (auto& a : store) result.push_back(a.narrow(0, 0, used));
   return result;
