@@ -81,7 +81,7 @@ def run_worker(src: str, dst: str, options: str) -> dict:
     opts = json.loads(options)
     load_before = load()
     t0, c0 = time.perf_counter(), time.process_time()
-    run_mvs(MvsConfig(workspace=Path(dst), **opts))
+    run_mvs(MvsConfig.from_flat(Path(dst), **opts))
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     ws = Workspace(dst)
     entry = ws.stage("mvs")
@@ -208,7 +208,7 @@ def dtu_worker(data: str, dst: str, max_image_size: int, options: str, reuse: st
         return {k: v for k, v in config.items() if k not in ("workspace", "overwrite", "previews", "fuse")}
 
     reused = (reuse == "1" and entry is not None
-              and settings(entry["config"]) == settings(MvsConfig(workspace=root, **opts).to_dict())
+              and settings(entry["config"]) == settings(MvsConfig.from_flat(root, **opts).to_dict())
               and all(ws.depth_map_path(n, "geometric").exists() for n in train))
     if reused:  # timings are those of the run that wrote the maps
         per = entry["per_image"]
@@ -219,7 +219,7 @@ def dtu_worker(data: str, dst: str, max_image_size: int, options: str, reuse: st
         shutil.rmtree(root / "stereo", ignore_errors=True)
         load_before = load()
         t0, c0 = time.perf_counter(), time.process_time()
-        run_mvs(MvsConfig(workspace=root, **opts))
+        run_mvs(MvsConfig.from_flat(root, **opts))
         wall, cpu = time.perf_counter() - t0, time.process_time() - c0
         load_after = load()
         entry = ws.stage("mvs")

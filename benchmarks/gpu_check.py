@@ -70,7 +70,7 @@ def mvs_backends(scene: Path, root: Path, device: str, quick: bool) -> tuple[lis
         opts = {"backend": backend, **({"device": device, **quick_opts} if backend == "builtin" else {})}
         _sync(device)
         t0 = time.perf_counter()
-        run_mvs(MvsConfig(workspace=dst, **opts))
+        run_mvs(MvsConfig.from_flat(dst, **opts))
         _sync(device)
         seconds = time.perf_counter() - t0
         ws = Workspace(dst)

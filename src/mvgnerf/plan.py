@@ -67,13 +67,14 @@ def estimate_mvs(ws: Workspace, mvs_config, confidence: bool) -> list[Estimate]:
     vs = load_viewset(ws, by_name[ref], srcs, rng[:2], device, None, small)
     gen = torch.Generator(device=device).manual_seed(0)
     result = {}
-    seconds = _timed(lambda: result.setdefault("r", patch_match(vs, mvs_config.patch_match_options(), gen)))
+    seconds = _timed(lambda: result.setdefault("r", patch_match(vs, mvs_config.patchmatch, gen)))
     h, w = result["r"].depth.shape
     per_px_src = seconds / (h * w * len(srcs))
     work = sum(np.prod([resized_view(by_name[n], mvs_config.max_image_size).camera.height,
                         resized_view(by_name[n], mvs_config.max_image_size).camera.width]) * len(choices[n].sources)
                for n in names)
-    geom = mvs_config.geom_iterations / max(mvs_config.num_iterations, 1) if mvs_config.geometric else 0.0
+    pm = mvs_config.patchmatch
+    geom = pm.geom_iterations / max(pm.num_iterations, 1) if mvs_config.geometric else 0.0
     size = f"{full.width}x{full.height}"
     out = [Estimate("mvs", work * per_px_src * (1 + geom),
                     f"{len(names)} images at {size}, {seconds:.1f} s for one photometric pass at {w}x{h}")]

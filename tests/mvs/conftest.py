@@ -14,6 +14,7 @@ import pytest
 import torch
 
 from mvgnerf.data.camera import look_at
+from mvgnerf.mvs.patchmatch import PatchMatchOptions
 
 
 @dataclass
@@ -109,7 +110,7 @@ def slanted_plane() -> PlaneScene:
 
 
 # Fast settings for the small scene (the defaults are measured in benchmarks/bench_mvs.py).
-QUICK = dict(max_src=4, num_iterations=2, num_scales=1, geom_iterations=1, window_radius=4)
+QUICK = dict(max_src=4, patchmatch=PatchMatchOptions(num_iterations=2, num_scales=1, geom_iterations=1, window_radius=4))
 
 
 @pytest.fixture(scope="session")

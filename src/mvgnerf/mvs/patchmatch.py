@@ -33,6 +33,7 @@ facing the camera (``n · x_cam < 0``).
 from __future__ import annotations
 
 import dataclasses
+from typing import Literal
 
 import math
 from dataclasses import dataclass
@@ -54,27 +55,46 @@ from mvgnerf.mvs.kernel import load_kernel, plane_costs_cpp, reprojection_errors
 
 @dataclass(frozen=True)
 class PatchMatchOptions:
-    """Numerical settings of :func:`patch_match` (the CLI's :class:`MvsConfig` fills them)."""
+    """Numerical settings of :func:`patch_match` (``mvgnerf mvs`` nests them: ``MvsConfig.patchmatch``)."""
 
     window_radius: int = 5
+    """Half size of the matching window in pixels (COLMAP's window_radius)."""
     window_step: int = 2
-    sigma_spatial: float = -1.0  # <= 0: the window radius (COLMAP)
-    sigma_color: float = 0.2  # grey values in [0, 1] (COLMAP)
-    min_var: float = 1e-5  # weighted window variance below which a patch is "textureless"
+    """Sample every window_step-th pixel of the window (COLMAP's window_step; 2 is 3.4x faster than 1 at radius 5)."""
+    sigma_spatial: float = -1.0
+    """Spatial sigma of the bilateral NCC weights in pixels (<= 0: the window radius, as COLMAP)."""
+    sigma_color: float = 0.2
+    """Colour sigma of the bilateral NCC weights (grey values in [0, 1]; COLMAP's sigma_color)."""
+    min_var: float = 1e-5
+    """Weighted window variance below which a patch is textureless (its cost is the worst)."""
     num_iterations: int = 2
+    """PatchMatch iterations (red + black sweeps with propagation and refinement) per scale of the photometric pass."""
     num_scales: int = 2
-    top_k: int = 2  # views averaged per pixel; <= 0: half of them, rounded up
-    depth_perturbation: float = 0.05  # relative, first iteration
-    normal_perturbation: float = 0.25  # radians-ish (std of the added vector), first iteration
+    """Coarse-to-fine scales (1: full resolution only; 2: half, then full)."""
+    top_k: int = 2
+    """Per pixel, average the costs of this many best source views (0: half of them, rounded up)."""
+    depth_perturbation: float = 0.05
+    """Relative depth perturbation of the refinement's candidates in the first iteration (halved every iteration)."""
+    normal_perturbation: float = 0.25
+    """Std of the vector added to a normal by the refinement in the first iteration (halved every iteration)."""
     geom_iterations: int = 2
+    """PatchMatch iterations of the geometric pass (full resolution)."""
     geom_weight: float = 0.3
-    geom_max_error: float = 3.0  # px
+    """Weight of the forward-backward reprojection error (px) in the geometric pass's cost (COLMAP's regulariser)."""
+    geom_max_error: float = 3.0
+    """The reprojection error in the geometric cost is clamped at this many pixels."""
     filter_max_cost: float = 0.6
+    """Drop pixels whose aggregated cost (1 - NCC, mean of the best views) is above this."""
     filter_max_view_cost: float = 0.8
+    """A source view supports a pixel only if its own cost is at most this."""
     filter_min_consistent: int = 2
-    filter_geom_max_error: float = 1.0  # px
+    """Drop pixels supported by fewer source views than this."""
+    filter_geom_max_error: float = 1.0
+    """In the geometric pass a supporting view must also reproject forward-backward within this many pixels."""
     filter_min_angle_deg: float = 1.0
-    kernel: str = "auto"  # auto | cpp | torch
+    """A supporting view must see the point under at least this triangulation angle (degrees)."""
+    kernel: Literal["auto", "cpp", "torch"] = "auto"
+    """Cost implementation on CPU: 'cpp' the compiled C++ kernel (built once into ~/.cache/mvgnerf), 'torch' pure PyTorch, 'auto' cpp when it builds."""
 
 
 @dataclass

@@ -219,7 +219,7 @@ def run_builtin(ws: Workspace, views: list[View], choices: dict[str, SourceChoic
     ``executor``; ``shared``: the workspace as the workers see it (None: the driver reads
     inputs and writes maps). Returns the manifest report."""
     device = resolve_device(config.device)
-    options = config.patch_match_options()
+    options = config.patchmatch
     kernel = resolve_kernel(options.kernel, device)
     by_name = {v.name: v for v in views}
     names = sorted(choices)
@@ -287,15 +287,15 @@ def run_colmap(ws: Workspace, config: MvsConfig, names: list[str]) -> dict:
             "a CUDA machine and register its maps with `mvgnerf mvs WS --backend existing`",
         )
     opts = pycolmap.PatchMatchOptions()
-    opts.window_radius = config.window_radius
-    opts.window_step = config.window_step
-    opts.sigma_color = config.sigma_color
-    opts.num_iterations = config.num_iterations
+    opts.window_radius = config.patchmatch.window_radius
+    opts.window_step = config.patchmatch.window_step
+    opts.sigma_color = config.patchmatch.sigma_color
+    opts.num_iterations = config.patchmatch.num_iterations
     opts.geom_consistency = config.geometric
-    opts.geom_consistency_regularizer = config.geom_weight
+    opts.geom_consistency_regularizer = config.patchmatch.geom_weight
     opts.filter = True
-    opts.filter_min_num_consistent = config.filter_min_consistent
-    opts.filter_geom_consistency_max_cost = config.filter_geom_max_error
+    opts.filter_min_num_consistent = config.patchmatch.filter_min_consistent
+    opts.filter_geom_consistency_max_cost = config.patchmatch.filter_geom_max_error
     if config.depth_min is not None:
         opts.depth_min = config.depth_min
     if config.depth_max is not None:
