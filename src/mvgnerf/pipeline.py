@@ -50,10 +50,11 @@ from mvgnerf.data.atomic import atomic_write_text
 from mvgnerf.data.workspace import Workspace, render_path
 from mvgnerf.errors import MvgnerfError
 from mvgnerf.mvs.config import MAX_IMAGE_SIZE
+from mvgnerf.nerf.losses import METHODS, MethodName
 from mvgnerf.presets import from_preset
 from mvgnerf.scenes.synthetic import SceneConfig, generate_scene
 
-NerfMethod = Literal["nerf", "nerf-depth", "mvg-nerf", "mvg-nerf-noconf", "mvg-nerf-binary"]
+NerfMethod = MethodName
 LABELS = {
     "nerf": "NeRF (rgb only)",
     "nerf-depth": "NeRF + depth",
@@ -205,7 +206,6 @@ def _ensure_priors(ws: Workspace, config: CompareConfig, timings: dict) -> None:
         run_mvs(MvsConfig(workspace=ws.root, backend=mvs_backend_for(config), device=config.device))
         timings["mvs"] = time.perf_counter() - t
     from mvgnerf.mvs import fuse
-    from mvgnerf.nerf import METHODS
 
     modes = {METHODS[m].confidence_mode for m in config.methods} - {None}
     for mode in sorted(modes, key=("reprojection", "binary").index):

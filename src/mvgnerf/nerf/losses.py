@@ -49,6 +49,7 @@ method trains on maps made for another (a warning says when binary maps are not 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import torch
 
@@ -88,6 +89,9 @@ METHODS: dict[str, Method] = {
         Method("mvg-nerf-binary", True, True, "binary"),
     )
 }
+
+
+MethodName = Literal[tuple(METHODS)]  # type: ignore[valid-type]  # --method's choices, from METHODS
 
 
 def huber(x: torch.Tensor, delta: float) -> torch.Tensor:

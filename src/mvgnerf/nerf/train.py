@@ -39,13 +39,12 @@ from mvgnerf.nerf.checkpoint import (
     save_checkpoint,
 )
 from mvgnerf.nerf.data import RayBank, build_ray_bank, resize_view, view_rays
-from mvgnerf.nerf.losses import METHODS, mvg_losses, psnr, ray_confidence
+from mvgnerf.nerf.losses import METHODS, MethodName, mvg_losses, psnr, ray_confidence
 from mvgnerf.nerf.model import ModelConfig, RadianceModel
 from mvgnerf.nerf.priors import check_priors
 from mvgnerf.presets import from_preset
 from mvgnerf.presets import parse as parse_config
 
-MethodName = Literal["nerf", "nerf-depth", "mvg-nerf", "mvg-nerf-noconf", "mvg-nerf-binary"]
 
 # `--preset paper`: the paper's NeRF (vanilla 8x256 MLP, 64 + 128 samples, which are the
 # vanilla field's own), 1,024 rays per step, lr 5e-4 decaying to 5e-5 over 250k steps,
