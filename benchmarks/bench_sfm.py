@@ -35,6 +35,7 @@ from common import record, table  # noqa: E402
 from PIL import Image  # noqa: E402
 
 from mvgnerf.data.colmap import views_from_reconstruction  # noqa: E402
+from mvgnerf.data.colmap_log import colmap_log  # noqa: E402
 from mvgnerf.data.images import list_images  # noqa: E402
 from mvgnerf.data.readers import read_poses  # noqa: E402
 from mvgnerf.data.workspace import Workspace  # noqa: E402
@@ -161,8 +162,7 @@ def run_stage(name: str, photos: Path, ref_path: Path | None, work: Path, args) 
     config = SfmConfig(images=photos, output=work / name, poses="estimate", keep_database=args.study, seed=0,
                        num_threads=args.threads)
     t0 = time.perf_counter()
-    with steps.colmap_logging(False):
-        ws = build_estimated(config)
+    ws = build_estimated(config)  # COLMAP's log goes to the workspace's logs/
     total = time.perf_counter() - t0
     entry = ws.stage("sfm")
     t, reg = entry["timings"], entry["registration"]
@@ -193,7 +193,7 @@ def run_plain_pycolmap(name: str, photos: Path, work: Path, threads: int) -> lis
     mapping = pycolmap.IncrementalPipelineOptions()
     mapping.num_threads = threads
     times = []
-    with steps.colmap_logging(False):
+    with colmap_log(work, "bench"):
         t0 = time.perf_counter()
         pycolmap.extract_features(database, photos, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
                                   extraction_options=extraction)
@@ -260,7 +260,7 @@ def run_variant(ws_root: Path, photos: Path, reference, index: int, work: Path, 
     config = SfmConfig(images=photos, output=work / "unused", camera_model=model, mapper=mapper, seed=0,
                        refine_principal_point=pp == "after", num_threads=threads)
     t0 = time.perf_counter()
-    with steps.colmap_logging(False):
+    with colmap_log(work, "bench"):
         if pp == "during":
             options = steps.incremental_options(config)
             options.ba_refine_principal_point = True

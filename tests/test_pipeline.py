@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import json
 import shutil
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
+from mvgnerf.data.arrays import read_array
 from mvgnerf.data.images import read_image
 from mvgnerf.data.workspace import Workspace
 from mvgnerf.errors import MvgnerfError
@@ -152,3 +154,21 @@ def test_run_chains_the_stages_on_photos_with_known_poses_and_resumes(small_scen
     before = mesh.stat().st_mtime_ns
     assert run_all(cfg) == 0  # every stage is done: nothing is redone
     assert mesh.stat().st_mtime_ns == before
+    with pytest.raises(MvgnerfError, match="--render-downscale"):
+        run_all(replace(cfg, render_downscale=0))
+
+
+def test_run_makes_the_confidence_maps_its_method_reads(small_scene, tmp_path):
+    """--method mvg-nerf-binary: fusion, then binary confidence maps, which it trains on."""
+    from mvgnerf.pipeline import RunConfig, run_all
+
+    scene_ws, _ = small_scene
+    out = tmp_path / "run"
+    cfg = RunConfig(images=scene_ws.root, output=out, method="mvg-nerf-binary", train_minutes=0.0, steps=10,
+                    mesh_resolution=16, max_image_size=48)
+    assert run_all(cfg) == 0
+    ws = Workspace(out)
+    assert ws.stage("confidence-binary") is not None and ws.stage("confidence") is None
+    assert (ws.stereo_dir / "fused.ply").is_file()
+    c = np.concatenate([read_array(ws.confidence_map_path(n, "binary")).ravel() for n in ws.split().train])
+    assert set(np.unique(c)) <= {0.0, 1.0}

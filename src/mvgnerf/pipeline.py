@@ -594,7 +594,6 @@ class RunConfig:
 def run_all(config: RunConfig) -> int:
     """The stages in order on the user's photos: SfM, then the plan (each later stage with
     an estimate, :mod:`mvgnerf.plan`), the stages, and the report ``WS/report.html``."""
-    from mvgnerf.confidence import ConfidenceConfig, run_confidence
     from mvgnerf.mesh import MeshConfig, run_mesh
     from mvgnerf.mvs import MvsConfig, run_mvs
     from mvgnerf.nerf import RenderConfig, TrainConfig, run_render, run_train
@@ -603,22 +602,26 @@ def run_all(config: RunConfig) -> int:
 
     start = time.perf_counter()
     _check_training_budget(config.train_minutes, config.steps)
+    if config.render_downscale < 1:
+        raise MvgnerfError(f"--render-downscale must be at least 1, got {config.render_downscale}")
     ws = Workspace(config.output)
     geometric = config.method != "nerf"
+    mode = METHODS[config.method].confidence_mode  # the confidence maps the method reads (None: none)
+    confidence_stage = "confidence" if mode in (None, "reprojection") else f"confidence-{mode}"
     mvs = MvsConfig(workspace=ws.root, max_image_size=config.max_image_size, fuse=False, previews=True,
                     device=config.device, overwrite=config.overwrite)
     train = TrainConfig(workspace=ws.root, method=config.method, field=config.field, run_name=config.method,
                         steps=config.steps, max_minutes=config.train_minutes, overwrite=True, device=config.device)
 
     def done(stage: str) -> bool:
+        stage = confidence_stage if stage == "confidence" else stage
         return not config.overwrite and ws.exists() and ws.stage(stage) is not None
 
     steps = [
         ("sfm", lambda: run_sfm(SfmConfig(images=config.images, output=config.output, poses=config.poses,
                                           overwrite=config.overwrite))),
         ("mvs", lambda: run_mvs(mvs)) if geometric else None,
-        ("confidence", lambda: run_confidence(ConfidenceConfig(workspace=ws.root, previews=True, device=config.device,
-                                                               overwrite=config.overwrite))) if geometric else None,
+        ("confidence", lambda: _run_confidence(ws, mode, config)) if mode is not None else None,
         ("train", lambda: run_train(train)),
         ("render", lambda: (run_render(RenderConfig(workspace=ws.root, run=config.method, views="test",
                                                     downscale=config.render_downscale, device=config.device)),
@@ -654,6 +657,17 @@ def run_all(config: RunConfig) -> int:
     print(f"\nrun finished in {time.perf_counter() - start:.0f} s; workspace {ws.root.resolve()}"
           + (f", mesh {ws.root / mesh}" if mesh else "") + f"\n  report: {report.resolve()}")
     return 0
+
+
+def _run_confidence(ws: Workspace, mode: str, config: RunConfig) -> int:
+    """``mvgnerf confidence`` in the method's mode; the binary ablation's needs the fused cloud first."""
+    from mvgnerf.confidence import ConfidenceConfig, run_confidence
+    from mvgnerf.mvs import fuse
+
+    if mode == "binary" and not (ws.stereo_dir / "fused.ply").is_file():
+        fuse(ws)
+    return run_confidence(ConfidenceConfig(workspace=ws.root, mode=mode, previews=True, device=config.device,
+                                           overwrite=config.overwrite))
 
 
 ORBIT_FRAMES = 8  # renders along an orbit for the run's report, at 1/ORBIT_DOWNSCALE size

@@ -50,7 +50,7 @@ def estimate_mvs(ws: Workspace, mvs_config, confidence: bool) -> list[Estimate]:
     """``mvs`` (and ``confidence``) from one small PatchMatch pass on this workspace."""
     from mvgnerf.confidence.reprojection import pixel_errors
     from mvgnerf.mvs.inputs import load_viewset, resolve_device
-    from mvgnerf.mvs.patchmatch import patch_match
+    from mvgnerf.mvs.patchmatch import patch_match, resolve_kernel
     from mvgnerf.mvs.pipeline import depth_ranges, open_workspace
     from mvgnerf.mvs.views import select_sources
 
@@ -66,6 +66,7 @@ def estimate_mvs(ws: Workspace, mvs_config, confidence: bool) -> list[Estimate]:
     srcs = [by_name[s] for s in choices[ref].sources]
     vs = load_viewset(ws, by_name[ref], srcs, rng[:2], device, None, small)
     gen = torch.Generator(device=device).manual_seed(0)
+    resolve_kernel(mvs_config.patchmatch.kernel, device)  # a first use compiles it: not part of the rate
     result = {}
     seconds = _timed(lambda: result.setdefault("r", patch_match(vs, mvs_config.patchmatch, gen)))
     h, w = result["r"].depth.shape

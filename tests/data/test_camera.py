@@ -130,6 +130,8 @@ def test_capped_size_rounds_as_colmap_and_keeps_small_images():
     assert capped_size(1600, 1200, 640) == (640, 480)
     assert capped_size(1080, 1920, 640) == (360, 640)
     assert capped_size(333, 250, 100) == (100, 75)  # 75.07 rounds down
+    assert capped_size(1280, 853, 640) == (640, 427)  # 426.5: halves away from zero, as std::round
+    assert capped_size(1920, 1080, 1000) == (1000, 563)  # 562.5 in float32, as COLMAP computes it
     assert capped_size(320, 240, 640) == (320, 240)  # never enlarged
     assert capped_size(320, 240, 0) == (320, 240)  # 0: no cap
 

@@ -239,3 +239,7 @@ def test_max_image_size_gives_smaller_maps_that_are_accurate(tmp_path, mvs_scene
         assert im.height == 63
     # COLMAP's maps at a smaller max_image_size register too; a size of another aspect does not
     assert register_existing(ws, sorted(ws.split().train))["image_size"]["map_sizes"] == [[84, 63]]
+    # a resumed run at another size recomputes the maps instead of mixing sizes
+    assert run_mvs(MvsConfig(workspace=ws.root, max_image_size=56, **quick)) == 0
+    assert {read_array(ws.depth_map_path(n, k)).shape for n in ws.split().train for k in ("photometric", "geometric")} \
+        == {(42, 56)}

@@ -217,8 +217,9 @@ def capped_size(width: int, height: int, max_image_size: int) -> tuple[int, int]
     longest = max(width, height)
     if max_image_size <= 0 or longest <= max_image_size:
         return width, height
-    factor = max_image_size / longest
-    return max(1, round(width * factor)), max(1, round(height * factor))
+    # COLMAP (Bitmap::Rescale callers): float scale, std::round, halves away from zero
+    factor = np.float32(max_image_size) / np.float32(longest)
+    return tuple(max(1, int(np.floor(float(np.float32(n) * factor) + 0.5))) for n in (width, height))
 
 
 def resized_view(view: "View", max_image_size: int) -> "View":

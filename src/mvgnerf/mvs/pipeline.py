@@ -125,6 +125,13 @@ def maps_exist(ws: Workspace, name: str, kind: str) -> bool:
     return ws.depth_map_path(name, kind).exists() and ws.normal_map_path(name, kind).exists()
 
 
+def maps_sized(ws: Workspace, view: View, kind: str, max_image_size: int) -> bool:
+    """Whether the existing depth map of ``view`` has the size ``max_image_size`` gives (a
+    resumed run with another size recomputes it, rather than mixing sizes)."""
+    cam = resized_view(view, max_image_size).camera
+    return array_shape(ws.depth_map_path(view.name, kind)) == (cam.height, cam.width)
+
+
 def write_maps(ws: Workspace, name: str, kind: str, depth: np.ndarray, normal: np.ndarray) -> None:
     # Normal first: a map pair counts as present only once the depth (checked too) is written.
     write_array(ws.normal_map_path(name, kind), normal)
@@ -235,7 +242,8 @@ def run_builtin(ws: Workspace, views: list[View], choices: dict[str, SourceChoic
         geometric = kind == "geometric"
         # a reference whose photometric map is new gets a new geometric map too
         fresh = {n for n in names if "seconds" in per_image[n].get("photometric", {})}
-        todo = [n for n in names if config.overwrite or not maps_exist(ws, n, kind) or (geometric and n in fresh)]
+        todo = [n for n in names if config.overwrite or not maps_exist(ws, n, kind) or (geometric and n in fresh)
+                or not maps_sized(ws, by_name[n], kind, config.max_image_size)]
         if len(todo) < len(names):
             print(f"mvs {kind}: {len(names) - len(todo)} of {len(names)} images already have maps, "
                   "skipping them (--overwrite recomputes)", flush=True)
