@@ -54,7 +54,6 @@ from mvgnerf.nerf.losses import METHODS, MethodName
 from mvgnerf.presets import from_preset
 from mvgnerf.scenes.synthetic import SceneConfig, generate_scene
 
-NerfMethod = MethodName
 LABELS = {
     "nerf": "NeRF (rgb only)",
     "nerf-depth": "NeRF + depth",
@@ -78,7 +77,7 @@ class CompareConfig:
     """Workspace with images, poses and a split (from `mvgnerf scene` or `mvgnerf sfm`); MVS priors are made if missing."""
     preset: Literal["default", "paper"] = "default"
     """default: the settings below (a fast field and a budget in minutes, beyond the paper); paper: the paper's protocol as the defaults (options given explicitly win): each NeRF at `mvgnerf train --preset paper` (vanilla 8x256 field, 1,024 rays, 64 + 128 samples, 250k steps, lr 5e-4 to 5e-5), meshes at tau = 50 on 256^3, MVS priors from COLMAP's PatchMatch where pycolmap has CUDA, else from the builtin PatchMatch (the table's caption says which)."""
-    methods: tuple[NerfMethod, ...] = ("nerf", "nerf-depth", "mvg-nerf")
+    methods: tuple[MethodName, ...] = ("nerf", "nerf-depth", "mvg-nerf")
     """NeRF variants to train, in table order (ablations: mvg-nerf-noconf, mvg-nerf-binary)."""
     baseline: bool = True
     """Also run COLMAP stereo fusion + Poisson meshing on the same MVS maps (the paper's COLMAP row)."""
@@ -194,7 +193,7 @@ def _rel(path: Path, root: Path) -> str:
 
 def _ensure_priors(ws: Workspace, config: CompareConfig, timings: dict) -> None:
     """MVS maps and confidence of the training views, made with the stages' defaults when missing."""
-    from mvgnerf.confidence import ConfidenceConfig, run_confidence
+    from mvgnerf.confidence import STAGE
     from mvgnerf.mvs import MvsConfig, run_mvs
 
     need = any(m != "nerf" for m in config.methods) or config.baseline
@@ -205,19 +204,32 @@ def _ensure_priors(ws: Workspace, config: CompareConfig, timings: dict) -> None:
         t = time.perf_counter()
         run_mvs(MvsConfig(workspace=ws.root, backend=mvs_backend_for(config), device=config.device))
         timings["mvs"] = time.perf_counter() - t
-    from mvgnerf.mvs import fuse
-
-    modes = {METHODS[m].confidence_mode for m in config.methods} - {None}
-    for mode in sorted(modes, key=("reprojection", "binary").index):
-        if ws.stage("confidence" if mode == "reprojection" else f"confidence-{mode}") is not None:
-            continue
+    for mode in _missing_confidence(ws, config.methods):
         print(f"\n[compare] confidence: {'forward-backward reprojection' if mode == 'reprojection' else mode} "
               "confidence", flush=True)
         t = time.perf_counter()
-        if mode == "binary" and not (ws.stereo_dir / "fused.ply").is_file():
-            fuse(ws)  # the binary ablation marks the pixels that agree with the fused cloud
-        run_confidence(ConfidenceConfig(workspace=ws.root, mode=mode, device=config.device))
-        timings["confidence" if mode == "reprojection" else f"confidence-{mode}"] = time.perf_counter() - t
+        _make_confidence(ws, mode, config.device)
+        timings[STAGE[mode]] = time.perf_counter() - t
+
+
+def _missing_confidence(ws: Workspace, methods) -> list[str]:
+    """The confidence modes ``methods`` read whose maps ``ws`` lacks (reprojection first)."""
+    from mvgnerf.confidence import STAGE
+
+    modes = {METHODS[m].confidence_mode for m in methods} - {None}
+    return [m for m in sorted(modes, key=list(STAGE).index) if ws.stage(STAGE[m]) is None]
+
+
+def _make_confidence(ws: Workspace, mode: str, device: str, previews: bool = False, overwrite: bool = False) -> int:
+    """``mvgnerf confidence`` in ``mode``; the binary ablation marks the pixels that agree
+    with the fused cloud, so it fuses the maps first when ``stereo/fused.ply`` is missing."""
+    from mvgnerf.confidence import ConfidenceConfig, run_confidence
+    from mvgnerf.mvs import fuse
+
+    if mode == "binary" and not (ws.stereo_dir / "fused.ply").is_file():
+        fuse(ws)
+    return run_confidence(ConfidenceConfig(workspace=ws.root, mode=mode, previews=previews, device=device,
+                                           overwrite=overwrite))
 
 
 def _image_and_map_metrics(ws: Workspace, run_dir: Path, config: CompareConfig) -> dict:
@@ -407,7 +419,7 @@ def _compare_plan(ws: Workspace, config: CompareConfig) -> list:
     estimates = []
     geometric = any(m != "nerf" for m in config.methods) or config.baseline
     if geometric and ws.stage("mvs") is None:
-        conf = ws.stage("confidence") is None and any(m.startswith(("nerf-depth", "mvg-nerf")) for m in config.methods)
+        conf = bool(_missing_confidence(ws, config.methods))
         estimates += estimate_mvs(ws, MvsConfig(workspace=ws.root, backend=mvs_backend_for(config), device=config.device),
                                   conf)
     todo = [m for m in config.methods if config.overwrite or not (config.output_dir() / "methods" / f"{m}.json").is_file()]
@@ -550,6 +562,7 @@ def run_compare(config: CompareConfig) -> int:
     if results["claim"]:
         for c in results["claim"]["checks"]:
             print(f"  [{'x' if c['holds'] else ' '}] {c['text']}")
+    from mvgnerf.confidence import STAGE
     from mvgnerf.plan import format_actuals
 
     actual = {**{k: v for k, v in timings.items() if k in ("mvs", "confidence")},
@@ -569,7 +582,7 @@ class RunConfig:
     """Workspace to create (or to resume: finished stages are kept)."""
     poses: Literal["auto", "estimate", "known"] = "auto"
     """Estimate the cameras with COLMAP, or import known ones (see `mvgnerf sfm --help`)."""
-    method: NerfMethod = "mvg-nerf"
+    method: MethodName = "mvg-nerf"
     """NeRF variant to train (see `mvgnerf train --help`)."""
     max_image_size: int = MAX_IMAGE_SIZE
     """Longest side of the MVS maps in pixels (0: the photos' size; see `mvgnerf mvs --help`): larger photos are reduced for MVS only, the NeRF trains on the full photos."""
@@ -597,6 +610,7 @@ def run_all(config: RunConfig) -> int:
     from mvgnerf.mesh import MeshConfig, run_mesh
     from mvgnerf.mvs import MvsConfig, run_mvs
     from mvgnerf.nerf import RenderConfig, TrainConfig, run_render, run_train
+    from mvgnerf.confidence import STAGE
     from mvgnerf.plan import format_actuals
     from mvgnerf.sfm import SfmConfig, run_sfm
 
@@ -607,7 +621,7 @@ def run_all(config: RunConfig) -> int:
     ws = Workspace(config.output)
     geometric = config.method != "nerf"
     mode = METHODS[config.method].confidence_mode  # the confidence maps the method reads (None: none)
-    confidence_stage = "confidence" if mode in (None, "reprojection") else f"confidence-{mode}"
+    confidence_stage = STAGE[mode or "reprojection"]
     mvs = MvsConfig(workspace=ws.root, max_image_size=config.max_image_size, fuse=False, previews=True,
                     device=config.device, overwrite=config.overwrite)
     train = TrainConfig(workspace=ws.root, method=config.method, field=config.field, run_name=config.method,
@@ -621,7 +635,8 @@ def run_all(config: RunConfig) -> int:
         ("sfm", lambda: run_sfm(SfmConfig(images=config.images, output=config.output, poses=config.poses,
                                           overwrite=config.overwrite))),
         ("mvs", lambda: run_mvs(mvs)) if geometric else None,
-        ("confidence", lambda: _run_confidence(ws, mode, config)) if mode is not None else None,
+        ("confidence", lambda: _make_confidence(ws, mode, config.device, previews=True, overwrite=config.overwrite))
+        if mode is not None else None,
         ("train", lambda: run_train(train)),
         ("render", lambda: (run_render(RenderConfig(workspace=ws.root, run=config.method, views="test",
                                                     downscale=config.render_downscale, device=config.device)),
@@ -657,17 +672,6 @@ def run_all(config: RunConfig) -> int:
     print(f"\nrun finished in {time.perf_counter() - start:.0f} s; workspace {ws.root.resolve()}"
           + (f", mesh {ws.root / mesh}" if mesh else "") + f"\n  report: {report.resolve()}")
     return 0
-
-
-def _run_confidence(ws: Workspace, mode: str, config: RunConfig) -> int:
-    """``mvgnerf confidence`` in the method's mode; the binary ablation's needs the fused cloud first."""
-    from mvgnerf.confidence import ConfidenceConfig, run_confidence
-    from mvgnerf.mvs import fuse
-
-    if mode == "binary" and not (ws.stereo_dir / "fused.ply").is_file():
-        fuse(ws)
-    return run_confidence(ConfidenceConfig(workspace=ws.root, mode=mode, previews=True, device=config.device,
-                                           overwrite=config.overwrite))
 
 
 ORBIT_FRAMES = 8  # renders along an orbit for the run's report, at 1/ORBIT_DOWNSCALE size

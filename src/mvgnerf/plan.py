@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from mvgnerf.data.camera import resized_view
+from mvgnerf.data.camera import capped_size, resized_view
 from mvgnerf.data.workspace import Workspace
 
 
@@ -71,8 +71,8 @@ def estimate_mvs(ws: Workspace, mvs_config, confidence: bool) -> list[Estimate]:
     seconds = _timed(lambda: result.setdefault("r", patch_match(vs, mvs_config.patchmatch, gen)))
     h, w = result["r"].depth.shape
     per_px_src = seconds / (h * w * len(srcs))
-    work = sum(np.prod([resized_view(by_name[n], mvs_config.max_image_size).camera.height,
-                        resized_view(by_name[n], mvs_config.max_image_size).camera.width]) * len(choices[n].sources)
+    cap = mvs_config.max_image_size
+    work = sum(np.prod(capped_size(by_name[n].camera.width, by_name[n].camera.height, cap)) * len(choices[n].sources)
                for n in names)
     pm = mvs_config.patchmatch
     geom = pm.geom_iterations / max(pm.num_iterations, 1) if mvs_config.geometric else 0.0

@@ -18,6 +18,7 @@ from mvgnerf.confidence.reprojection import (
     update_k_smallest,
 )
 from mvgnerf.confidence.stage import (
+    STAGE,
     ConfidenceConfig,
     compute_confidence,
     confidence_path,
@@ -30,6 +31,7 @@ __all__ = [
     "aggregate_k_smallest",
     "compute_confidence",
     "confidence_from_error",
+    "STAGE",
     "confidence_path",
     "forward_backward_error",
     "forward_backward_error_map",

@@ -48,7 +48,7 @@ from tqdm import tqdm
 
 from mvgnerf.data.arrays import array_shape, read_array, write_array
 from mvgnerf.data.atomic import atomic_path
-from mvgnerf.data.camera import View, capped_size, resized_view
+from mvgnerf.data.camera import View, capped_size
 from mvgnerf.data.executor import Executor, make_executor
 from mvgnerf.data.colmap_log import colmap_log
 from mvgnerf.data.colmap import SparsePoints, to_colmap_dense_pixels, write_model
@@ -128,8 +128,8 @@ def maps_exist(ws: Workspace, name: str, kind: str) -> bool:
 def maps_sized(ws: Workspace, view: View, kind: str, max_image_size: int) -> bool:
     """Whether the existing depth map of ``view`` has the size ``max_image_size`` gives (a
     resumed run with another size recomputes it, rather than mixing sizes)."""
-    cam = resized_view(view, max_image_size).camera
-    return array_shape(ws.depth_map_path(view.name, kind)) == (cam.height, cam.width)
+    size = capped_size(view.camera.width, view.camera.height, max_image_size)
+    return array_shape(ws.depth_map_path(view.name, kind)) == size[::-1]
 
 
 def write_maps(ws: Workspace, name: str, kind: str, depth: np.ndarray, normal: np.ndarray) -> None:
@@ -141,7 +141,7 @@ def write_maps(ws: Workspace, name: str, kind: str, depth: np.ndarray, normal: n
 def image_size_report(views: list[View], names: list[str], max_image_size: int) -> dict:
     """The manifest's record of the maps' size: the cap and the sizes it gave."""
     by_name = {v.name: v for v in views}
-    sizes = sorted({(c.width, c.height) for n in names if (c := resized_view(by_name[n], max_image_size).camera)})
+    sizes = sorted({capped_size(by_name[n].camera.width, by_name[n].camera.height, max_image_size) for n in names})
     images = sorted({(by_name[n].camera.width, by_name[n].camera.height) for n in names})
     return {"max_image_size": max_image_size, "map_sizes": [list(x) for x in sizes],
             "image_sizes": [list(x) for x in images]}
@@ -310,7 +310,7 @@ def run_colmap(ws: Workspace, config: MvsConfig, names: list[str]) -> dict:
         opts.depth_max = config.depth_max
     opts.max_image_size = config.max_image_size if config.max_image_size > 0 else -1
     views = ws.views()
-    sizes = {v.name: (c.width, c.height) for v in views if (c := resized_view(v, config.max_image_size).camera)}
+    sizes = {v.name: capped_size(v.camera.width, v.camera.height, config.max_image_size) for v in views}
     for sub in ("depth_maps", "normal_maps", "consistency_graphs"):
         (ws.stereo_dir / sub).mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
