@@ -53,6 +53,7 @@ from mvgnerf.mvs.config import MAX_IMAGE_SIZE
 from mvgnerf.nerf.losses import METHODS, MethodName
 from mvgnerf.presets import from_preset
 from mvgnerf.scenes.synthetic import SceneConfig, generate_scene
+from mvgnerf.scenes.objects import PresetName
 
 LABELS = {
     "nerf": "NeRF (rgb only)",
@@ -803,7 +804,7 @@ class DemoConfig:
 
     output: Annotated[Path, tyro.conf.arg(aliases=("-o",))] = Path("mvgnerf-demo")
     """Folder for the demo's workspaces (OUTPUT/scene, and OUTPUT/sfm with --sfm)."""
-    preset: Literal["object", "truck"] = "object"
+    preset: PresetName = "object"
     """Built-in scene to generate (see `mvgnerf scene --help`)."""
     quick: bool = False
     """A run of about three minutes: 20 views at 200x150, 20 s of training per method, meshes at 128^3 at each method's auto threshold."""

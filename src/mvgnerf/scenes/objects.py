@@ -5,14 +5,18 @@ mesh; the union of the meshes *is* the ground-truth surface, so rendered depth a
 normals are exact for it. Materials are solid (3-D) procedural textures, so texture
 is consistent across views without UV maps.
 
-Each preset includes the cases where MVS is known to fail, so that confidence
-matters: a textureless object, a shiny (view-dependent, mirror-like) one, thin
-structures, and objects occluding each other.
+Each of ``object`` and ``truck`` includes the cases where MVS is known to fail, so
+that confidence matters: a textureless object, a shiny (view-dependent, mirror-like)
+one, thin structures, and objects occluding each other. ``turntable`` is the hard case
+for SfM instead: one weakly textured object on a dark, featureless turntable, a black
+background, and a narrow field of view, as a real turntable capture.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 import trimesh
@@ -31,6 +35,7 @@ class Material:
     specular: float = 0.05  # Blinn-Phong highlight strength
     shininess: float = 16.0
     mirror: float = 0.0  # weight of the reflected environment: view-dependent appearance
+    contrast: float = 1.0  # amplitude of the brightness noise; < 1 is weak texture
     seed: int = 0
 
 
@@ -40,6 +45,16 @@ class SceneObject:
     mesh: trimesh.Trimesh
     material: Material
     tags: tuple[str, ...] = ()  # "ground", "textureless", "shiny", "thin"
+
+
+@dataclass(frozen=True)
+class Capture:
+    """A preset's default photos (``mvgnerf scene`` options left unset take these)."""
+
+    num_views: int = 30
+    width: int = 320
+    height: int = 240
+    fov_deg: float = 56.0  # horizontal
 
 
 @dataclass
@@ -54,6 +69,8 @@ class SceneSpec:
     rig_radius: float
     rig_elevations_deg: tuple[float, ...]  # cameras cycle through these elevations
     light_dir: np.ndarray = field(default_factory=lambda: np.array([0.4, -0.3, 0.85]))  # towards the light
+    background: tuple[float, float, float] | None = None  # constant environment colour; None: sky and floor
+    capture: Capture = field(default_factory=Capture)
 
     def object_ids(self) -> dict[int, SceneObject]:
         """Object ids as written in ``gt/object_ids``: 0 is background, objects count from 1."""
@@ -171,6 +188,53 @@ def truck_preset() -> SceneSpec:
         rig_radius=6.5,
         rig_elevations_deg=(12.0, 20.0, 28.0),
     )
+
+
+# Weak enough that neighbouring views share only 100-150 verified SIFT matches, as in the
+# real turntable captures this preset stands for (most unregistered photos there had 100-180).
+CLAY = Material((0.58, 0.52, 0.45), (0.78, 0.72, 0.65), texture_scale=12.0, specular=0.04, contrast=0.5, seed=6)
+DARK = Material((0.05, 0.05, 0.055), (0.05, 0.05, 0.055), textured=False, specular=0.0)
+
+
+def _lathe(profile: list[tuple[float, float]], sections: int = 96) -> trimesh.Trimesh:
+    """A closed surface of revolution about z through ``(radius, z)`` points, bottom to top."""
+    points = np.array([(0.0, profile[0][1]), *profile, (0.0, profile[-1][1])])
+    return trimesh.creation.revolve(points, sections=sections)
+
+
+def turntable_preset() -> SceneSpec:
+    """A clay figurine on a dark turntable: weak texture, no background, 30 degrees of view.
+
+    The hard case for SfM: few, low-contrast features, all on one object, seen from a
+    single ring of 48 views at 640x480.
+    """
+    body = _lathe([(0.20, 0.04), (0.26, 0.12), (0.22, 0.30), (0.15, 0.46), (0.17, 0.56), (0.10, 0.64)])
+    objects = [
+        SceneObject("turntable", cylinder(0.55, 0.04, [0.0, 0.0, 0.0]), DARK, ("textureless",)),
+        SceneObject("body", body, CLAY),
+        SceneObject("head", sphere(0.13, [0.0, 0.02, 0.74]), CLAY),
+        SceneObject("arm", box([0.34, 0.08, 0.08], [0.16, 0.0, 0.44], yaw_deg=25.0), CLAY),
+        SceneObject("block", box([0.16, 0.16, 0.12], [-0.28, 0.18, 0.10], yaw_deg=10.0), CLAY),
+    ]
+    return SceneSpec(
+        "turntable",
+        objects,
+        box_min=np.array([-0.6, -0.6, -0.02]),
+        box_max=np.array([0.6, 0.6, 0.92]),
+        rig_center=np.array([0.0, 0.0, 0.42]),
+        rig_radius=3.0,
+        rig_elevations_deg=(25.0,),
+        background=(0.02, 0.02, 0.02),
+        capture=Capture(num_views=48, width=640, height=480, fov_deg=30.0),
+    )
+
+
+PRESETS: dict[str, Callable[[], SceneSpec]] = {
+    "object": object_preset,
+    "truck": truck_preset,
+    "turntable": turntable_preset,
+}
+PresetName = Literal[tuple(PRESETS)]  # type: ignore[valid-type]
 
 
 def mesh_preset(path: str, up: str = "y", height: float = 0.8) -> SceneSpec:

@@ -55,6 +55,13 @@ class SceneMesh:
         self.faces = np.asarray(self.mesh.faces)
         self.intersector = _Intersector(self.mesh)
         self.light_dir = spec.light_dir / np.linalg.norm(spec.light_dir)
+        self.background = spec.background
+
+    def environment(self, d: np.ndarray) -> np.ndarray:
+        """Colour ``[N, 3]`` seen along unit directions ``[N, 3]`` that meet no surface."""
+        if self.background is None:
+            return environment(d)
+        return np.broadcast_to(np.asarray(self.background, dtype=np.float64), d.shape).copy()
 
     def first_hit(self, origins: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Hit triangle per ray (-1 for a miss), float64 ray parameter ``t`` and barycentrics.
@@ -134,7 +141,8 @@ def albedo(material: Material, x: np.ndarray) -> np.ndarray:
     """Solid-texture colour ``[N, 3]`` at world points ``[N, 3]``.
 
     Five octaves of value noise (persistence 0.7, so fine detail keeps contrast for
-    MVS) blend the two colours; a second noise field modulates brightness.
+    MVS) blend the two colours; a second noise field modulates brightness by
+    ``±0.3 contrast``.
     """
     a = np.asarray(material.color_a)
     if not material.textured:
@@ -147,7 +155,8 @@ def albedo(material: Material, x: np.ndarray) -> np.ndarray:
         total += amp
         amp *= 0.7
     s = np.clip((s / total - 0.5) * 3.0 + 0.5, 0.0, 1.0)  # stretch contrast
-    shade = 0.7 + 0.6 * value_noise(x * material.texture_scale * 4.0 + 17.0, material.seed * 7 + 5)
+    c = material.contrast
+    shade = (1.0 - 0.3 * c) + 0.6 * c * value_noise(x * material.texture_scale * 4.0 + 17.0, material.seed * 7 + 5)
     return (a + (b - a) * s[:, None]) * shade[:, None]
 
 
@@ -167,7 +176,7 @@ def shade(scene: SceneMesh, origins: np.ndarray, dirs: np.ndarray, shadows: bool
     """Colour ``[N, 3]`` of rays ``[N, 3]``."""
     tri, t, bary = scene.first_hit(origins, dirs)
     unit = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
-    rgb = environment(unit)
+    rgb = scene.environment(unit)
     hit = np.nonzero(tri >= 0)[0]
     if len(hit) == 0:
         return rgb
@@ -196,7 +205,7 @@ def shade(scene: SceneMesh, origins: np.ndarray, dirs: np.ndarray, shadows: bool
         c = diffuse + spec[:, None]
         if m.mirror > 0:
             r = -v[sel] + 2.0 * np.einsum("ij,ij->i", n[sel], v[sel])[:, None] * n[sel]
-            c = (1.0 - m.mirror) * c + m.mirror * environment(r)
+            c = (1.0 - m.mirror) * c + m.mirror * scene.environment(r)
         out[sel] = c
     rgb[hit] = out
     return np.clip(rgb, 0.0, 1.0)

@@ -35,7 +35,7 @@ from mvgnerf.data.ply import write_point_ply
 from mvgnerf.data.split import make_split
 from mvgnerf.data.workspace import Workspace
 from mvgnerf.errors import MvgnerfError
-from mvgnerf.scenes.objects import SceneSpec, mesh_preset, object_preset, truck_preset
+from mvgnerf.scenes.objects import PRESETS, Capture, PresetName, SceneSpec, mesh_preset
 from mvgnerf.scenes.render import SceneMesh, render_view
 
 
@@ -45,20 +45,20 @@ class SceneConfig:
 
     output: Annotated[Path, tyro.conf.arg(aliases=("-o",))] = Path("mvgnerf-scene")
     """Workspace folder to create."""
-    preset: Literal["object", "truck"] = "object"
-    """'object': a tabletop about 2 units across seen from a ring of cameras; 'truck': a wider outdoor-like scene (truck, barrels, wall, fence) seen from further away."""
+    preset: PresetName = "object"
+    """'object': a tabletop about 2 units across seen from a ring of cameras; 'truck': a wider outdoor-like scene (truck, barrels, wall, fence) seen from further away; 'turntable': the hard case for SfM, a weakly textured figurine on a dark turntable against a black background, 48 views on one ring at 640x480 with a 30-degree field of view."""
     mesh: Path | None = None
     """Render this mesh (OBJ, PLY, STL, OFF) on a textured ground plane instead of a preset."""
     mesh_up: Literal["x", "y", "z"] = "y"
     """Which axis of --mesh points up (the Stanford meshes are y-up)."""
-    num_views: int = 30
-    """Number of views on the camera ring."""
-    width: int = 320
-    """Image width in pixels."""
-    height: int = 240
-    """Image height in pixels."""
-    fov_deg: float = 56.0
-    """Horizontal field of view in degrees."""
+    num_views: int | None = None
+    """Number of views on the camera ring (default: the preset's, 30; turntable 48)."""
+    width: int | None = None
+    """Image width in pixels (default: the preset's, 320; turntable 640)."""
+    height: int | None = None
+    """Image height in pixels (default: the preset's, 240; turntable 480)."""
+    fov_deg: float | None = None
+    """Horizontal field of view in degrees (default: the preset's, 56; turntable 30)."""
     supersample: int = 2
     """Colour is averaged over supersample x supersample rays per pixel (depth is exact at the pixel centre)."""
     shadows: bool = True
@@ -73,6 +73,13 @@ class SceneConfig:
     """Seed of the train/test split and of the point sampling."""
     overwrite: bool = False
     """Replace an existing workspace at --output (only once the new one is complete)."""
+
+    def __post_init__(self) -> None:
+        # Photo options left unset take the preset's capture (a user's mesh: the default one).
+        capture = PRESETS[self.preset]().capture if self.mesh is None and self.preset in PRESETS else Capture()
+        for key in ("num_views", "width", "height", "fov_deg"):
+            if getattr(self, key) is None:
+                setattr(self, key, getattr(capture, key))
 
 
 def make_camera(width: int, height: int, fov_deg: float) -> Camera:
@@ -123,7 +130,8 @@ def resolve_spec(config: SceneConfig) -> SceneSpec:
         if not config.mesh.exists():
             raise MvgnerfError(f"mesh {config.mesh} does not exist", hint="check the --mesh path")
         return mesh_preset(str(config.mesh), up=config.mesh_up)
-    return {"object": object_preset, "truck": truck_preset}[config.preset]()
+    return PRESETS[config.preset]()
+
 
 
 def _check_output(config: SceneConfig) -> None:
