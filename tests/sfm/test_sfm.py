@@ -15,6 +15,7 @@ from sfm_helpers import KERMIT_SIZE, leftovers
 from mvgnerf.data.workspace import Workspace
 from mvgnerf.errors import MvgnerfError
 from mvgnerf.sfm import SfmConfig, run_sfm
+from mvgnerf.sfm import colmap_steps as steps
 
 
 def _stage(ws: Path) -> dict:
@@ -53,13 +54,19 @@ def test_workspace_opens_in_pycolmap_with_pinhole_cameras(kermit_ws):
     assert names == {p.name for p in (kermit_ws / "images").iterdir()}
 
 
-def test_principal_point_refined_and_kept_near_the_centre(kermit_ws):
+def test_principal_point_decision_follows_the_reprojection_error(kermit_ws):
     reg = _stage(kermit_ws)["registration"]
-    assert reg["principal_point"].startswith("refined")
+    pp = reg["principal_point"]
+    errors = pp["mean_reprojection_error_px"]
+    gain = 1 - errors["refined"] / errors["fixed"]
+    should_refine = gain >= steps.MIN_PRINCIPAL_POINT_GAIN and pp["shift_px"] <= steps.MAX_PRINCIPAL_POINT_SHIFT * 640
+    assert pp["decision"] == ("refined" if should_refine else "kept at the centre"), pp
     (cam,) = reg["cameras"]
     assert cam["model"] == "SIMPLE_RADIAL" and (cam["width"], cam["height"]) == (640, 480)
     f, cx, cy, _ = cam["params"]
-    assert abs(cx - 320) < 64 and abs(cy - 240) < 64 and 300 < f < 1500
+    assert [cx, cy] == (pytest.approx(pp["refined"]) if should_refine else [320.0, 240.0])
+    assert 300 < f < 1500
+    assert reg["mean_reprojection_error_px"] == pytest.approx(errors["refined" if should_refine else "fixed"], rel=1e-6)
 
 
 def test_stereo_folder_is_colmaps_layout(kermit_ws):

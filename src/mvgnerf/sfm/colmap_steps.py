@@ -39,14 +39,21 @@ def extract_features(
     names: list[str],
     single_camera: bool,
     camera_model: str | None = None,
+    affine: bool = False,
+    peak_threshold_scale: float = 1.0,
 ) -> None:
-    """SIFT keypoints and descriptors of ``names`` (relative to ``image_dir``) into ``database``."""
+    """SIFT keypoints and descriptors of ``names`` (relative to ``image_dir``) into ``database``;
+    ``affine``: affine-covariant features with domain-size pooling (slower, more robust);
+    ``peak_threshold_scale``: times COLMAP's contrast threshold (< 1 finds features on weak texture)."""
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = camera_model or config.camera_model
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.max_image_size = config.max_image_size
     extraction.num_threads = config.num_threads
     extraction.sift.max_num_features = config.max_num_features
+    extraction.sift.estimate_affine_shape = affine
+    extraction.sift.domain_size_pooling = affine
+    extraction.sift.peak_threshold *= peak_threshold_scale
     mode = pycolmap.CameraMode.SINGLE if single_camera else pycolmap.CameraMode.PER_IMAGE
     try:
         pycolmap.extract_features(
@@ -86,10 +93,12 @@ def _verification_options(config: SfmConfig) -> pycolmap.TwoViewGeometryOptions:
     return verification
 
 
-def match_features(config: SfmConfig, database: Path, matcher: str) -> None:
-    """Match SIFT features between the pairs ``matcher`` proposes and verify them geometrically."""
+def match_features(config: SfmConfig, database: Path, matcher: str, guided: bool = False) -> None:
+    """Match SIFT features between the pairs ``matcher`` proposes and verify them geometrically;
+    ``guided``: match again along the verified geometry (more inliers on weak texture)."""
     matching = pycolmap.FeatureMatchingOptions()
     matching.num_threads = config.num_threads
+    matching.guided_matching = guided
     verification = _verification_options(config)
     try:
         if matcher == "exhaustive":
@@ -183,46 +192,83 @@ def min_num_matches(config: SfmConfig) -> int:
 
 
 MAX_PRINCIPAL_POINT_SHIFT = 0.1  # of the longest image side; a larger shift is taken as drift
+# The refinement must lower the mean reprojection error by this fraction to be kept. Two
+# more parameters always lower it a little, by fitting noise; measured in
+# benchmarks/RESULTS.md, `sfm-vs-plain`: a real lens's off-centre principal point lowers it by
+# far more, an exact pinhole camera's by far less.
+MIN_PRINCIPAL_POINT_GAIN = 0.05
 
 
-def refine_principal_point(config: SfmConfig, reconstruction):
-    """One global bundle adjustment that also refines the principal point.
-
-    Mapping keeps the principal point at the image centre (COLMAP's default, stable
-    while few images are registered); once the model is complete, a real lens's
-    off-centre principal point is well determined by all views of a shared camera
-    and freeing it removes a constant rotation bias (benchmarks/RESULTS.md, `sfm-camera-models`). Only for
-    a shared camera. Returns ``(reconstruction, status)``: the input unchanged when the
-    refinement is off, fails, or moves the principal point implausibly far
-    (:data:`MAX_PRINCIPAL_POINT_SHIFT`), with a warning.
-    """
-    if not config.refine_principal_point:
-        return reconstruction, "off"
-    if reconstruction.num_cameras() != 1:
-        return reconstruction, "skipped (one camera per photo)"
-    refined = pycolmap.Reconstruction(reconstruction)  # a copy: keep the input to fall back on
+def global_bundle_adjustment(config: SfmConfig, reconstruction, refine_principal_point: bool) -> str | None:
+    """One global bundle adjustment of ``reconstruction`` in place (poses, points, the
+    intrinsics ``config`` refines). Returns ``None``, or why it failed."""
     options = pycolmap.BundleAdjustmentOptions()
     options.refine_focal_length = config.refine_focal_length
     options.refine_extra_params = config.refine_extra_params
-    options.refine_principal_point = True
+    options.refine_principal_point = refine_principal_point
     options.print_summary = False
     ba_config = pycolmap.BundleAdjustmentConfig()
-    for image_id in refined.reg_image_ids():
+    for image_id in reconstruction.reg_image_ids():
         ba_config.add_image(image_id)
     ba_config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)  # as COLMAP's global BA
     try:
         # The adjuster object, not pycolmap.bundle_adjustment(), which resets glog to INFO.
-        summary = pycolmap.create_default_bundle_adjuster(options, ba_config, refined).solve()
-        failed = summary.termination_type == pycolmap.BundleAdjustmentTerminationType.FAILURE
+        summary = pycolmap.create_default_bundle_adjuster(options, ba_config, reconstruction).solve()
     except Exception as exc:  # pycolmap raises RuntimeError/ValueError with COLMAP's message
-        failed = str(exc) or True
+        return str(exc) or "error"
+    return "failure" if summary.termination_type == pycolmap.BundleAdjustmentTerminationType.FAILURE else None
+
+
+def mean_reprojection_error(reconstruction) -> float:
+    """Mean reprojection error (px) of the current poses and points (COLMAP caches each
+    point's error; bundle adjustment leaves the cache stale)."""
+    reconstruction.update_point_3d_errors()
+    return float(reconstruction.compute_mean_reprojection_error())
+
+
+def principal_point_decision(before: float, after: float, shift: float, limit: float,
+                             failed: str | None = None) -> tuple[bool, str]:
+    """Whether a refined principal point is kept, and why (the rule of :func:`refine_principal_point`)."""
+    if failed:
+        return False, f"bundle adjustment failed ({failed})"
+    if shift > limit:
+        return False, f"it moved {shift:.0f} px from the image centre"
+    gain = (before - after) / before if before > 0 else 0.0
+    if gain < MIN_PRINCIPAL_POINT_GAIN:
+        return False, (f"it lowered the mean reprojection error by only {100 * gain:.1f} % "
+                       f"({before:.3f} -> {after:.3f} px; {100 * MIN_PRINCIPAL_POINT_GAIN:.0f} % needed)")
+    return True, f"{shift:.1f} px from the image centre, mean reprojection error {before:.3f} -> {after:.3f} px"
+
+
+def refine_principal_point(config: SfmConfig, reconstruction) -> tuple[object, dict]:
+    """One global bundle adjustment that also refines the principal point, kept only when it helps.
+
+    Mapping keeps the principal point at the image centre (COLMAP's default, stable
+    while few images are registered); once the model is complete, a real lens's
+    off-centre principal point is well determined by all views of a shared camera
+    and freeing it removes a constant rotation bias (benchmarks/RESULTS.md,
+    `sfm-camera-models`). Only for a shared camera. The refined model is kept when the
+    mean reprojection error falls by :data:`MIN_PRINCIPAL_POINT_GAIN` or more and the
+    principal point stays within :data:`MAX_PRINCIPAL_POINT_SHIFT` of the centre;
+    otherwise the input stands (an exact pinhole camera keeps plain COLMAP's poses).
+    Returns ``(reconstruction, decision)``, the decision as the manifest records it.
+    """
+    if not config.refine_principal_point:
+        return reconstruction, {"decision": "off"}
+    if reconstruction.num_cameras() != 1:
+        return reconstruction, {"decision": "skipped: one camera per photo"}
+    refined = pycolmap.Reconstruction(reconstruction)  # a copy: keep the input to fall back on
+    failed = global_bundle_adjustment(config, refined, refine_principal_point=True)
     cam = next(iter(refined.cameras.values()))
     shift = math.hypot(cam.principal_point_x - cam.width / 2, cam.principal_point_y - cam.height / 2)
-    if failed or shift > MAX_PRINCIPAL_POINT_SHIFT * max(cam.width, cam.height):
-        why = f"bundle adjustment failed ({failed})" if failed else f"it moved {shift:.0f} px from the image centre"
-        print(f"warning: kept the principal point at the image centre: {why}", file=sys.stderr)
-        return reconstruction, f"rejected: {why}"
-    return refined, f"refined: {shift:.1f} px from the image centre"
+    before, after = mean_reprojection_error(reconstruction), mean_reprojection_error(refined)
+    limit = MAX_PRINCIPAL_POINT_SHIFT * max(cam.width, cam.height)
+    keep, why = principal_point_decision(before, after, shift, limit, failed)
+    decision = {"decision": "refined" if keep else "kept at the centre", "why": why,
+                "mean_reprojection_error_px": {"fixed": before, "refined": after}, "shift_px": shift,
+                "refined": [cam.principal_point_x, cam.principal_point_y]}
+    print(f"    principal point {'refined' if keep else 'kept at the image centre'}: {why}", flush=True)
+    return (refined if keep else reconstruction), decision
 
 
 # --------------------------------------------------------------------------- undistortion
@@ -295,6 +341,15 @@ def triangulate_known(config: SfmConfig, views: list[View], image_dir: Path, scr
 # --------------------------------------------------------------------------- reports
 
 
+def database_image_ids(database: Path) -> dict[str, int]:
+    """Image id per name in a COLMAP database."""
+    db = pycolmap.Database.open(database)
+    try:
+        return {im.name: im.image_id for im in db.read_all_images()}
+    finally:
+        db.close()
+
+
 def database_stats(database: Path) -> dict[str, dict]:
     """Per image name: keypoints, verified pairs and the best pair's inlier count."""
     db = pycolmap.Database.open(database)
@@ -317,8 +372,10 @@ def database_stats(database: Path) -> dict[str, dict]:
     return stats
 
 
-def unregistered_reason(name: str, stats: dict[str, dict], other_models: dict[str, int], min_inliers: int) -> str:
-    """Why COLMAP left ``name`` out, as far as the database tells."""
+def unregistered_reason(name: str, stats: dict[str, dict], other_models: dict[str, int], min_inliers: int,
+                        init_inliers: int | None = None) -> str:
+    """Why COLMAP left ``name`` out, as far as the database tells; ``init_inliers``: no
+    model exists at all, and starting one needs a pair with this many inliers."""
     s = stats.get(name)
     if s is None:
         return "COLMAP could not read the image"
@@ -330,6 +387,10 @@ def unregistered_reason(name: str, stats: dict[str, dict], other_models: dict[st
         return f"registered only in a separate model of {other_models[name]} photos, not connected to the largest"
     if s["best_inliers"] < min_inliers:
         return f"too few verified matches (best: {s['best_inliers']} with {s['best_partner']})"
+    if init_inliers is not None:
+        best = max(v["best_inliers"] for v in stats.values())
+        return (f"no model could be started: COLMAP needs a well-triangulated pair with {init_inliers} verified "
+                f"matches (the best pair of all photos has {best})")
     return (
         f"matched ({s['verified_pairs']} verified pairs, best {s['best_inliers']} inliers with {s['best_partner']}) "
         "but its pose could not be estimated from the 3-D points"

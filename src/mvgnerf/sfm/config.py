@@ -67,6 +67,12 @@ class SfmConfig:
     """Most SIFT features kept per image."""
     num_threads: int = -1
     """CPU threads for COLMAP (-1: all cores)."""
+    retry: bool = True
+    """When the first model leaves out photos that have verified matches, retry as an expert
+    would in COLMAP, keeping the best model: continue mapping with relaxed registration
+    thresholds, then more and affine-covariant SIFT features with guided matching, then
+    merge partial models; a changed model is re-triangulated and bundle-adjusted. Each
+    retry is logged and recorded in the manifest (stages.sfm.registration.retries)."""
     min_registered: int = 3
     """Fail when fewer photos than this register (absolute floor)."""
     min_registered_fraction: float = 0.5

@@ -19,7 +19,8 @@ and raw (distorted) models are scratch inside that folder and are deleted, unles
     manifest.json    split (seeded 90/10 over registered names), normalisation, and
                      stages.sfm: settings, timings, registration and bounds reports
     sfm/             only with --keep-database: database.db, distorted/N (the mapper's raw
-                     models), model/ (the one undistorted: largest, principal point refined)
+                     models), retries/ (the retries' models, and their database when more
+                     features were extracted), model/ (the one undistorted)
 """
 
 from __future__ import annotations
@@ -43,6 +44,7 @@ from mvgnerf.data.undistort import undistort_to_workspace
 from mvgnerf.data.workspace import Workspace
 from mvgnerf.errors import MvgnerfError
 from mvgnerf.sfm import colmap_steps as steps
+from mvgnerf.sfm import recovery
 from mvgnerf.sfm.bounds import SceneBounds, estimate_bounds
 from mvgnerf.sfm.config import SfmConfig
 from mvgnerf.sfm.inputs import PhotoSet, check_output, read_photo_set
@@ -105,18 +107,17 @@ def _finish(ws: Workspace, config: SfmConfig, start: float, progress: Progress, 
 # --------------------------------------------------------------------------- estimate
 
 
-def _registration_report(photos: PhotoSet, models: dict, best: int | None, database: Path, config: SfmConfig) -> dict:
-    """Which photos registered, and why the others did not (from COLMAP's database)."""
-    rec = models[best] if best is not None else None
-    registered = sorted(im.name for im in rec.images.values() if im.has_pose) if rec is not None else []
+def _registration_report(photos: PhotoSet, rec, others: list, database: Path, config: SfmConfig) -> dict:
+    """Which photos registered in ``rec``, and why the others did not (from COLMAP's database)."""
+    registered = sorted(recovery.registered_names(rec))
     elsewhere = {}
-    for k, other in models.items():
-        if k != best:
-            for im in other.images.values():
-                if im.has_pose:
-                    elsewhere[im.name] = other.num_reg_images()
+    for other in others:
+        for name in recovery.registered_names(other) - set(registered):
+            elsewhere[name] = other.num_reg_images()
     stats = steps.database_stats(database)
     min_inliers = steps.min_num_matches(config)
+    init = None if rec is not None else int(recovery.relaxed_options(config).mapper.init_min_num_inliers
+                                            if config.retry else steps.incremental_options(config).mapper.init_min_num_inliers)
     done = set(registered)
     missing = [n for n in photos.names if n not in done]
     return {
@@ -125,10 +126,10 @@ def _registration_report(photos: PhotoSet, models: dict, best: int | None, datab
         "skipped_unreadable": photos.skipped,
         "registered": len(registered),
         "required": steps.required_registered(config, len(photos.names)),
-        "unregistered": {n: steps.unregistered_reason(n, stats, elsewhere, min_inliers) for n in missing},
-        "models": sorted((m.num_reg_images() for m in models.values()), reverse=True),
+        "unregistered": {n: steps.unregistered_reason(n, stats, elsewhere, min_inliers, init) for n in missing},
+        "models": sorted((m.num_reg_images() for m in [rec, *others] if m is not None), reverse=True),
         "num_points3D": rec.num_points3D() if rec is not None else 0,
-        "mean_reprojection_error_px": float(rec.compute_mean_reprojection_error()) if rec is not None else None,
+        "mean_reprojection_error_px": steps.mean_reprojection_error(rec) if rec is not None else None,
         "mean_track_length": float(rec.compute_mean_track_length()) if rec is not None else None,
         "median_keypoints": float(np.median([s["keypoints"] for s in stats.values()])) if stats else 0.0,
     }
@@ -173,8 +174,15 @@ def build_estimated(config: SfmConfig) -> Workspace:
             steps.match_features(config, database, matcher)
         with progress.step("mapping", f"{config.mapper} mapping"):
             models = steps.run_mapper(config, database, photos.folder, scratch / "distorted", n)
-            best, rec = steps.largest_model(models)
-            report = _registration_report(photos, models, best, database, config)
+            if config.retry:
+                found = recovery.recover(config, database, photos.folder, photos.names, single, matcher, models,
+                                         scratch / "retries")
+            else:
+                best = steps.largest_model(models)[1]
+                found = recovery.Recovered(best, database, [m for m in models.values() if m is not best], [])
+            rec = found.model
+            report = _registration_report(photos, rec, found.others, found.database, config)
+            report["retries"] = [r.to_dict() for r in found.retries]
             _check_registration(report, photos.folder)
             rec, principal_point = steps.refine_principal_point(config, rec)
             model_dir = scratch / "model"
@@ -182,7 +190,7 @@ def build_estimated(config: SfmConfig) -> Workspace:
             rec.write(str(model_dir))
             report["principal_point"] = principal_point
             report["cameras"] = _camera_report(rec.cameras)
-            report["mean_reprojection_error_px"] = float(rec.compute_mean_reprojection_error())  # after refinement
+            report["mean_reprojection_error_px"] = steps.mean_reprojection_error(rec)  # after refinement
             print(f"    registered {report['registered']}/{report['readable']} photos, {rec.num_points3D()} points, "
                   f"mean reprojection error {report['mean_reprojection_error_px']:.2f} px", flush=True)
         with progress.step("undistortion", f"to PINHOLE ({_size_text(config)})"):
@@ -192,7 +200,8 @@ def build_estimated(config: SfmConfig) -> Workspace:
         outputs = {"images": "images", "sparse": "sparse", "stereo": "stereo"}
         if config.keep_database:
             shutil.move(str(scratch), str(tmp / KEPT))
-            outputs |= {"database": f"{KEPT}/database.db", "raw_models": f"{KEPT}/distorted", "model": f"{KEPT}/model"}
+            used = found.database.relative_to(scratch).as_posix()  # the retries' own database, if one was kept
+            outputs |= {"database": f"{KEPT}/{used}", "raw_models": f"{KEPT}/distorted", "model": f"{KEPT}/model"}
         else:
             shutil.rmtree(scratch)
         counts = {"views": report["registered"], "points": num_points}
@@ -235,7 +244,7 @@ def build_known(config: SfmConfig) -> Workspace:
                 points = points_from_reconstruction(rec, views)
                 write_model(ws.sparse_dir, views, points)
                 report["triangulated_points"] = len(points.xyz)
-                report["mean_reprojection_error_px"] = float(rec.compute_mean_reprojection_error())
+                report["mean_reprojection_error_px"] = steps.mean_reprojection_error(rec)
                 print(f"    {len(points.xyz)} points", flush=True)
                 if config.keep_database:
                     shutil.move(str(scratch), str(tmp / KEPT))
