@@ -3,6 +3,7 @@
 import hashlib
 
 import numpy as np
+import PIL.Image
 import pycolmap
 import pytest
 import torch
@@ -241,3 +242,27 @@ def test_truck_preset_and_user_mesh_render(tmp_path, shared_data):
 def test_missing_mesh_is_a_clear_error(tmp_path):
     with pytest.raises(MvgnerfError, match="does not exist"):
         generate_scene(SceneConfig(output=tmp_path / "x", mesh=tmp_path / "nope.obj"))
+
+
+def test_turntable_preset_is_a_weakly_textured_object_on_black(tmp_path):
+    from mvgnerf.data.images import read_image
+    from mvgnerf.scenes.objects import CLAY, WOOD
+    from mvgnerf.scenes.render import albedo
+
+    default = SceneConfig(preset="turntable")
+    assert (default.num_views, default.width, default.height, default.fov_deg) == (48, 640, 480, 30.0)
+    assert (SceneConfig().width, SceneConfig(preset="turntable", width=100).width) == (320, 100)
+    small = dict(num_views=4, width=80, height=60, num_gt_points=5000, num_sparse_points=100, supersample=1)
+    ws = generate_scene(SceneConfig(output=tmp_path / "tt", preset="turntable", **small))
+    objects = ws.read_manifest()["scene"]["objects"]
+    ground = [i for i, o in objects.items() if "ground" in o["tags"]]
+    assert [objects[i]["name"] for i in ground] == ["turntable"]
+    for path in sorted(ws.images_dir.glob("*.png")):
+        ids = np.asarray(PIL.Image.open(ws.gt_dir / "object_ids" / path.name))
+        rgb = read_image(path)
+        assert (ids == 0).mean() > 0.3  # mostly background at this field of view
+        np.testing.assert_allclose(rgb[ids == 0], 0.02, atol=1 / 255)  # constant, featureless
+        assert read_mask(ws.gt_dir / "masks" / path.name)[ids == int(ground[0])].sum() == 0
+    # weak texture: the clay's albedo varies far less than the textured presets' wood
+    x = np.random.default_rng(0).uniform(-1, 1, (20_000, 3))
+    assert albedo(CLAY, x).std(0).mean() < 0.5 * albedo(WOOD, x).std(0).mean()

@@ -210,7 +210,7 @@ def turntable_preset() -> SceneSpec:
     """
     body = _lathe([(0.20, 0.04), (0.26, 0.12), (0.22, 0.30), (0.15, 0.46), (0.17, 0.56), (0.10, 0.64)])
     objects = [
-        SceneObject("turntable", cylinder(0.55, 0.04, [0.0, 0.0, 0.0]), DARK, ("textureless",)),
+        SceneObject("turntable", cylinder(0.55, 0.04, [0.0, 0.0, 0.0]), DARK, ("ground", "textureless")),
         SceneObject("body", body, CLAY),
         SceneObject("head", sphere(0.13, [0.0, 0.02, 0.74]), CLAY),
         SceneObject("arm", box([0.34, 0.08, 0.08], [0.16, 0.0, 0.44], yaw_deg=25.0), CLAY),
