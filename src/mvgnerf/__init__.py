@@ -2,8 +2,9 @@
 NeRF (MVG-NeRF), meshes and an evaluation report.
 
 The package is split by stage (``sfm``, ``mvs``, ``nerf``, ``mesh``, ``eval``) plus
-``data`` (cameras, workspace, readers; imports no stage) and ``scenes`` (the built-in
-synthetic scenes). Stages talk through files in a workspace directory.
+``data`` (cameras, workspace, readers; imports no stage), ``ext`` (the one builder of
+the stages' C++ kernels; imports no stage) and ``scenes`` (the built-in synthetic
+scenes). Stages talk through files in a workspace directory.
 """
 
 from mvgnerf.errors import MvgnerfError

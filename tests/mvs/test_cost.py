@@ -116,15 +116,16 @@ def test_textureless_window_costs_max():
 
 
 def test_kernel_can_be_switched_off(monkeypatch):
-    """MVGNERF_MVS_KERNEL=torch (or no compiler) gives None, and callers use the torch cost."""
+    """MVGNERF_NO_EXT=1 (or no compiler) gives None, and callers use the torch cost."""
     import mvgnerf.mvs.kernel as km
+    from mvgnerf import ext
     from mvgnerf.mvs.patchmatch import resolve_kernel
 
-    monkeypatch.setattr(km, "_TRIED", False)
-    monkeypatch.setattr(km, "_KERNEL", None)
-    monkeypatch.setenv("MVGNERF_MVS_KERNEL", "torch")
-    assert km.load_kernel() is None
+    monkeypatch.setattr(ext, "_loaded", {})  # a fresh process as far as the builder knows
+    monkeypatch.setenv("MVGNERF_NO_EXT", "1")
+    with pytest.warns(RuntimeWarning, match="patchmatch C.. kernel is unavailable"):
+        assert km.load_kernel() is None
     assert resolve_kernel("auto", torch.device("cpu")) is None
-    with pytest.raises(RuntimeError, match="could not be built"):
+    with pytest.raises(RuntimeError, match="could not be built or is disabled.*MVGNERF_NO_EXT"):
         resolve_kernel("cpp", torch.device("cpu"))
     assert resolve_kernel("torch", torch.device("cpu")) is None

@@ -419,7 +419,7 @@ _SCALAR_CHECK = """
 import torch
 from mvgnerf.nerf import _ext
 from mvgnerf.nerf.fields import FastField
-assert _ext.load_kernel() is not None and "-mavx2" not in _ext._compile_flags()
+assert _ext.load_kernel() is not None and "-mavx2" not in _ext.extra_flags()
 torch.manual_seed(0)
 f = FastField(bound=1.5, levels=6, log2_table=10, base_resolution=4, finest_resolution=64)
 with torch.no_grad():
@@ -441,7 +441,7 @@ for a, b in zip(res[True], res[False]):
 
 
 @needs_kernel
-@pytest.mark.skipif("-mavx2" not in _ext._compile_flags(), reason="the default build is already the scalar one")
+@pytest.mark.skipif("-mavx2" not in _ext.extra_flags(), reason="the default build is already the scalar one")
 def test_portable_scalar_kernel_matches_torch():
     """The kernel built without AVX2 (its portable loops) agrees with the torch path too."""
     import os

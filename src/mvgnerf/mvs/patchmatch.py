@@ -50,7 +50,13 @@ from mvgnerf.mvs.geometry import (
     transfer_depth,
     triangulation_angle,
 )
-from mvgnerf.mvs.kernel import load_kernel, plane_costs_cpp, reprojection_errors_cpp, reprojection_terms
+from mvgnerf.mvs.kernel import (
+    kernel_status,
+    load_kernel,
+    plane_costs_cpp,
+    reprojection_errors_cpp,
+    reprojection_terms,
+)
 
 
 @dataclass(frozen=True)
@@ -94,7 +100,7 @@ class PatchMatchOptions:
     filter_min_angle_deg: float = 1.0
     """A supporting view must see the point under at least this triangulation angle (degrees)."""
     kernel: Literal["auto", "cpp", "torch"] = "auto"
-    """Cost implementation on CPU: 'cpp' the compiled C++ kernel (built once into ~/.cache/mvgnerf), 'torch' pure PyTorch, 'auto' cpp when it builds."""
+    """Cost implementation on CPU: 'cpp' the compiled C++ kernel (built once into ~/.cache/mvgnerf/ext; an error where it cannot be built or MVGNERF_NO_EXT=1), 'torch' pure PyTorch, 'auto' cpp when it builds."""
 
 
 @dataclass
@@ -178,7 +184,7 @@ def resolve_kernel(name: str, device: torch.device):
         return None
     kernel = load_kernel()
     if kernel is None and name == "cpp":
-        raise RuntimeError("the C++ PatchMatch kernel could not be built (see the warning above)")
+        raise RuntimeError(f"the C++ PatchMatch kernel could not be built or is disabled: {kernel_status()}")
     return kernel
 
 
