@@ -9,6 +9,13 @@ alignment; centre errors in % of the diameter of the reference camera centres).
 ``--baseline NAME ...`` also runs plain pycolmap with the same settings (extract, exhaustive
 match, incremental map; no checks, no undistortion) to show the stage adds no cost.
 
+``--vs-plain NAME ...`` is the acceptance table of the stage against plain pycolmap with
+pycolmap's own defaults (extract, exhaustive match, incremental map, largest model), run
+alternately on the same photos: the shared sets, ``temple_ring_1024`` (templeRing with
+both limited to 1,024 SIFT features: few features), and the built-in ``turntable``,
+``object`` and ``truck`` scenes (generated here, exact cameras). Registered photos,
+median and max rotation error and centre error after Sim(3) alignment, wall time.
+
 ``--study`` re-maps each calibrated set from the stage's own database (features and
 matches fixed) with other camera models and principal-point treatments, to choose
 the defaults by measurement.
@@ -34,7 +41,7 @@ import pycolmap  # noqa: E402
 from common import record, table  # noqa: E402
 from PIL import Image  # noqa: E402
 
-from mvgnerf.data.colmap import views_from_reconstruction  # noqa: E402
+from mvgnerf.data.colmap import read_model, views_from_reconstruction  # noqa: E402
 from mvgnerf.data.colmap_log import colmap_log  # noqa: E402
 from mvgnerf.data.images import list_images  # noqa: E402
 from mvgnerf.data.readers import read_poses  # noqa: E402
@@ -51,6 +58,11 @@ DATASETS = {
     "dtu_scan24": ("dtu_scan24/image", "dtu_scan24"),
 }
 TARGET_MEDIAN_ROT_DEG = 0.5
+SCENES = ("turntable", "object", "truck")  # built-in scenes for --vs-plain (exact cameras)
+FEW_FEATURES = {"temple_ring_1024": ("temple_ring", 1024)}  # a shared set with --max-num-features N
+VS_PLAIN = ["kermit", "temple_ring", "temple_ring_1024", "dtu_scan24", *SCENES]
+VS_HEADER = ["set", "photos", "run", "registered", "rot med deg", "rot max deg", "centre med %", "total s",
+             "time / plain", "retries", "principal point"]
 STAGE_HEADER = ["photos", "n", "registered", "features s", "matching s", "mapping s", "undistort s", "total s",
                 "rot med deg", "rot max deg", "centre med %", "pp (cx, cy) vs calibrated", "target met"]
 BOUNDS_ROWS: list[list] = []  # filled by run_stage: scene box vs the calibrated object region
@@ -181,13 +193,19 @@ def run_stage(name: str, photos: Path, ref_path: Path | None, work: Path, args) 
     return row, ws.root
 
 
-def run_plain_pycolmap(name: str, photos: Path, work: Path, threads: int) -> list:
-    """pycolmap's own defaults with the stage's settings: the cost floor of the stage."""
+def plain_pycolmap(photos: Path, work: Path, threads: int, max_num_features: int | None = None,
+                   max_image_size: int | None = 1600):
+    """pycolmap's own defaults: extract (one shared camera), exhaustive match, incremental
+    map. Returns ``(largest model or None, [extract s, match s, map s], number of photos)``."""
     work.mkdir(parents=True)
     database = work / "database.db"
     names = [p.name for p in list_images(photos)]
     extraction = pycolmap.FeatureExtractionOptions()
-    extraction.max_image_size, extraction.num_threads = 1600, threads
+    extraction.num_threads = threads
+    if max_image_size is not None:
+        extraction.max_image_size = max_image_size
+    if max_num_features is not None:
+        extraction.sift.max_num_features = max_num_features
     matching = pycolmap.FeatureMatchingOptions()
     matching.num_threads = threads
     mapping = pycolmap.IncrementalPipelineOptions()
@@ -205,7 +223,12 @@ def run_plain_pycolmap(name: str, photos: Path, work: Path, threads: int) -> lis
         models = pycolmap.incremental_mapping(database, photos, work, mapping)
         times.append(time.perf_counter() - t0)
     best = max(models.values(), key=lambda r: r.num_reg_images()) if models else None
-    n = len(names)
+    return best, times, len(names)
+
+
+def run_plain_pycolmap(name: str, photos: Path, work: Path, threads: int) -> list:
+    """pycolmap's own defaults with the stage's settings: the cost floor of the stage."""
+    best, times, n = plain_pycolmap(photos, work, threads)
     return [f"{name} (plain pycolmap)", n, f"{best.num_reg_images() if best else 0}/{n}",
             round(times[0], 3), round(times[1], 3), round(times[2], 3), "-", round(sum(times), 2)]
 
@@ -230,6 +253,76 @@ def compare_with_plain(name: str, photos: Path, ref_path: Path | None, work: Pat
         stage.append(row[:8])
         first = first or (row, root)
     return [fastest(plain), fastest(stage)], first[0], first[1]
+
+
+# --------------------------------------------------------------------------- against plain pycolmap
+
+
+def vs_plain_inputs(name: str, root: Path, work: Path, args) -> tuple[Path, list, dict]:
+    """Photos, reference views (or None) and extra stage settings of a --vs-plain set."""
+    if name in SCENES:
+        from mvgnerf.scenes.synthetic import SceneConfig, generate_scene
+
+        cached = Path(args.scene_cache) / name if args.scene_cache else work / f"scene_{name}"
+        ws = Workspace(cached) if (cached / "manifest.json").is_file() else generate_scene(
+            SceneConfig(output=cached, preset=name))
+        return ws.images_dir, read_model(ws.gt_dir / "sparse")[0], {}
+    base, features = FEW_FEATURES.get(name, (name, None))
+    photo_dir, ref_dir = DATASETS[base]
+    reference = read_poses(root / ref_dir).views if ref_dir else None
+    return root / photo_dir, reference, ({"max_num_features": features} if features else {})
+
+
+def _accuracy(views, reference) -> list:
+    if reference is None or len(views) < 3:
+        return ["-", "-", "-"]
+    e = pose_errors(views, reference)
+    return [e["rot_med"], e["rot_max"], e["cen_med"]]
+
+
+def principal_point_text(pp: dict) -> str:
+    """The stage's principal-point decision in a few words."""
+    errors = pp.get("mean_reprojection_error_px")
+    if not errors:
+        return pp.get("decision", "-")
+    gain = 100 * (1 - errors["refined"] / errors["fixed"])
+    return f"{pp['decision']} (error {gain:.2f} % lower refined, {pp['shift_px']:.0f} px off centre)"
+
+
+def vs_plain(name: str, root: Path, work: Path, args) -> tuple[list[list], dict]:
+    """One set: plain pycolmap then the stage; two table rows and the verdict."""
+    print(f"=== {name}", flush=True)
+    photos, reference, extra = vs_plain_inputs(name, root, work, args)
+    n = len(list_images(photos))
+    best, times, _ = plain_pycolmap(photos, work / f"plain_{name}", args.threads, extra.get("max_num_features"),
+                                    max_image_size=None)
+    plain_views = views_from_reconstruction(best) if best is not None else []
+    plain_s = sum(times)
+    plain_acc = _accuracy(plain_views, reference)
+    config = SfmConfig(images=photos, output=work / f"stage_{name}", poses="estimate", seed=0,
+                       num_threads=args.threads, min_registered_fraction=0.0, **extra)
+    t0 = time.perf_counter()
+    ws = build_estimated(config)
+    stage_s = time.perf_counter() - t0
+    reg = ws.stage("sfm")["registration"]
+    stage_acc = _accuracy(ws.views(), reference)
+    retries = "; ".join(f"{r['step']}: {r['registered_before']}->{r['registered_after']}"
+                        for r in reg.get("retries", [])) or "none"
+    rows = [
+        [name, n, "plain pycolmap", f"{len(plain_views)}/{n}", *plain_acc, round(plain_s, 1), 1.0, "-", "fixed"],
+        [name, n, "mvgnerf sfm", f"{reg['registered']}/{n}", *stage_acc, round(stage_s, 1),
+         round(stage_s / plain_s, 2), retries, principal_point_text(reg.get("principal_point", {}))],
+    ]
+    verdict = {"more_or_equal": reg["registered"] >= len(plain_views)}
+    if reference is not None and stage_acc[0] != "-":
+        p_med, s_med = plain_acc[0], stage_acc[0]
+        verdict["rotation"] = p_med == "-" or (s_med <= p_med and (p_med >= 1.0 or s_med < 0.5))
+    if reg["registered"] == n and len(plain_views) == n and not reg.get("retries"):
+        verdict["time"] = stage_s <= 1.5 * plain_s
+    if name == "turntable":
+        verdict["turntable"] = reg["registered"] >= 0.9 * n and stage_acc[0] != "-" and stage_acc[0] < 1.0
+    print(table(VS_HEADER, rows), verdict, flush=True)
+    return rows, verdict
 
 
 # --------------------------------------------------------------------------- study
@@ -296,8 +389,15 @@ def main() -> None:
     parser.add_argument("--no-record", action="store_true", help="print only; do not append to RESULTS.md")
     parser.add_argument("--repeat", type=int, default=1, help="--baseline runs per set (fastest reported)")
     parser.add_argument("--study", action="store_true", help="re-map calibrated sets with other camera settings")
+    parser.add_argument("--vs-plain", nargs="*", default=None, choices=VS_PLAIN, metavar="NAME",
+                        help=f"the acceptance table against plain pycolmap on these sets (none given: {' '.join(VS_PLAIN)})")
+    parser.add_argument("--scene-cache", default=None,
+                        help="--vs-plain: keep the generated built-in scenes in DIR/NAME and reuse them")
     args = parser.parse_args()
     root = data_root(args.data)
+    if args.vs_plain is not None:
+        main_vs_plain(args, root)
+        return
 
     rows, baseline_rows, study = [], [], {}
     with tempfile.TemporaryDirectory(prefix="bench_sfm_") as tmp:
@@ -342,7 +442,31 @@ def main() -> None:
         print(body)
     else:
         record("SfM stage (pycolmap)", body,
-               id="sfm-camera-models" if study else "sfm-vs-pycolmap" if baseline_rows else "sfm-real")
+               id="sfm-camera-models" if study else "sfm-real")
+
+
+def main_vs_plain(args, root: Path) -> None:
+    rows, verdicts = [], {}
+    with tempfile.TemporaryDirectory(prefix="bench_sfm_") as tmp:
+        for name in args.vs_plain or VS_PLAIN:
+            pair, verdicts[name] = vs_plain(name, root, Path(tmp), args)
+            rows += pair
+    failed = {k: [c for c, ok in v.items() if not ok] for k, v in verdicts.items()}
+    body = table(VS_HEADER, rows)
+    body += ("\n\nPlain pycolmap: its own defaults (SIMPLE_RADIAL shared camera, exhaustive matching, incremental "
+             "mapper, principal point fixed at the centre), largest model. `mvgnerf sfm`: its defaults, with "
+             "`--min-registered-fraction 0` so that a partial model is measured rather than refused. Rotation and "
+             "centre errors after Sim(3) alignment to the calibrated or exact cameras (centre: % of the diameter of "
+             "the camera centres); kermit has no reference. `temple_ring_1024`: both runs with at most 1,024 SIFT "
+             "features per photo. Done when the stage registers at least as many photos everywhere, its median "
+             "rotation error is at most plain's (and < 0.5 deg where plain's is < 1 deg), turntable has >= 90 % "
+             "registered at < 1 deg, and the stage takes <= 1.5x plain's time where plain's first model has every "
+             "photo.\n\nCriteria not met: "
+             + (", ".join(f"{k}: {', '.join(v)}" for k, v in failed.items() if v) or "none"))
+    if args.no_record:
+        print(body)
+    else:
+        record("SfM against plain pycolmap", body, id="sfm-vs-plain")
 
 
 if __name__ == "__main__":

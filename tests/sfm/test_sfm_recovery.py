@@ -104,10 +104,10 @@ def test_matched_photos_need_the_mappers_minimum_inliers():
 
 def test_principal_point_decision_keeps_only_a_clear_gain():
     limit = 64.0
-    assert steps.principal_point_decision(1.0, 0.8, 10.0, limit)[0]  # 20 % lower: kept
+    assert steps.principal_point_decision(1.0, 0.99, 10.0, limit)[0]  # 1 % lower: kept
     kept, why = steps.principal_point_decision(1.0, 1.02, 3.0, limit)  # raised the error
-    assert not kept and "lowered the mean reprojection error by only -2.0 %" in why
-    assert not steps.principal_point_decision(1.0, 0.99, 3.0, limit)[0]  # 1 %: fitting noise
+    assert not kept and "lowered the mean reprojection error by only -2.00 %" in why
+    assert not steps.principal_point_decision(1.0, 0.9995, 3.0, limit)[0]  # 0.05 %: fitting noise
     assert not steps.principal_point_decision(1.0, 0.5, 80.0, limit)[0]  # drifted too far
     assert not steps.principal_point_decision(1.0, 0.5, 3.0, limit, failed="failure")[0]
 

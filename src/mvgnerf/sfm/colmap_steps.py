@@ -192,11 +192,13 @@ def min_num_matches(config: SfmConfig) -> int:
 
 
 MAX_PRINCIPAL_POINT_SHIFT = 0.1  # of the longest image side; a larger shift is taken as drift
-# The refinement must lower the mean reprojection error by this fraction to be kept. Two
-# more parameters always lower it a little, by fitting noise; measured in
-# benchmarks/RESULTS.md, `sfm-vs-plain`: a real lens's off-centre principal point lowers it by
-# far more, an exact pinhole camera's by far less.
-MIN_PRINCIPAL_POINT_GAIN = 0.05
+# The refinement must lower the mean reprojection error by this fraction to be kept.
+# Measured (benchmarks/RESULTS.md, `sfm-vs-plain`): freeing the principal point of an
+# exact pinhole camera (built-in scenes) or of kermit's centred lens lowers it by at most
+# 0.03 % (two more parameters, traded against the rotations of a ring of views), while the
+# real off-centre principal points of templeRing (19 px: 0.9-1.0 %) and DTU scan 24
+# (15 px: 0.5 %) lower it far more; 0.2 % lies between them in ratio.
+MIN_PRINCIPAL_POINT_GAIN = 0.002
 
 
 def global_bundle_adjustment(config: SfmConfig, reconstruction, refine_principal_point: bool) -> str | None:
@@ -235,8 +237,8 @@ def principal_point_decision(before: float, after: float, shift: float, limit: f
         return False, f"it moved {shift:.0f} px from the image centre"
     gain = (before - after) / before if before > 0 else 0.0
     if gain < MIN_PRINCIPAL_POINT_GAIN:
-        return False, (f"it lowered the mean reprojection error by only {100 * gain:.1f} % "
-                       f"({before:.3f} -> {after:.3f} px; {100 * MIN_PRINCIPAL_POINT_GAIN:.0f} % needed)")
+        return False, (f"it lowered the mean reprojection error by only {100 * gain:.2f} % "
+                       f"({before:.4f} -> {after:.4f} px; {100 * MIN_PRINCIPAL_POINT_GAIN:.1f} % needed)")
     return True, f"{shift:.1f} px from the image centre, mean reprojection error {before:.3f} -> {after:.3f} px"
 
 
