@@ -17,7 +17,7 @@ Modes (``--mode``):
   ``g_0`` is beyond the density's clamp, along the run (long runs used to diverge).
 * ``normals``: how many samples per ray carry the composited normal, and what
   leaving out the light ones changes in ``N̂``.
-* ``geometry``: nerf, nerf-depth, mvg-nerf (and mvg-nerf without MVS-guided sampling)
+* ``geometry``: nerf, nerf-depth, mvg-nerf
   for ``--minutes`` each; depth and normal error of the rendered test views against
   the exact ground truth, and PSNR.
 
@@ -331,7 +331,7 @@ def mode_batch(args) -> None:
 
 
 def mode_geometry(args) -> None:
-    runs = [("nerf", {}), ("nerf-depth", {}), ("mvg-nerf", {}), ("mvg-nerf-noguided", {"guided_sampling": False})]
+    runs = [("nerf", {}), ("nerf-depth", {}), ("mvg-nerf", {})]
     runs = [r for r in runs if r[0] in args.methods]
     rows, results = [], {}
     for name, extra in runs:
@@ -512,8 +512,8 @@ def mode_longrun(args) -> None:
                 f.density_gradient_fd = keep
                 with torch.no_grad():
                     run.model.render_rays(batch["origins"], batch["directions"], train=True,
-                                          generator=torch.Generator().manual_seed(5), prior_depth=batch["depth"],
-                                          prior_conf=conf, normals=True, normal_rays=nr, R_cam=batch["R_cam"])
+                                          generator=torch.Generator().manual_seed(5), normals=True, normal_rays=nr,
+                                          R_cam=batch["R_cam"])
                     del f.density_gradient_fd
                     x = points["x"]
                     g0 = f.density_mlp(hash_encode_torch(f._x01(x), f.table, f.resolutions, f.table_size))[:, 0]
@@ -538,7 +538,7 @@ def main() -> None:
     p.add_argument("--short-minutes", type=float, default=5.0)
     p.add_argument("--threads", type=int, default=0)
     p.add_argument("--threads-list", type=int, nargs="+", default=[1, 2])
-    p.add_argument("--methods", nargs="+", default=["nerf", "nerf-depth", "mvg-nerf", "mvg-nerf-noguided"])
+    p.add_argument("--methods", nargs="+", default=["nerf", "nerf-depth", "mvg-nerf"])
     p.add_argument("--field", default="fast")
     p.add_argument("--warmup", type=int, nargs="+", default=[150, 800],
                    help="throughput: training steps before each timing (early steps sample more points per ray)")

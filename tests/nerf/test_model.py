@@ -87,8 +87,8 @@ def _dense_model(samples: int) -> RadianceModel:
 
 
 @needs_kernel
-@pytest.mark.parametrize("given_mask,round_width", [(False, 16), (True, 16), (False, 4)])
-def test_kernel_march_matches_the_torch_reference(given_mask, round_width):
+@pytest.mark.parametrize("round_width", [16, 4])
+def test_kernel_march_matches_the_torch_reference(round_width):
     """The C++ march (occupancy, intervals, early stop in one pass) keeps the samples of
     the torch reference, with the same intervals; its saved density pass (rows of a store
     of every evaluated sample, grown as needed) gives the full fused field's values and
@@ -103,15 +103,14 @@ def test_kernel_march_matches_the_torch_reference(given_mask, round_width):
     near, far, _ = ray_aabb(o, d, model.aabb, cfg.near_min)
     dnorm = d.norm(dim=-1, keepdim=True)
     t = stratified_samples(near, far, cfg.samples, torch.rand(300, cfg.samples, generator=gen))
-    mask = (torch.rand(300, cfg.samples, generator=gen) > 0.4) & (far > near)[:, None] if given_mask else None
-    idx_ref, delta_ref, _ = model._march_torch(o, d, t, near, far, dnorm, mask)
-    idx, delta, state = f.march(o, d, t, near, far, model.occupancy.binary, mask, cfg.early_stop,
+    idx_ref, delta_ref, _ = model._march_torch(o, d, t, near, far, dnorm)
+    idx, delta, state = f.march(o, d, t, near, far, model.occupancy.binary, cfg.early_stop,
                                 cfg.early_stop_round, save=True)
     assert 1000 < idx_ref.numel() < 0.5 * (far > near).sum() * cfg.samples  # kept and stopped samples
     common = torch.isin(idx, idx_ref)  # only ties at the threshold may differ
     assert (~common).sum() + idx_ref.numel() - common.sum() <= 2
     assert torch.equal(delta[common], delta_ref[torch.isin(idx_ref, idx)])
-    idx2, delta2, none = f.march(o, d, t, near, far, model.occupancy.binary, mask, cfg.early_stop,
+    idx2, delta2, none = f.march(o, d, t, near, far, model.occupancy.binary, cfg.early_stop,
                                  cfg.early_stop_round, save=False)
     assert torch.equal(idx2, idx) and torch.equal(delta2, delta) and none is None
     rows, stores = state[2], state[3]

@@ -21,7 +21,7 @@ from mvgnerf.nerf.checkpoint import CHECKPOINT_NAME, read_checkpoint
 def tiny(ws, **kw) -> TrainConfig:
     """A tiny fast-field run: small grid, few samples, seconds on a CPU."""
     base = dict(steps=6, batch_rays=256, target_samples=8192, max_batch_rays=512, samples=64, log2_table=12,
-                guided_samples=8, eval_every=0, eval_views=0, eval_downscale=4, checkpoint_every=3,
+                eval_every=0, eval_views=0, eval_downscale=4, checkpoint_every=3,
                 log_every=1, progress=False, threads=1)
     base.update(kw)
     return TrainConfig(ws, **base)
@@ -92,7 +92,7 @@ def test_each_method_reads_the_confidence_maps_of_its_own_mode(scene_copy):
 
 
 def test_training_decreases_the_loss_and_records_the_stage(scene_copy):
-    cfg = tiny(scene_copy, method="mvg-nerf", steps=20, lr=2e-2, guided_sampling=True)  # covers the guided sampler
+    cfg = tiny(scene_copy, method="mvg-nerf", steps=20, lr=2e-2)
     assert run_train(cfg) == 0
     log = [json.loads(line) for line in (scene_copy / "nerf" / "mvg-nerf-fast" / "log.jsonl").read_text().splitlines()]
     steps = [e for e in log if "total" in e]

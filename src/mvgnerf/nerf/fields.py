@@ -321,10 +321,10 @@ class FastField(Field):
         return sigma, rgb
 
     @torch.no_grad()
-    def march(self, origins, directions, t, near, far, binary, mask, eps: float, width: int, save: bool):
+    def march(self, origins, directions, t, near, far, binary, eps: float, width: int, save: bool):
         """The fast sampler in one C++ pass (:meth:`RadianceModel._march_torch` is its
         reference): the samples of ``t [R, S]`` that are occupied (by the grid
-        ``binary``, or where ``mask [R, S]`` says if given) and kept by the early stop,
+        ``binary``) and kept by the early stop,
         as ``idx [N]`` (flat indices into ``[R, S]``, ascending), their intervals
         ``delta [N]`` and, with ``save``, the state for :meth:`forward_packed` (the kept
         points, and the density pass's layer inputs of every evaluated sample with the
@@ -334,11 +334,9 @@ class FastField(Field):
             return None
         dens = self._linears(self.density_mlp)
         dnorm = directions.norm(dim=-1)
-        no_mask = torch.empty(0, dtype=torch.bool)
         idx, delta, x01, inside, rows, *stores = _ext.load_kernel().march(
             origins.contiguous(), directions.contiguous(), t.contiguous(), near.contiguous(), far.contiguous(),
-            dnorm.contiguous(), binary.contiguous(), no_mask if mask is None else mask.contiguous(),
-            self.aabb.contiguous(), float(eps), int(width), self.table, self.res, self.table_size,
+            dnorm.contiguous(), binary.contiguous(), self.aabb.contiguous(), float(eps), int(width), self.table, self.res, self.table_size,
             [m.weight for m in dens], [m.bias for m in dens], save,
         )
         return idx, delta, ((x01, inside, rows, stores) if save else None)

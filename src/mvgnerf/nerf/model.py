@@ -24,12 +24,10 @@ Samplers:
   composited packed (:func:`~mvgnerf.nerf.rendering.render_weights_packed`), so the
   cost follows the samples kept, not ``samples`` per ray. On the CPU one C++ pass does
   the occupancy test, intervals and early stop (:meth:`RadianceModel._march`), and in
-  training the kept samples reuse its density activations. During training, rays with an MVS depth ``D`` of confidence ``c`` add ``guided``
-  samples spread uniformly over ``D (1 ± s)`` with ``s = s_min + (1 - c)(s_max - s_min)``
-  (NerfingMVS-style), evaluated whatever the grid says; the union renders as one
-  sorted sample set. ``mvgnerf train`` leaves this off by default: on the object
-  scene it cost throughput and made the finite-difference normals worse
-  (benchmarks/RESULTS.md, `nerf-geometry-gt-nerf-mvg-nerf`, `nerf-geometry-gt-nerf-depth-mvg-nerf-noguided`).
+  training the kept samples reuse its density activations. (Extra samples around the
+  MVS depth, NerfingMVS-style, were tried and removed: on the object scene they cost
+  throughput and made the normals worse, benchmarks/RESULTS.md,
+  `nerf-geometry-gt-nerf-mvg-nerf`, `nerf-geometry-gt-nerf-depth-mvg-nerf-noguided`.)
 
 Normals ``n = -∇σ/|∇σ|`` and ``N̂ = Σ w n`` (packed samples for both fields):
 
@@ -102,11 +100,8 @@ class ModelConfig:
     samples: int = 256
     occ_resolution: int = 128
     occ_threshold: float = 0.01
-    guided_samples: int = 24
     early_stop: float = 1e-4
     early_stop_round: int = 16  # occupied samples per ray per round (constant: 15% fewer evaluated than doubling)
-    guided_spread_min: float = 0.02
-    guided_spread_max: float = 0.2
     # normals
     normals: str = "finite-difference"
     normal_step: float = 0.01
@@ -161,20 +156,6 @@ class RadianceModel(nn.Module):
         return self.cfg.occ_threshold / self.render_step
 
     # ------------------------------------------------------------ samplers
-    def _guided(self, near, far, prior_depth, prior_conf, gen) -> tuple[torch.Tensor, torch.Tensor]:
-        """Guided samples ``t [R, G]`` and their validity ``[R, G]`` (see module doc)."""
-        cfg = self.cfg
-        R, G = near.shape[0], cfg.guided_samples
-        has = (prior_depth > 0) & (prior_conf > 0)
-        s = cfg.guided_spread_min + (1.0 - prior_conf.clamp(0, 1)) * (cfg.guided_spread_max - cfg.guided_spread_min)
-        u = torch.rand(R, G, device=near.device, generator=gen)
-        k = torch.arange(G, device=near.device, dtype=near.dtype)
-        offs = 2.0 * (k + u) / G - 1.0  # stratified in [-1, 1]
-        t = prior_depth[:, None] * (1.0 + s[:, None] * offs)
-        valid = has[:, None] & (t > near[:, None]) & (t < far[:, None])
-        t = torch.where(valid, t, far[:, None].expand(R, G))
-        return t, valid
-
     def _eval_dense(self, field, o, d, t):
         """``σ [R, S]``, ``rgb [R, S, 3]`` of ``field`` at every sample of ``t [R, S]``."""
         R, S = t.shape
@@ -183,25 +164,24 @@ class RadianceModel(nn.Module):
         return s.reshape(R, S), c.reshape(R, S, 3)
 
     @torch.no_grad()
-    def _march(self, o, d, t, near, far, dnorm, mask, save: bool):
+    def _march(self, o, d, t, near, far, dnorm, save: bool):
         """The fast sampler after the candidates ``t [R, S]``: the samples kept, as
         ``idx [N]`` (flat indices into ``[R, S]``, ascending), their intervals ``delta [N]``
         and, from the kernel with ``save``, the density pass's state for
         :meth:`FastField.forward_packed` (else None). The kernel
         (:meth:`FastField.march`) where it runs, else :meth:`_march_torch`."""
         if isinstance(self.field, FastField):
-            out = self.field.march(o, d, t, near, far, self.occupancy.binary, mask, self.cfg.early_stop,
+            out = self.field.march(o, d, t, near, far, self.occupancy.binary, self.cfg.early_stop,
                                    self.cfg.early_stop_round, save)
             if out is not None:
                 return out
-        return self._march_torch(o, d, t, near, far, dnorm, mask)
+        return self._march_torch(o, d, t, near, far, dnorm)
 
     @torch.no_grad()
-    def _march_torch(self, o, d, t, near, far, dnorm, mask):
-        """Reference of the kernel's march: occupied candidates (the grid, or ``mask``),
-        their intervals, then :meth:`_early_stop_torch`."""
-        if mask is None:
-            mask = self.occupancy.query(o[:, None, :] + t[..., None] * d[:, None, :]) & (far > near)[:, None]
+    def _march_torch(self, o, d, t, near, far, dnorm):
+        """Reference of the kernel's march: the candidates in occupied cells, their
+        intervals, then :meth:`_early_stop_torch`."""
+        mask = self.occupancy.query(o[:, None, :] + t[..., None] * d[:, None, :]) & (far > near)[:, None]
         starts, ends = sample_intervals(t, near, far)
         deltas = (ends - starts) * dnorm  # [R, S]
         if self.cfg.early_stop > 0:
@@ -289,8 +269,6 @@ class RadianceModel(nn.Module):
         *,
         train: bool = False,
         generator: torch.Generator | None = None,
-        prior_depth: torch.Tensor | None = None,  # [R] NeRF units, 0 = none (guided sampling)
-        prior_conf: torch.Tensor | None = None,  # [R]
         normals: bool = False,
         normal_rays: torch.Tensor | None = None,  # [R] bool: rays that need normals
         R_cam: torch.Tensor | None = None,  # [R, 3, 3] or [3, 3] cam_from_nerf rotations
@@ -321,13 +299,6 @@ class RadianceModel(nn.Module):
         else:
             t = (stratified_samples_drawn(near, far, cfg.samples, new_seed(generator, o.device)) if train
                  else stratified_samples(near, far, cfg.samples))  # [R, S]
-            mask = None  # the march tests the occupancy grid itself
-            if train and prior_depth is not None and cfg.guided_samples > 0:
-                conf = prior_conf if prior_conf is not None else torch.ones_like(prior_depth)
-                t_g, valid = self._guided(near, far, prior_depth, conf, generator)
-                occupied = self.occupancy.query_rays(o, d, t) & (far > near)[:, None]
-                t, order = torch.sort(torch.cat([t, t_g], dim=-1), dim=-1)
-                mask = torch.cat([occupied, valid], dim=-1).gather(-1, order)
             field = self.field
             sh = spherical_harmonics(d)  # [R, 16]: the background's and the colour MLP's
             bg = self.background(d, sh)
@@ -346,7 +317,7 @@ class RadianceModel(nn.Module):
                 t_k, w_k = t.reshape(-1), weights.reshape(-1)
         else:  # fast: packed samples, only the kept ones
             S = t.shape[1]
-            idx, delta_k, state = self._march(o, d, t, near, far, dnorm, mask, save=torch.is_grad_enabled())
+            idx, delta_k, state = self._march(o, d, t, near, far, dnorm, save=torch.is_grad_enabled())
             ray = idx // S
             t_k = t.reshape(-1)[idx]
             if state is not None:  # the march's density pass, reused

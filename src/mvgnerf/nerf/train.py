@@ -101,10 +101,6 @@ class TrainConfig:
     """Half-size of the field's box as a multiple of the scene box's on each axis (the scene box, from the SfM points, has largest half-size 1 NeRF unit; the rest holds surroundings). Following the scene box's shape keeps empty air out of the box, where floaters grew in front of the test views."""
     background: Literal["learned", "envmap", "white", "black"] = "learned"
     """Colour of rays leaving the box by direction: a small MLP (learned), learned equirectangular textures (envmap), or fixed."""
-    guided_sampling: bool = False
-    """Fast field, geometric methods: add samples around the MVS depth, spread growing as confidence falls (off: it hurt normals in benchmarks/RESULTS.md, `nerf-geometry-gt-nerf-mvg-nerf`, `nerf-geometry-gt-nerf-depth-mvg-nerf-noguided`)."""
-    guided_samples: int = 24
-    """Number of MVS-guided samples per ray."""
     samples: int = 256
     """Fast field: stratified candidate samples per ray before occupancy filtering."""
     log2_table: int = 15
@@ -157,7 +153,7 @@ class TrainConfig:
         """``extent``: the scene box's half-extents in NeRF units (:func:`scene_extent`)."""
         return ModelConfig(
             field=self.field, bound=self.bound, extent=extent, background=self.background, samples=self.samples,
-            log2_table=self.log2_table, guided_samples=self.guided_samples if self.guided_sampling else 0,
+            log2_table=self.log2_table,
             normals=self.normals, normal_step=self.normal_step,
             **({"normal_samples": 8, "normal_weight_min": 1e-2} if self.normal_points == "heaviest"
                else {"normal_samples": 0, "normal_weight_min": 0.0}),
@@ -380,7 +376,6 @@ class _Run:
         normal_rays = (conf > 0) & (batch["normal"].norm(dim=-1) > 0.5) if method.normal else None
         out = model.render_rays(
             batch["origins"], batch["directions"], train=True, generator=self.ray_generator,
-            prior_depth=batch["depth"] if method.geometric else None, prior_conf=conf,
             normals=method.normal, normal_rays=normal_rays, R_cam=batch["R_cam"], distortion=cfg.lambda_dist > 0,
         )
         losses = mvg_losses(out, batch, method, cfg.lambda_geom, cfg.huber_delta_depth, cfg.huber_delta_normal,

@@ -927,8 +927,7 @@ at::Tensor occupancy_mask(const at::Tensor& origins, const at::Tensor& dirs, con
 
 // The fast sampler's march: occupancy, intervals and early stop in one pass, on the
 // candidates t [R, S] of each ray's [near, far]. A candidate is occupied when its cell
-// of the resolution^3 grid `binary` is and far > near (or where `mask` [R, S] says so,
-// if given). Intervals as sample_intervals: [start_i, end_i] between the midpoints of
+// of the resolution^3 grid `binary` is and far > near. Intervals as sample_intervals: [start_i, end_i] between the midpoints of
 // neighbouring samples, clamped to [near, far]; delta_i = (end_i - start_i) |d|.
 // The density runs front to back in rounds of `width` occupied samples over
 // the rays whose transmittance is still above eps. Kept: evaluated and
@@ -940,7 +939,7 @@ at::Tensor occupancy_mask(const at::Tensor& origins, const at::Tensor& dirs, con
 // activations of field_forward, kept sample n's in row rows[n], for head_forward.
 std::vector<at::Tensor> march(const at::Tensor& origins, const at::Tensor& dirs, const at::Tensor& t,
                               const at::Tensor& near, const at::Tensor& far, const at::Tensor& dnorm,
-                              const at::Tensor& binary, const at::Tensor& mask, const at::Tensor& aabb, double eps,
+                              const at::Tensor& binary, const at::Tensor& aabb, double eps,
                               int64_t width, const at::Tensor& table, const at::Tensor& res, int64_t T,
                               const c10::List<at::Tensor>& dens_w, const c10::List<at::Tensor>& dens_b, bool save) {
   check_rays(origins, dirs, t, aabb);
@@ -948,8 +947,6 @@ std::vector<at::Tensor> march(const at::Tensor& origins, const at::Tensor& dirs,
   for (const at::Tensor* a : {&near, &far, &dnorm})
     TORCH_CHECK(a->is_contiguous() && a->scalar_type() == at::kFloat && a->numel() == R, "near, far, dnorm must be float32 [R]");
   TORCH_CHECK(binary.scalar_type() == at::kBool && binary.is_contiguous(), "binary must be a contiguous bool grid");
-  const bool given = mask.numel() > 0;
-  if (given) TORCH_CHECK(mask.sizes() == t.sizes() && mask.is_contiguous() && mask.scalar_type() == at::kBool, "mask must be bool [R, S]");
   TORCH_CHECK(width > 0, "round width must be positive");
   const int64_t ncell = binary.numel();
   const int64_t r = std::llround(std::cbrt(static_cast<double>(ncell)));
@@ -958,11 +955,9 @@ std::vector<at::Tensor> march(const at::Tensor& origins, const at::Tensor& dirs,
   const float *np = near.data_ptr<float>(), *fp = far.data_ptr<float>(), *nrm = dnorm.data_ptr<float>();
   const float* ab = aabb.data_ptr<float>();
   const bool* bp = binary.data_ptr<bool>();
-  const bool* mp = given ? mask.data_ptr<bool>() : nullptr;
   const float ext[3] = {ab[3] - ab[0], ab[4] - ab[1], ab[5] - ab[2]};
   const float rf = static_cast<float>(r);
   auto occupied = [&](int64_t ray, int64_t i) -> bool {
-    if (given) return mp[ray * S + i];
     return fp[ray] > np[ray] && cell_occupied(op + ray * 3, dp + ray * 3, tp[ray * S + i], ab, ext, rf, r, bp);
   };
   auto delta = [&](int64_t ray, int64_t i) -> float {
@@ -1014,7 +1009,7 @@ std::vector<at::Tensor> march(const at::Tensor& origins, const at::Tensor& dirs,
         if (!active[ray]) continue;
         int64_t i = next[ray], taken = 0;
 #ifdef MVG_AVX2
-        if (!given && fp[ray] > np[ray] && r <= 1024)
+        if (fp[ray] > np[ray] && r <= 1024)
           while (i + 8 <= S && taken < w) {  // eight candidates at a time
             uint32_t bits = occupied8(op + ray * 3, dp + ray * 3, tp + ray * S + i, ab, ext, rf, static_cast<int32_t>(r), bp);
             int j = 0;
@@ -1460,7 +1455,7 @@ TORCH_LIBRARY(mvgnerf_nerf, m) {
   m.def("field_backward(Tensor x01, Tensor grad_sigma, Tensor grad_rgb, Tensor sigma, Tensor rgb, Tensor[] saved, Tensor rows, Tensor table, Tensor res, int T, Tensor[] dens_w, Tensor[] dens_b, Tensor[] col_w, Tensor[] col_b, bool color) -> Tensor[]");
   m.def("hash_encode(Tensor x01, Tensor table, Tensor res, int T) -> Tensor");
   m.def("occupancy_mask(Tensor origins, Tensor dirs, Tensor t, Tensor binary, Tensor aabb) -> Tensor");
-  m.def("march(Tensor origins, Tensor dirs, Tensor t, Tensor near, Tensor far, Tensor dnorm, Tensor binary, Tensor mask, Tensor aabb, float eps, int width, Tensor table, Tensor res, int T, Tensor[] dens_w, Tensor[] dens_b, bool save) -> Tensor[]");
+  m.def("march(Tensor origins, Tensor dirs, Tensor t, Tensor near, Tensor far, Tensor dnorm, Tensor binary, Tensor aabb, float eps, int width, Tensor table, Tensor res, int T, Tensor[] dens_w, Tensor[] dens_b, bool save) -> Tensor[]");
   m.def("composite_forward(Tensor sigma, Tensor rgb, Tensor delta, Tensor t, Tensor ray, int R) -> Tensor[]");
   m.def("composite_backward(Tensor g_C, Tensor g_D, Tensor g_A, Tensor g_w, Tensor sigma, Tensor rgb, Tensor delta, Tensor t, Tensor ray, Tensor w, Tensor T, int R) -> Tensor[]");
   m.def("top_weights(Tensor w, Tensor ray, int R, Tensor use, float w_min, int k) -> Tensor");
