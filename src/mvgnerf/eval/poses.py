@@ -205,8 +205,7 @@ class EvalPosesConfig:
     workspace: tyro.conf.Positional[Path]
     """Workspace whose sparse/ model holds the estimated poses (written by `mvgnerf sfm`)."""
     reference: Annotated[Path, tyro.conf.arg(aliases=("-r",))]
-    """Reference poses: a COLMAP model folder, or any folder (or pose file) that mvgnerf's
-    readers understand: transforms.json, cameras_sphere.npz, a Middlebury *_par.txt."""
+    """Reference poses: a COLMAP model folder, or any folder (or pose file) that mvgnerf's readers understand: transforms.json, cameras_sphere.npz, a Middlebury *_par.txt."""
     output: Path | None = None
     """Where to write the JSON report (default: WORKSPACE/eval/poses.json)."""
 
