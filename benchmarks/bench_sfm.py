@@ -10,8 +10,8 @@ alignment; centre errors in % of the diameter of the reference camera centres).
 match, incremental map; no checks, no undistortion) to show the stage adds no cost.
 
 ``--vs-plain NAME ...`` is the acceptance table of the stage against plain pycolmap with
-pycolmap's own defaults (extract, exhaustive match, incremental map, largest model), run
-alternately on the same photos: the shared sets, ``temple_ring_1024`` (templeRing with
+pycolmap's own defaults (extract, exhaustive match, incremental map, largest model), one
+after the other on the same photos: the shared sets, ``temple_ring_1024`` (templeRing with
 both limited to 1,024 SIFT features: few features), and the built-in ``turntable``,
 ``object`` and ``truck`` scenes (generated here, exact cameras). Registered photos,
 median and max rotation error and centre error after Sim(3) alignment, wall time.
@@ -46,10 +46,11 @@ from mvgnerf.data.colmap_log import colmap_log  # noqa: E402
 from mvgnerf.data.images import list_images  # noqa: E402
 from mvgnerf.data.readers import read_poses  # noqa: E402
 from mvgnerf.data.workspace import Workspace  # noqa: E402
+from mvgnerf.errors import MvgnerfError  # noqa: E402
 from mvgnerf.eval.poses import evaluate_poses  # noqa: E402
 from mvgnerf.sfm import SfmConfig  # noqa: E402
 from mvgnerf.sfm import colmap_steps as steps  # noqa: E402
-from mvgnerf.sfm.pipeline import build_estimated  # noqa: E402
+from mvgnerf.sfm.pipeline import build_estimated, run_sfm  # noqa: E402
 
 # name -> (photo folder, pose reference or None), relative to the data folder
 DATASETS = {
@@ -294,6 +295,7 @@ def vs_plain(name: str, root: Path, work: Path, args) -> tuple[list[list], dict]
     print(f"=== {name}", flush=True)
     photos, reference, extra = vs_plain_inputs(name, root, work, args)
     n = len(list_images(photos))
+    steps.seed_colmap(0)  # plain's RANSAC seeded as the stage's
     best, times, _ = plain_pycolmap(photos, work / f"plain_{name}", args.threads, extra.get("max_num_features"),
                                     max_image_size=None)
     plain_views = views_from_reconstruction(best) if best is not None else []
@@ -302,12 +304,17 @@ def vs_plain(name: str, root: Path, work: Path, args) -> tuple[list[list], dict]
     config = SfmConfig(images=photos, output=work / f"stage_{name}", poses="estimate", seed=0,
                        num_threads=args.threads, min_registered_fraction=0.0, **extra)
     t0 = time.perf_counter()
-    ws = build_estimated(config)
+    try:
+        run_sfm(config)  # as the command runs it (settings checked, COLMAP seeded)
+        ws = Workspace(config.output)
+        reg, stage_views = ws.stage("sfm")["registration"], ws.views()
+    except MvgnerfError as exc:  # fewer than 3 photos registered: recorded as such
+        print(f"stage failed: {exc}", file=sys.stderr)
+        reg, stage_views = {"registered": 0, "retries": [], "principal_point": {"decision": "-"}}, []
     stage_s = time.perf_counter() - t0
-    reg = ws.stage("sfm")["registration"]
-    stage_acc = _accuracy(ws.views(), reference)
+    stage_acc = _accuracy(stage_views, reference)
     retries = "; ".join(f"{r['step']}: {r['registered_before']}->{r['registered_after']}"
-                        for r in reg.get("retries", [])) or "none"
+                        + ("" if r["kept"] else " (not kept)") for r in reg.get("retries", [])) or "none"
     rows = [
         [name, n, "plain pycolmap", f"{len(plain_views)}/{n}", *plain_acc, round(plain_s, 1), 1.0, "-", "fixed"],
         [name, n, "mvgnerf sfm", f"{reg['registered']}/{n}", *stage_acc, round(stage_s, 1),
@@ -317,7 +324,7 @@ def vs_plain(name: str, root: Path, work: Path, args) -> tuple[list[list], dict]
     if reference is not None and stage_acc[0] != "-":
         p_med, s_med = plain_acc[0], stage_acc[0]
         verdict["rotation"] = p_med == "-" or (s_med <= p_med and (p_med >= 1.0 or s_med < 0.5))
-    if reg["registered"] == n and len(plain_views) == n and not reg.get("retries"):
+    if len(plain_views) == n:  # plain's first model has every photo
         verdict["time"] = stage_s <= 1.5 * plain_s
     if name == "turntable":
         verdict["turntable"] = reg["registered"] >= 0.9 * n and stage_acc[0] != "-" and stage_acc[0] < 1.0

@@ -61,6 +61,7 @@ def test_principal_point_decision_follows_the_reprojection_error(kermit_ws):
     gain = 1 - errors["refined"] / errors["fixed"]
     should_refine = gain >= steps.MIN_PRINCIPAL_POINT_GAIN and pp["shift_px"] <= steps.MAX_PRINCIPAL_POINT_SHIFT * 640
     assert pp["decision"] == ("refined" if should_refine else "kept at the centre"), pp
+    assert not should_refine and abs(gain) < 0.001  # kermit's lens is centred: measured 0.03 % (sfm-vs-plain)
     (cam,) = reg["cameras"]
     assert cam["model"] == "SIMPLE_RADIAL" and (cam["width"], cam["height"]) == (640, 480)
     f, cx, cy, _ = cam["params"]

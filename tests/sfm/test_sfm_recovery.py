@@ -73,6 +73,8 @@ def test_relaxed_retry_registers_the_views_the_first_model_left_out(scene, match
     errors = _rotation_errors(found.model, scene)
     assert errors["num_registered"] == NUM_VIEWS
     assert errors["rotation_error_deg"]["median"] < 0.3 and errors["center_error"]["median"] < 0.01
+    ids = steps.database_image_ids(found.database)  # the model's ids are those of the database it reports
+    assert all(ids[im.name] == im.image_id for im in found.model.images.values() if im.has_pose)
 
 
 def test_ladder_takes_no_step_when_every_matched_photo_is_registered(scene, matched, tmp_path):
@@ -123,3 +125,11 @@ def test_exact_pinhole_camera_keeps_its_principal_point_at_the_centre(scene, tmp
     (cam,) = reg["cameras"]
     assert cam["params"][1:3] == [160.0, 120.0]  # exactly the centre of the 320x240 photos
     assert reg["retries"] == []
+
+
+def test_no_model_at_all_is_explained_by_the_best_pair():
+    stats = {"a": {"keypoints": 500, "verified_pairs": 1, "best_inliers": 40, "best_partner": "b"},
+             "b": {"keypoints": 480, "verified_pairs": 1, "best_inliers": 40, "best_partner": "a"}}
+    why = steps.unregistered_reason("a", stats, {}, 15, init_inliers=100)
+    assert why.startswith("no model could be started") and "40 matches" in why and "100" in why
+    assert "could not be estimated" in steps.unregistered_reason("a", stats, {}, 15)  # a model exists

@@ -190,6 +190,8 @@ def truck_preset() -> SceneSpec:
     )
 
 
+# The presets' photos where they differ from Capture()'s (read without building a preset).
+CAPTURES = {"turntable": Capture(num_views=48, width=640, height=480, fov_deg=30.0)}
 # Weak enough that neighbouring views share only 100-150 verified SIFT matches, as in the
 # real turntable captures this preset stands for (most unregistered photos there had 100-180).
 CLAY = Material((0.58, 0.52, 0.45), (0.78, 0.72, 0.65), texture_scale=12.0, specular=0.04, contrast=0.5, seed=6)
@@ -225,7 +227,7 @@ def turntable_preset() -> SceneSpec:
         rig_radius=3.0,
         rig_elevations_deg=(25.0,),
         background=(0.02, 0.02, 0.02),
-        capture=Capture(num_views=48, width=640, height=480, fov_deg=30.0),
+        capture=CAPTURES["turntable"],
     )
 
 

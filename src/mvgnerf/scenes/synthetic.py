@@ -35,7 +35,7 @@ from mvgnerf.data.ply import write_point_ply
 from mvgnerf.data.split import make_split
 from mvgnerf.data.workspace import Workspace
 from mvgnerf.errors import MvgnerfError
-from mvgnerf.scenes.objects import PRESETS, Capture, PresetName, SceneSpec, mesh_preset
+from mvgnerf.scenes.objects import CAPTURES, PRESETS, Capture, PresetName, SceneSpec, mesh_preset
 from mvgnerf.scenes.render import SceneMesh, render_view
 
 
@@ -76,7 +76,7 @@ class SceneConfig:
 
     def __post_init__(self) -> None:
         # Photo options left unset take the preset's capture (a user's mesh: the default one).
-        capture = PRESETS[self.preset]().capture if self.mesh is None and self.preset in PRESETS else Capture()
+        capture = CAPTURES.get(self.preset, Capture()) if self.mesh is None else Capture()
         for key in ("num_views", "width", "height", "fov_deg"):
             if getattr(self, key) is None:
                 setattr(self, key, getattr(capture, key))

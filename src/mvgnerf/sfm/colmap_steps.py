@@ -196,8 +196,8 @@ MAX_PRINCIPAL_POINT_SHIFT = 0.1  # of the longest image side; a larger shift is 
 # Measured (benchmarks/RESULTS.md, `sfm-vs-plain`): freeing the principal point of an
 # exact pinhole camera (built-in scenes) or of kermit's centred lens lowers it by at most
 # 0.03 % (two more parameters, traded against the rotations of a ring of views), while the
-# real off-centre principal points of templeRing (19 px: 0.9-1.0 %) and DTU scan 24
-# (15 px: 0.5 %) lower it far more; 0.2 % lies between them in ratio.
+# real off-centre principal points of templeRing (19 px off: 0.86-1.04 %) and DTU scan 24
+# (15 px off: 0.52 %) lower it far more; 0.2 % lies between them in ratio.
 MIN_PRINCIPAL_POINT_GAIN = 0.002
 
 
@@ -251,26 +251,30 @@ def refine_principal_point(config: SfmConfig, reconstruction) -> tuple[object, d
     and freeing it removes a constant rotation bias (benchmarks/RESULTS.md,
     `sfm-camera-models`). Only for a shared camera. The refined model is kept when the
     mean reprojection error falls by :data:`MIN_PRINCIPAL_POINT_GAIN` or more and the
-    principal point stays within :data:`MAX_PRINCIPAL_POINT_SHIFT` of the centre;
-    otherwise the input stands (an exact pinhole camera keeps plain COLMAP's poses).
+    principal point stays within :data:`MAX_PRINCIPAL_POINT_SHIFT` of the centre, against
+    the same adjustment with it fixed; otherwise that one stands (an exact pinhole camera
+    keeps plain COLMAP's poses, adjusted once more).
     Returns ``(reconstruction, decision)``, the decision as the manifest records it.
     """
     if not config.refine_principal_point:
         return reconstruction, {"decision": "off"}
     if reconstruction.num_cameras() != 1:
         return reconstruction, {"decision": "skipped: one camera per photo"}
-    refined = pycolmap.Reconstruction(reconstruction)  # a copy: keep the input to fall back on
+    # Both candidates get the same global adjustment, so the gain is the principal point's alone.
+    fixed, refined = pycolmap.Reconstruction(reconstruction), pycolmap.Reconstruction(reconstruction)
+    if global_bundle_adjustment(config, fixed, refine_principal_point=False):
+        fixed = reconstruction  # that adjustment failed: compare with the input as mapped
     failed = global_bundle_adjustment(config, refined, refine_principal_point=True)
     cam = next(iter(refined.cameras.values()))
     shift = math.hypot(cam.principal_point_x - cam.width / 2, cam.principal_point_y - cam.height / 2)
-    before, after = mean_reprojection_error(reconstruction), mean_reprojection_error(refined)
+    before, after = mean_reprojection_error(fixed), mean_reprojection_error(refined)
     limit = MAX_PRINCIPAL_POINT_SHIFT * max(cam.width, cam.height)
     keep, why = principal_point_decision(before, after, shift, limit, failed)
     decision = {"decision": "refined" if keep else "kept at the centre", "why": why,
                 "mean_reprojection_error_px": {"fixed": before, "refined": after}, "shift_px": shift,
                 "refined": [cam.principal_point_x, cam.principal_point_y]}
     print(f"    principal point {'refined' if keep else 'kept at the image centre'}: {why}", flush=True)
-    return (refined if keep else reconstruction), decision
+    return (refined if keep else fixed), decision
 
 
 # --------------------------------------------------------------------------- undistortion
@@ -391,8 +395,9 @@ def unregistered_reason(name: str, stats: dict[str, dict], other_models: dict[st
         return f"too few verified matches (best: {s['best_inliers']} with {s['best_partner']})"
     if init_inliers is not None:
         best = max(v["best_inliers"] for v in stats.values())
-        return (f"no model could be started: COLMAP needs a well-triangulated pair with {init_inliers} verified "
-                f"matches (the best pair of all photos has {best})")
+        return (f"no model could be started: no pair of photos had both enough verified matches and enough "
+                f"parallax (the best pair of all photos has {best} matches; COLMAP asks for {init_inliers} and "
+                "halves that itself before giving up)")
     return (
         f"matched ({s['verified_pairs']} verified pairs, best {s['best_inliers']} inliers with {s['best_partner']}) "
         "but its pose could not be estimated from the 3-D points"

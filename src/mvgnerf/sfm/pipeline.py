@@ -178,8 +178,7 @@ def build_estimated(config: SfmConfig) -> Workspace:
                 found = recovery.recover(config, database, photos.folder, photos.names, single, matcher, models,
                                          scratch / "retries")
             else:
-                best = steps.largest_model(models)[1]
-                found = recovery.Recovered(best, database, [m for m in models.values() if m is not best], [])
+                found = recovery.unchanged(models, database)
             rec = found.model
             report = _registration_report(photos, rec, found.others, found.database, config)
             report["retries"] = [r.to_dict() for r in found.retries]

@@ -8,23 +8,26 @@ and the ladder runs, in order:
 
 1. ``relaxed``: continue mapping from the best model (COLMAP's ``mapper --input_path``)
    with the registration thresholds of :data:`RELAXED`; with no model yet, map afresh
-   with them (fewer inliers start a model).
-2. ``features``: extract again with SIFT's contrast threshold lowered (:data:`FEATURES`;
-   COLMAP's advice for weak texture), affine shape, domain-size pooling and more
+   with them (COLMAP halves the initial-pair thresholds once more itself before it
+   gives up).
+2. ``features``: extract again with SIFT's contrast threshold lowered (:data:`FEATURES`),
+   affine shape and domain-size pooling (COLMAP's advice for hard matching), more
    features, match with guided matching, map afresh, and continue with the relaxed
    thresholds if photos are still missing. It runs even when step 1 registered every
    photo: on weak texture it finds several times the matches (benchmarks/RESULTS.md,
    `sfm-vs-plain`), and a model held by few matches is the inaccurate one.
 3. ``merge``: partial models that share registered photos with the best are aligned to
-   it (a Sim(3) from reprojections, COLMAP's ``model_aligner``) and their other photos
+   it (a Sim(3) from reprojections, as COLMAP's ``model_merger``) and their other photos
    join with the aligned poses; only while matched photos are missing.
 
 A step's model replaces the best when it registers more photos, or as many held by more
-observations (image points with a 3-D point). Once a step has changed the model,
-``retriangulate`` triangulates every match again with the poses held (COLMAP's
-``point_triangulator``) and runs one global bundle adjustment, so the points of the
-final model pass the default, strict thresholds. Every step is logged and reported
-(:class:`Retry`), with why photos stayed out.
+observations (image points with a 3-D point; more and better matches hold the poses
+better). Once a step has changed the model, ``retriangulate`` triangulates every match
+again with the poses held (COLMAP's ``point_triangulator``), runs one global bundle
+adjustment and filters the points with COLMAP's default thresholds, so the points of
+the final model pass them whatever a relaxed step let in. Every step is logged and
+reported (:class:`Retry`), with why photos stayed out. Retries always map with the
+incremental mapper (also after ``--mapper global``).
 
 Conventions: reconstructions are pycolmap's; image and camera ids are the database's,
 so models mapped from one database share them.
@@ -57,12 +60,13 @@ RELAXED = {
 # ~7x the verified matches with 1/3 of the threshold).
 FEATURES = {"peak_threshold_scale": 1 / 3, "max_num_features": 2, "affine": True, "guided_matching": True}
 MIN_COMMON_IMAGES = 3  # registered photos two models must share to be merged
+COLMAP_ERRORS = (RuntimeError, ValueError)  # what pycolmap raises with COLMAP's message
 
 
 @dataclass
 class Recovered:
     """What the ladder leaves: the best model, the database it was mapped from, the
-    other models with photos it lacks, and the retries taken."""
+    other models of that database with photos it lacks, and the retries taken."""
 
     model: object | None
     database: Path
@@ -76,7 +80,7 @@ class Retry:
 
     step: str
     registered_before: int
-    registered_after: int
+    registered_after: int  # by the step's model, kept or not
     kept: bool
     seconds: float
     note: str = ""
@@ -158,10 +162,11 @@ def merge_models(best, others: list) -> tuple[dict[str, tuple[int, object]], dic
     Returns ``(name -> (camera id, cam_from_world), camera id -> camera, photos added)``."""
     poses = _poses(best)
     cameras = dict(best.cameras)
+    in_best = set(poses)  # each model is aligned to `best`, so it must share photos with it
     added = 0
     for other in sorted(others, key=lambda r: r.num_reg_images(), reverse=True):
         theirs = _poses(other)
-        if len(theirs.keys() & poses.keys()) < MIN_COMMON_IMAGES or not theirs.keys() - poses.keys():
+        if len(theirs.keys() & in_best) < MIN_COMMON_IMAGES or not theirs.keys() - poses.keys():
             continue
         best_from_other = pycolmap.align_reconstructions_via_reprojections(other, best)
         if best_from_other is None:
@@ -189,12 +194,18 @@ def pose_only_reconstruction(database: Path, cameras: dict, poses: dict[str, tup
 
 
 def retriangulate(config: SfmConfig, database: Path, image_dir: Path, poses: dict, cameras: dict, scratch: Path):
-    """Points triangulated again from every match with the poses held, then one global
-    bundle adjustment (focal length and distortion refined; principal point fixed)."""
+    """Points triangulated again from every match with the poses held, one global bundle
+    adjustment (focal length and distortion refined; principal point fixed), then the
+    points filtered with the mapper's default thresholds. Raises what pycolmap raises."""
     scratch.mkdir(parents=True, exist_ok=True)
+    options = steps.incremental_options(config)
     rec = pose_only_reconstruction(database, cameras, poses)
-    rec = pycolmap.triangulate_points(rec, database, image_dir, scratch, options=steps.incremental_options(config))
-    steps.global_bundle_adjustment(config, rec, refine_principal_point=False)
+    rec = pycolmap.triangulate_points(rec, database, image_dir, scratch, options=options)
+    failed = steps.global_bundle_adjustment(config, rec, refine_principal_point=False)
+    if failed:
+        raise RuntimeError(f"bundle adjustment failed ({failed})")
+    pycolmap.ObservationManager(rec).filter_all_points3D(options.mapper.filter_max_reproj_error,
+                                                          options.mapper.filter_min_tri_angle)
     return rec
 
 
@@ -226,18 +237,18 @@ def recover(
         t0 = time.perf_counter()
         try:
             candidate = run()
-        except Exception as exc:  # COLMAP raises RuntimeError/ValueError; a retry may fail, the model stands
+        except COLMAP_ERRORS as exc:  # a retry may fail: the model stands
             candidate, note = None, f"{note}; failed: {exc}"
         after = len(registered_names(candidate))
         kept = _better(candidate, best)
         if kept:
             best, changed = candidate, True
-        retries.append(Retry(step, before, after if kept else before, kept, round(time.perf_counter() - t0, 2), note))
+        retries.append(Retry(step, before, after, kept, round(time.perf_counter() - t0, 2), note))
         log(f"    retry '{step}': {after} registered ({'kept' if kept else f'the model of {before} stands'})")
         return kept
 
     if not missing():
-        return Recovered(best, database, [m for m in models.values() if m is not best], [])
+        return unchanged(models, database)
     attempt("relaxed", lambda: continue_mapping(config, database, image_dir, best, scratch),
             ", ".join(f"{k} {v}" for k, v in RELAXED.items()))
     found: dict = {}
@@ -265,10 +276,26 @@ def recover(
     if changed and not merged:
         before = len(registered_names(best))
         t0 = time.perf_counter()
-        best = retriangulate(config, database, image_dir, _poses(best), dict(best.cameras), scratch / "final")
-        retries.append(Retry("retriangulate", before, len(registered_names(best)), True,
-                             round(time.perf_counter() - t0, 2), "all matches, poses held; global bundle adjustment"))
-        log(f"    retriangulated and bundle-adjusted: {best.num_points3D()} points")
-    shutil.rmtree(scratch / "relaxed-input", ignore_errors=True)
-    others = [m for m in models.values() if registered_names(m) - registered_names(best)]
-    return Recovered(best, database, others, retries)
+        note = "all matches, poses held; global bundle adjustment; points filtered"
+        try:
+            best = retriangulate(config, database, image_dir, _poses(best), dict(best.cameras), scratch / "final")
+            kept = True
+            log(f"    retriangulated and bundle-adjusted: {best.num_points3D()} points")
+        except COLMAP_ERRORS as exc:
+            kept, note = False, f"{note}; failed, the model stands: {exc}"
+            log(f"    re-triangulation failed ({exc}); the model stands")
+        retries.append(Retry("retriangulate", before, len(registered_names(best)), kept,
+                             round(time.perf_counter() - t0, 2), note))
+    for leftover in scratch.rglob("relaxed-input"):
+        shutil.rmtree(leftover, ignore_errors=True)
+    return Recovered(best, database, _others(models, best), retries)
+
+
+def _others(models: dict, best) -> list:
+    return [m for m in models.values() if registered_names(m) - registered_names(best)]
+
+
+def unchanged(models: dict, database: Path) -> Recovered:
+    """The first mapper's result, as the ladder leaves it when it takes no step."""
+    best = _largest(models)
+    return Recovered(best, database, _others(models, best), [])

@@ -927,8 +927,9 @@ at::Tensor occupancy_mask(const at::Tensor& origins, const at::Tensor& dirs, con
 
 // The fast sampler's march: occupancy, intervals and early stop in one pass, on the
 // candidates t [R, S] of each ray's [near, far]. A candidate is occupied when its cell
-// of the resolution^3 grid `binary` is and far > near. Intervals as sample_intervals: [start_i, end_i] between the midpoints of
-// neighbouring samples, clamped to [near, far]; delta_i = (end_i - start_i) |d|.
+// of the resolution^3 grid `binary` is and far > near. Intervals as sample_intervals:
+// [start_i, end_i] between the midpoints of neighbouring samples, clamped to [near, far];
+// delta_i = (end_i - start_i) |d|.
 // The density runs front to back in rounds of `width` occupied samples over
 // the rays whose transmittance is still above eps. Kept: evaluated and
 // T_i = exp(-sum_{j<i} sigma_j delta_j) > eps. Occupancy is only tested up to each
