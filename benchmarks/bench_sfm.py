@@ -290,44 +290,63 @@ def principal_point_text(pp: dict) -> str:
     return f"{pp['decision']} (error {gain:.2f} % lower refined, {pp['shift_px']:.0f} px off centre)"
 
 
-def vs_plain(name: str, root: Path, work: Path, args) -> tuple[list[list], dict]:
-    """One set: plain pycolmap then the stage; two table rows and the verdict."""
-    print(f"=== {name}", flush=True)
-    photos, reference, extra = vs_plain_inputs(name, root, work, args)
-    n = len(list_images(photos))
-    steps.seed_colmap(0)  # plain's RANSAC seeded as the stage's
-    best, times, _ = plain_pycolmap(photos, work / f"plain_{name}", args.threads, extra.get("max_num_features"),
-                                    max_image_size=None)
-    plain_views = views_from_reconstruction(best) if best is not None else []
-    plain_s = sum(times)
-    plain_acc = _accuracy(plain_views, reference)
-    config = SfmConfig(images=photos, output=work / f"stage_{name}", poses="estimate", seed=0,
+def _plain_run(name, photos, reference, extra, work: Path, seed: int, args) -> tuple[int, list, float]:
+    steps.seed_colmap(seed)  # plain's RANSAC seeded as the stage's
+    best, times, _ = plain_pycolmap(photos, work / f"plain_{name}_{seed}", args.threads,
+                                    extra.get("max_num_features"), max_image_size=None)
+    views = views_from_reconstruction(best) if best is not None else []
+    return len(views), _accuracy(views, reference), sum(times)
+
+
+def _stage_run(name, photos, reference, extra, work: Path, seed: int, args) -> tuple[int, list, float, dict]:
+    config = SfmConfig(images=photos, output=work / f"stage_{name}_{seed}", poses="estimate", seed=seed,
                        num_threads=args.threads, min_registered_fraction=0.0, **extra)
     t0 = time.perf_counter()
     try:
         run_sfm(config)  # as the command runs it (settings checked, COLMAP seeded)
         ws = Workspace(config.output)
-        reg, stage_views = ws.stage("sfm")["registration"], ws.views()
+        reg, views = ws.stage("sfm")["registration"], ws.views()
     except MvgnerfError as exc:  # fewer than 3 photos registered: recorded as such
         print(f"stage failed: {exc}", file=sys.stderr)
-        reg, stage_views = {"registered": 0, "retries": [], "principal_point": {"decision": "-"}}, []
-    stage_s = time.perf_counter() - t0
-    stage_acc = _accuracy(stage_views, reference)
+        reg, views = {"registered": 0, "retries": [], "principal_point": {"decision": "-"}}, []
+    return reg["registered"], _accuracy(views, reference), time.perf_counter() - t0, reg
+
+
+def _median_runs(runs: list[tuple]) -> tuple[int, list, float]:
+    """Fewest registered, median accuracy and time over seeds."""
+    acc = [[r[1][k] for r in runs if r[1][k] != "-"] for k in range(3)]
+    return (min(r[0] for r in runs), [round(float(np.median(a)), 4) if a else "-" for a in acc],
+            float(np.median([r[2] for r in runs])))
+
+
+def vs_plain(name: str, root: Path, work: Path, args) -> tuple[list[list], dict]:
+    """One set: plain pycolmap then the stage, for each of ``--seeds`` seeds; two table
+    rows (fewest registered, median errors and time over the seeds) and the verdict."""
+    print(f"=== {name}", flush=True)
+    photos, reference, extra = vs_plain_inputs(name, root, work, args)
+    n = len(list_images(photos))
+    plain_runs, stage_runs = [], []
+    for seed in range(args.seeds):
+        plain_runs.append(_plain_run(name, photos, reference, extra, work, seed, args))
+        stage_runs.append(_stage_run(name, photos, reference, extra, work, seed, args))
+    plain_n, plain_acc, plain_s = _median_runs(plain_runs)
+    stage_n, stage_acc, stage_s = _median_runs([r[:3] for r in stage_runs])
+    reg = stage_runs[0][3]
     retries = "; ".join(f"{r['step']}: {r['registered_before']}->{r['registered_after']}"
                         + ("" if r["kept"] else " (not kept)") for r in reg.get("retries", [])) or "none"
     rows = [
-        [name, n, "plain pycolmap", f"{len(plain_views)}/{n}", *plain_acc, round(plain_s, 1), 1.0, "-", "fixed"],
-        [name, n, "mvgnerf sfm", f"{reg['registered']}/{n}", *stage_acc, round(stage_s, 1),
+        [name, n, "plain pycolmap", f"{plain_n}/{n}", *plain_acc, round(plain_s, 1), 1.0, "-", "fixed"],
+        [name, n, "mvgnerf sfm", f"{stage_n}/{n}", *stage_acc, round(stage_s, 1),
          round(stage_s / plain_s, 2), retries, principal_point_text(reg.get("principal_point", {}))],
     ]
-    verdict = {"more_or_equal": reg["registered"] >= len(plain_views)}
+    verdict = {"more_or_equal": stage_n >= plain_n}
     if reference is not None and stage_acc[0] != "-":
         p_med, s_med = plain_acc[0], stage_acc[0]
         verdict["rotation"] = p_med == "-" or (s_med <= p_med and (p_med >= 1.0 or s_med < 0.5))
-    if len(plain_views) == n:  # plain's first model has every photo
+    if plain_n == n:  # plain's first model has every photo
         verdict["time"] = stage_s <= 1.5 * plain_s
     if name == "turntable":
-        verdict["turntable"] = reg["registered"] >= 0.9 * n and stage_acc[0] != "-" and stage_acc[0] < 1.0
+        verdict["turntable"] = stage_n >= 0.9 * n and stage_acc[0] != "-" and stage_acc[0] < 1.0
     print(table(VS_HEADER, rows), verdict, flush=True)
     return rows, verdict
 
@@ -398,6 +417,9 @@ def main() -> None:
     parser.add_argument("--study", action="store_true", help="re-map calibrated sets with other camera settings")
     parser.add_argument("--vs-plain", nargs="*", default=None, choices=VS_PLAIN, metavar="NAME",
                         help=f"the acceptance table against plain pycolmap on these sets (none given: {' '.join(VS_PLAIN)})")
+    parser.add_argument("--seeds", type=int, default=1,
+                        help="--vs-plain: seeds 0..N-1 per set and run; rows give the fewest registered and the "
+                        "medians (recorded as sfm-vs-plain-seeds when N > 1)")
     parser.add_argument("--scene-cache", default=None,
                         help="--vs-plain: keep the generated built-in scenes in DIR/NAME and reuse them")
     args = parser.parse_args()
@@ -468,12 +490,16 @@ def main_vs_plain(args, root: Path) -> None:
              "features per photo. Done when the stage registers at least as many photos everywhere, its median "
              "rotation error is at most plain's (and < 0.5 deg where plain's is < 1 deg), turntable has >= 90 % "
              "registered at < 1 deg, and the stage takes <= 1.5x plain's time where plain's first model has every "
-             "photo.\n\nCriteria not met: "
+             "photo." + (f" Each run with seeds 0..{args.seeds - 1} (COLMAP's and the stage's): the fewest photos "
+                         "registered, the median errors and time over the seeds; retries and principal point of seed 0."
+                         if args.seeds > 1 else " One run each, seed 0.")
+             + "\n\nCriteria not met: "
              + (", ".join(f"{k}: {', '.join(v)}" for k, v in failed.items() if v) or "none"))
     if args.no_record:
         print(body)
     else:
-        record("SfM against plain pycolmap", body, id="sfm-vs-plain")
+        title = "SfM against plain pycolmap" + (f", {args.seeds} seeds" if args.seeds > 1 else "")
+        record(title, body, id="sfm-vs-plain-seeds" if args.seeds > 1 else "sfm-vs-plain")
 
 
 if __name__ == "__main__":
