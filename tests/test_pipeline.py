@@ -172,3 +172,14 @@ def test_run_makes_the_confidence_maps_its_method_reads(small_scene, tmp_path):
     assert (ws.stereo_dir / "fused.ply").is_file()
     c = np.concatenate([read_array(ws.confidence_map_path(n, "binary")).ravel() for n in ws.split().train])
     assert set(np.unique(c)) <= {0.0, 1.0}
+
+
+def test_run_passes_seed_threads_and_clock_to_its_stages(tmp_path):
+    from mvgnerf.pipeline import RunConfig, run_stage_configs
+
+    cfg = RunConfig(images=tmp_path / "photos", output=tmp_path / "ws", seed=7, threads=1, clock="process",
+                    train_minutes=3.0, max_image_size=320)
+    sfm, mvs, train = run_stage_configs(cfg, cfg.output)
+    assert (sfm.seed, mvs.seed, train.seed) == (7, 7, 7)
+    assert (train.threads, train.clock, train.max_minutes) == (1, "process", 3.0)
+    assert mvs.max_image_size == 320 and sfm.images == cfg.images

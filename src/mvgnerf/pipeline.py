@@ -590,7 +590,7 @@ class RunConfig:
     field: Literal["fast", "vanilla"] = "fast"
     """Radiance field (see `mvgnerf train --help`)."""
     train_minutes: float = 5.0
-    """Training budget in minutes of wall time (0: no time limit, --steps only); 5 keeps 11 photos within 10 minutes end to end on 2 cores."""
+    """Training budget in minutes of --clock time (0: no time limit, --steps only); 5 keeps 11 photos within 10 minutes end to end on 2 cores."""
     steps: int = 1_000_000
     """Upper bound on the optimisation steps (the time budget usually ends training first)."""
     mesh_resolution: int = 256
@@ -599,21 +599,43 @@ class RunConfig:
     """Density level of the mesh: a number (the paper's 50) or auto (see `mvgnerf mesh --help`)."""
     render_downscale: int = 2
     """Render the held-out views at 1/N of the photos' size for the report, scored against the photos averaged down to it (1: full size, which on DTU's 800x600 takes 4x as long: about 3 minutes a view on 2 cores)."""
+    clock: Literal["wall", "process"] = "wall"
+    """Clock of --train-minutes: wall time, or this process's CPU time (fairer on a shared machine)."""
+    seed: int = 0
+    """Seed of every stage: COLMAP's RANSAC and the train/test split, PatchMatch's initialisation, the NeRF's initialisation and rays."""
+    threads: int = 0
+    """CPU threads for torch in training (0: torch's default)."""
     overwrite: bool = False
     """Redo every stage (by default a rerun resumes after the last finished stage)."""
     device: str = "auto"
     """torch device: auto, cpu, cuda, cuda:1, ..."""
 
 
+def run_stage_configs(config: RunConfig, ws_root: Path):
+    """The SfM, MVS and training configs `mvgnerf run` passes its options to."""
+    from mvgnerf.mvs import MvsConfig
+    from mvgnerf.nerf import TrainConfig
+    from mvgnerf.sfm import SfmConfig
+
+    sfm = SfmConfig(images=config.images, output=config.output, poses=config.poses, seed=config.seed,
+                    overwrite=config.overwrite)
+    mvs = MvsConfig(workspace=ws_root, max_image_size=config.max_image_size, fuse=False, previews=True,
+                    device=config.device, seed=config.seed, overwrite=config.overwrite)
+    train = TrainConfig(workspace=ws_root, method=config.method, field=config.field, run_name=config.method,
+                        steps=config.steps, max_minutes=config.train_minutes, clock=config.clock, seed=config.seed,
+                        threads=config.threads, overwrite=True, device=config.device)
+    return sfm, mvs, train
+
+
 def run_all(config: RunConfig) -> int:
     """The stages in order on the user's photos: SfM, then the plan (each later stage with
     an estimate, :mod:`mvgnerf.plan`), the stages, and the report ``WS/report.html``."""
     from mvgnerf.mesh import MeshConfig, run_mesh
-    from mvgnerf.mvs import MvsConfig, run_mvs
-    from mvgnerf.nerf import RenderConfig, TrainConfig, run_render, run_train
+    from mvgnerf.mvs import run_mvs
+    from mvgnerf.nerf import RenderConfig, run_render, run_train
     from mvgnerf.confidence import STAGE
     from mvgnerf.plan import format_actuals
-    from mvgnerf.sfm import SfmConfig, run_sfm
+    from mvgnerf.sfm import run_sfm
 
     start = time.perf_counter()
     _check_training_budget(config.train_minutes, config.steps)
@@ -623,18 +645,14 @@ def run_all(config: RunConfig) -> int:
     geometric = config.method != "nerf"
     mode = METHODS[config.method].confidence_mode  # the confidence maps the method reads (None: none)
     confidence_stage = STAGE[mode or "reprojection"]
-    mvs = MvsConfig(workspace=ws.root, max_image_size=config.max_image_size, fuse=False, previews=True,
-                    device=config.device, overwrite=config.overwrite)
-    train = TrainConfig(workspace=ws.root, method=config.method, field=config.field, run_name=config.method,
-                        steps=config.steps, max_minutes=config.train_minutes, overwrite=True, device=config.device)
+    sfm, mvs, train = run_stage_configs(config, ws.root)
 
     def done(stage: str) -> bool:
         stage = confidence_stage if stage == "confidence" else stage
         return not config.overwrite and ws.exists() and ws.stage(stage) is not None
 
     steps = [
-        ("sfm", lambda: run_sfm(SfmConfig(images=config.images, output=config.output, poses=config.poses,
-                                          overwrite=config.overwrite))),
+        ("sfm", lambda: run_sfm(sfm)),
         ("mvs", lambda: run_mvs(mvs)) if geometric else None,
         ("confidence", lambda: _make_confidence(ws, mode, config.device, previews=True, overwrite=config.overwrite))
         if mode is not None else None,
