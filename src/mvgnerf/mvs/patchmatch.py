@@ -41,7 +41,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from mvgnerf.mvs.cost import MAX_COST, RefWindow, plane_costs_torch, reference_window
+from mvgnerf.mvs.cost import RefWindow, plane_costs_torch, reference_window
 from mvgnerf.mvs.geometry import (
     homography_terms,
     orient_towards_camera,
