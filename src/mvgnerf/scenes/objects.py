@@ -70,7 +70,6 @@ class SceneSpec:
     rig_elevations_deg: tuple[float, ...]  # cameras cycle through these elevations
     light_dir: np.ndarray = field(default_factory=lambda: np.array([0.4, -0.3, 0.85]))  # towards the light
     background: tuple[float, float, float] | None = None  # constant environment colour; None: sky and floor
-    capture: Capture = field(default_factory=Capture)
 
     def object_ids(self) -> dict[int, SceneObject]:
         """Object ids as written in ``gt/object_ids``: 0 is background, objects count from 1."""
@@ -227,7 +226,6 @@ def turntable_preset() -> SceneSpec:
         rig_radius=3.0,
         rig_elevations_deg=(25.0,),
         background=(0.02, 0.02, 0.02),
-        capture=CAPTURES["turntable"],
     )
 
 

@@ -116,8 +116,8 @@ def _registration_report(photos: PhotoSet, rec, others: list, database: Path, co
             elsewhere[name] = other.num_reg_images()
     stats = steps.database_stats(database)
     min_inliers = steps.min_num_matches(config)
-    init = None if rec is not None else int(recovery.relaxed_options(config).mapper.init_min_num_inliers
-                                            if config.retry else steps.incremental_options(config).mapper.init_min_num_inliers)
+    last_tried = recovery.relaxed_options(config) if config.retry else steps.incremental_options(config)
+    init = None if rec is not None else int(last_tried.mapper.init_min_num_inliers)
     done = set(registered)
     missing = [n for n in photos.names if n not in done]
     return {

@@ -120,12 +120,15 @@ def continue_mapping(config: SfmConfig, database: Path, image_dir: Path, rec, sc
     start = scratch / "relaxed-input"
     start.mkdir()
     rec.write(str(start))
-    return _largest(dict(pycolmap.incremental_mapping(database, image_dir, out, options, input_path=start)))
+    try:
+        return _largest(dict(pycolmap.incremental_mapping(database, image_dir, out, options, input_path=start)))
+    finally:
+        shutil.rmtree(start, ignore_errors=True)  # a copy of the model it started from
 
 
 def remap_with_more_features(config: SfmConfig, image_dir: Path, names: list[str], single: bool, matcher: str,
-                             scratch: Path) -> tuple[object, Path, dict]:
-    """The ``features`` step: ``(best model, its new database, all its models)``."""
+                             scratch: Path) -> tuple[object, Path, dict, set[str]]:
+    """The ``features`` step: ``(best model, its new database, all its models, its matched photos)``."""
     database = scratch / "database-features.db"
     richer = replace(config, max_num_features=FEATURES["max_num_features"] * config.max_num_features)
     steps.extract_features(richer, database, image_dir, names, single, affine=FEATURES["affine"],
@@ -140,7 +143,7 @@ def remap_with_more_features(config: SfmConfig, image_dir: Path, names: list[str
         grown = continue_mapping(config, database, image_dir, best, scratch / "features-relaxed")
         if _better(grown, best):
             best = grown
-    return best, database, models
+    return best, database, models, wanted
 
 
 def _support(rec) -> tuple[int, int]:
@@ -225,13 +228,12 @@ def recover(
     stats = steps.database_stats(database)
     wanted = matched_photos(stats, steps.min_num_matches(config))
     retries: list[Retry] = []
-    changed = False
 
     def missing() -> set[str]:
         return wanted - registered_names(best)  # noqa: B023 (wanted grows with the features step)
 
     def attempt(step: str, run: Callable[[], object], note: str = "") -> bool:
-        nonlocal best, changed
+        nonlocal best
         before = len(registered_names(best))
         log(f"    retry '{step}': {len(missing())} matched photos are not registered ({note})")
         t0 = time.perf_counter()
@@ -242,7 +244,7 @@ def recover(
         after = len(registered_names(candidate))
         kept = _better(candidate, best)
         if kept:
-            best, changed = candidate, True
+            best = candidate
         retries.append(Retry(step, before, after, kept, round(time.perf_counter() - t0, 2), note))
         log(f"    retry '{step}': {after} registered ({'kept' if kept else f'the model of {before} stands'})")
         return kept
@@ -254,16 +256,16 @@ def recover(
     found: dict = {}
 
     def features():
-        rec, found["database"], found["models"] = remap_with_more_features(config, image_dir, names, single,
-                                                                           matcher, scratch)
+        rec, found["database"], found["models"], found["wanted"] = remap_with_more_features(
+            config, image_dir, names, single, matcher, scratch)
         return rec
 
     if attempt("features", features, f"SIFT peak threshold x{FEATURES['peak_threshold_scale']:.2f}, "
                f"{FEATURES['max_num_features'] * config.max_num_features} features, affine shape, domain-size "
                "pooling, guided matching"):
         database, models = found["database"], found["models"]  # ids are the new database's from here on
-        wanted |= matched_photos(steps.database_stats(database), steps.min_num_matches(config))
-    others = [m for m in models.values() if registered_names(m) - registered_names(best)]
+        wanted |= found["wanted"]
+    others = _others(models, best)
     if missing() and best is not None and others:
         def merge():
             poses, cameras, added = merge_models(best, others)
@@ -272,8 +274,8 @@ def recover(
             return retriangulate(config, database, image_dir, poses, cameras, scratch / "merge")
 
         attempt("merge", merge, f"{len(others)} other models")
-    merged = bool(retries) and retries[-1].step == "merge" and retries[-1].kept  # already retriangulated
-    if changed and not merged:
+    merged = retries[-1].step == "merge" and retries[-1].kept  # already retriangulated
+    if any(r.kept for r in retries) and not merged:
         before = len(registered_names(best))
         t0 = time.perf_counter()
         note = "all matches, poses held; global bundle adjustment; points filtered"
@@ -286,8 +288,6 @@ def recover(
             log(f"    re-triangulation failed ({exc}); the model stands")
         retries.append(Retry("retriangulate", before, len(registered_names(best)), kept,
                              round(time.perf_counter() - t0, 2), note))
-    for leftover in scratch.rglob("relaxed-input"):
-        shutil.rmtree(leftover, ignore_errors=True)
     return Recovered(best, database, _others(models, best), retries)
 
 
