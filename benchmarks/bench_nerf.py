@@ -481,7 +481,7 @@ def mode_longrun(args) -> None:
     density) and the largest ``g_0`` there; the test PSNR at the end."""
     import torch
 
-    from mvgnerf.nerf.fields import MAX_LOG_SIGMA, hash_encode_torch
+    from mvgnerf.nerf.ops.hash_mlp import MAX_LOG_SIGMA, hash_encode_torch
     from mvgnerf.nerf.losses import psnr, ray_confidence
     from mvgnerf.nerf.train import TrainConfig, _Run
 

@@ -40,7 +40,7 @@ def test_both_kernels_build_and_load_where_a_compiler_exists():
     import torch
 
     from mvgnerf.mvs import kernel as mvs_kernel
-    from mvgnerf.nerf import _ext as nerf_kernel
+    from mvgnerf.nerf import ops as nerf_kernel
 
     _compiler_or_skip()
     for module in (nerf_kernel, mvs_kernel):
@@ -89,6 +89,27 @@ def test_build_compiles_once_into_the_cache(tmp_path, monkeypatch):
     assert ext.build("toy", src) == lib
 
 
+def test_several_sources_build_into_one_library(tmp_path, monkeypatch):
+    """Several files (objects compiled at once, then linked) make one library; a header
+    beside them is part of the key; a compile error names its file."""
+    _compiler_or_skip()
+    monkeypatch.setenv("MVGNERF_CACHE", str(tmp_path / "cache"))
+    (tmp_path / "toy.h").write_text("inline int toy_half() { return 21; }\n")
+    a, b = tmp_path / "a.cpp", tmp_path / "b.cpp"
+    a.write_text('#include "toy.h"\nint toy_other();\nextern "C" int mvgnerf_toy() { return toy_half() + toy_other(); }\n')
+    b.write_text('#include "toy.h"\nint toy_other() { return toy_half(); }\n')
+    lib = ext.build("toy", [a, b])
+    assert lib == ext.library_path("toy", [a, b]) and sorted(p.name for p in lib.parent.iterdir()) == sorted(
+        [".build.lock", lib.name])  # no objects left behind
+    proc = _run(f"import ctypes; print(ctypes.CDLL({str(lib)!r}).mvgnerf_toy())")
+    assert proc.stdout.strip() == "42", proc.stderr
+    (tmp_path / "toy.h").write_text("inline int toy_half() { return 20; }\n")
+    assert ext.library_path("toy", [a, b]) != lib
+    b.write_text("int toy_other( { }\n")
+    with pytest.raises(RuntimeError, match=r"failed on b\.cpp: .*error"):
+        ext.build("toy", [a, b])
+
+
 def test_failed_build_falls_back_loudly(tmp_path, monkeypatch, capsys):
     _compiler_or_skip()
     monkeypatch.setenv("MVGNERF_CACHE", str(tmp_path / "cache"))
@@ -123,7 +144,7 @@ def test_no_ext_disables_every_kernel_loudly(tmp_path):
     proc = _run("""
         import json, warnings
         from mvgnerf.mvs.kernel import kernel_status as mvs_status, load_kernel as mvs
-        from mvgnerf.nerf._ext import kernel_status as nerf_status, load_kernel as nerf
+        from mvgnerf.nerf.ops import kernel_status as nerf_status, load_kernel as nerf
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             kernels = [mvs(), nerf(), mvs(), nerf()]

@@ -2,17 +2,18 @@
 
 Conventions, the same for every kernel:
 
-* A kernel is one C++ file beside its stage (``<stage>/csrc/<name>.cpp``) that registers
-  its ops with ``TORCH_LIBRARY(<namespace>, m)``; :func:`load` returns
-  ``torch.ops.<namespace>``. It is compiled by the system C++ compiler (``$CXX`` or
-  ``g++``) in one command straight into a shared library and loaded with
-  ``torch.ops.load_library``: no ninja and no Python headers, which
+* A kernel is one or more C++ files beside its stage (``<stage>/csrc/*.cpp``, with the
+  headers beside them) that register its ops with ``TORCH_LIBRARY(<namespace>, m)``;
+  :func:`load` returns ``torch.ops.<namespace>``. It is compiled by the system C++
+  compiler (``$CXX`` or ``g++``): one file straight into a shared library, several into
+  objects at once (one compiler per core) and then linked; the library is loaded with
+  ``torch.ops.load_library``. No ninja and no Python headers, which
   ``torch.utils.cpp_extension`` needs.
 * Flags: :data:`BASE_FLAGS` plus the kernel's own ``extra_flags`` (which fix its
   numerics: a kernel that must match its torch path bit for bit leaves out ``-mfma``).
 * The cache: ``$MVGNERF_CACHE`` or ``~/.cache/mvgnerf``, subfolder ``ext/``, one file
-  ``<name>_<key>.so`` per key, a hash of the source, the torch version, the flags and the
-  machine. A build runs under a file lock in that folder and appears by an atomic rename,
+  ``<name>_<key>.so`` per key, a hash of the sources and the headers beside them, the torch
+  version, the flags and the machine. A build runs under a file lock in that folder and appears by an atomic rename,
   so concurrent processes compile once and never load a half-written library.
 * Every kernel has a pure-torch path computing the same maths (tested to agree).
   ``MVGNERF_NO_EXT=1`` disables every kernel. Disabled, without a compiler, or when the
@@ -21,7 +22,7 @@ Conventions, the same for every kernel:
   and that the slower pure-torch path is used.
 * :func:`status` is a kernel's one-line description for logs and results.
 
-This module imports no stage; the stages' kernel modules (:mod:`mvgnerf.nerf._ext`,
+This module imports no stage; the stages' kernel modules (:mod:`mvgnerf.nerf.ops`,
 :mod:`mvgnerf.mvs.kernel`) name their source and flags and call it.
 """
 
@@ -64,25 +65,47 @@ def compile_flags(extra_flags: Sequence[str] = ()) -> list[str]:
     return [*BASE_FLAGS, *extra_flags]
 
 
-def library_path(name: str, source: Path, extra_flags: Sequence[str] = ()) -> Path:
-    """Where the build of ``source`` with these flags, for this torch and machine, lives."""
+Sources = Path | Sequence[Path]
+
+
+def _sources(sources: Sources) -> list[Path]:
+    return [Path(sources)] if isinstance(sources, (str, Path)) else [Path(p) for p in sources]
+
+
+def library_path(name: str, sources: Sources, extra_flags: Sequence[str] = ()) -> Path:
+    """Where the build of ``sources`` with these flags, for this torch and machine, lives."""
+    files = _sources(sources)
+    headers = sorted({h for f in files for h in f.parent.glob("*.h")})
     key = hashlib.sha256()
-    key.update(Path(source).read_bytes())
+    for f in [*files, *headers]:
+        key.update(f.name.encode())
+        key.update(f.read_bytes())
     key.update(torch.__version__.encode())
     key.update(" ".join(compile_flags(extra_flags)).encode())
     key.update(platform.machine().encode())
     return cache_dir() / "ext" / f"{name}_{key.hexdigest()[:16]}.so"
 
 
-def _command(source: Path, out: Path, extra_flags: Sequence[str]) -> list[str]:
+def _torch_flags() -> tuple[list[str], list[str]]:
+    """(compile, link) flags of torch's headers and libraries."""
     from torch.utils.cpp_extension import include_paths, library_paths
 
     abi = int(torch._C._GLIBCXX_USE_CXX11_ABI)
-    cmd = [compiler(), str(source), "-o", str(out), *compile_flags(extra_flags), f"-D_GLIBCXX_USE_CXX11_ABI={abi}"]
-    cmd += [f"-I{p}" for p in include_paths()]
-    for p in library_paths():
-        cmd += [f"-L{p}", f"-Wl,-rpath,{p}"]
-    return cmd + ["-lc10", "-ltorch_cpu", "-ltorch"]
+    inc = [f"-D_GLIBCXX_USE_CXX11_ABI={abi}", *(f"-I{p}" for p in include_paths())]
+    link = [f for p in library_paths() for f in (f"-L{p}", f"-Wl,-rpath,{p}")]
+    return inc, [*link, "-lc10", "-ltorch_cpu", "-ltorch"]
+
+
+def _commands(files: list[Path], out: Path, extra_flags: Sequence[str]) -> tuple[list[list[str]], list[str]]:
+    """The object commands (none for one file) and the command that makes ``out``."""
+    inc, link = _torch_flags()
+    flags = compile_flags(extra_flags)
+    if len(files) == 1:
+        return [], [compiler(), str(files[0]), "-o", str(out), *flags, *inc, *link]
+    objs = [out.with_name(f"{out.stem}.{f.stem}.o") for f in files]
+    compile_only = [f for f in flags if f != "-shared"]
+    cc = [[compiler(), "-c", str(f), "-o", str(o), *compile_only, *inc] for f, o in zip(files, objs)]
+    return cc, [compiler(), *map(str, objs), "-o", str(out), *flags, *link]
 
 
 def _first_error(log: str) -> str:
@@ -90,12 +113,30 @@ def _first_error(log: str) -> str:
     return next((ln for ln in lines if "error" in ln.lower()), lines[-1] if lines else "no output")
 
 
-def build(name: str, source: Path, extra_flags: Sequence[str] = (), verbose: bool = False) -> Path:
-    """Compile ``source`` into the cache unless it is there already; the library's path.
+def _run_all(cmds: list[list[str]]) -> tuple[int, str, list[str]]:
+    """Runs ``cmds`` at most one per core at a time: (first failing code or 0, its output, its command)."""
+    pending, running = list(cmds), []
+    failed: tuple[int, str, list[str]] | None = None
+    while pending or running:
+        while pending and len(running) < max(os.cpu_count() or 1, 1) and failed is None:
+            cmd = pending.pop(0)
+            running.append((cmd, subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)))
+        cmd, proc = running.pop(0)
+        out, _ = proc.communicate()
+        if proc.returncode != 0 and failed is None:
+            failed = (proc.returncode, out, cmd)
+        if failed is not None:
+            pending.clear()
+    return failed if failed is not None else (0, "", [])
+
+
+def build(name: str, sources: Sources, extra_flags: Sequence[str] = (), verbose: bool = False) -> Path:
+    """Compile ``sources`` into the cache unless they are there already; the library's path.
 
     Raises ``RuntimeError`` with the compiler's first error (the full log is kept
     beside the library as ``<name>_<key>.log``)."""
-    lib = library_path(name, source, extra_flags)
+    files = _sources(sources)
+    lib = library_path(name, files, extra_flags)
     if lib.exists():
         return lib
     lib.parent.mkdir(parents=True, exist_ok=True)
@@ -104,23 +145,32 @@ def build(name: str, source: Path, extra_flags: Sequence[str] = (), verbose: boo
         if lib.exists():  # another process built it while this one waited
             return lib
         tmp = lib.with_suffix(f".{os.getpid()}.tmp.so")
-        cmd = _command(Path(source), tmp, extra_flags)
+        objects, link = _commands(files, tmp, extra_flags)
         print(f"mvgnerf: compiling the {name} C++ kernel (once per source, torch and flags)...",
               file=sys.stderr, flush=True)
         if verbose:
-            print(" ".join(cmd), file=sys.stderr)
-        proc = subprocess.run(cmd, capture_output=True, text=True)
-        if proc.returncode != 0:
+            for cmd in [*objects, link]:
+                print(" ".join(cmd), file=sys.stderr)
+        try:
+            code, output, cmd = _run_all(objects)
+            if code == 0:
+                cmd = link
+                proc = subprocess.run(link, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                code, output = proc.returncode, proc.stdout
+        finally:
+            for o in tmp.parent.glob(f"{tmp.stem}.*.o"):
+                o.unlink(missing_ok=True)
+        if code != 0:
             tmp.unlink(missing_ok=True)
             log = lib.with_suffix(".log")
-            log.write_text(" ".join(cmd) + "\n\n" + proc.stdout + proc.stderr)
-            raise RuntimeError(f"{compiler()} failed on {Path(source).name}: {_first_error(proc.stderr)} "
-                               f"(full log: {log})")
+            log.write_text(" ".join(cmd) + "\n\n" + output)
+            bad = next((f.name for f in files if str(f) in cmd), files[0].name)
+            raise RuntimeError(f"{compiler()} failed on {bad}: {_first_error(output)} (full log: {log})")
         os.replace(tmp, lib)
     return lib
 
 
-def load(name: str, source: Path, namespace: str, extra_flags: Sequence[str] = ()):
+def load(name: str, sources: Sources, namespace: str, extra_flags: Sequence[str] = ()):
     """``torch.ops.<namespace>`` of the built kernel, or ``None`` (after the loud fallback).
 
     Tried once per process and kernel: a library cannot be loaded twice."""
@@ -133,7 +183,7 @@ def load(name: str, source: Path, namespace: str, extra_flags: Sequence[str] = (
         note = f"no C++ compiler ({compiler()}) found"
     else:
         try:
-            lib = build(name, source, extra_flags)
+            lib = build(name, sources, extra_flags)
             torch.ops.load_library(str(lib))
             ops, note = getattr(torch.ops, namespace), lib.name
         except Exception as exc:  # noqa: BLE001 - any build or load failure falls back

@@ -1,36 +1,25 @@
-"""Fields: the fused C++ kernel against its pure-torch reference, encodings, occupancy."""
+"""Fields: encodings, the density clamp, central differences, occupancy (each kernel op against
+its reference is in test_ops.py)."""
 
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import pytest
 import torch
 
-from mvgnerf.nerf import _ext
+from mvgnerf.nerf import ops
 from mvgnerf.nerf.fields import (
     FastField,
     OccupancyGrid,
     VanillaField,
-    hash_encode_torch,
     hash_grid_resolutions,
     positional_encoding,
     spherical_harmonics,
 )
+from mvgnerf.nerf.ops.hash_mlp import MAX_LOG_SIGMA, hash_encode_torch
 
-needs_kernel = pytest.mark.skipif(_ext.load_kernel() is None, reason="C++ kernel unavailable (no compiler)")
-
-
-def test_kernel_builds_where_a_compiler_is_found():
-    """The kernel tests skip without the kernel: where a compiler exists, a kernel that
-    fails to compile must fail here instead of silently skipping them."""
-    import os
-    import shutil
-
-    if os.environ.get("MVGNERF_NO_EXT", "") not in ("", "0") or shutil.which(os.environ.get("CXX", "g++")) is None:
-        pytest.skip("no compiler, or the kernel is disabled")
-    assert _ext.load_kernel() is not None, _ext.kernel_status()
+needs_kernel = pytest.mark.skipif(ops.load_kernel() is None, reason="C++ kernel unavailable (no compiler)")
 
 
 def _small_field(color_layers=1, seed=0):
@@ -70,36 +59,13 @@ def test_hash_encoding_matches_a_naive_per_point_loop():
             assert torch.allclose(got[n, 2 * level : 2 * level + 2], acc)
 
 
-@needs_kernel
-@pytest.mark.parametrize("color_layers", [1, 2])
-def test_fused_kernel_matches_torch_forward_and_gradients(color_layers):
-    f = _small_field(color_layers)
-    x, d = _points()
-    g = torch.Generator().manual_seed(5)
-    w_sigma, w_rgb = torch.rand(len(x), generator=g), torch.randn(len(x), 3, generator=g)
-    results = {}
-    for use_kernel in (True, False):
-        f.use_kernel = use_kernel
-        f.zero_grad()
-        sigma, rgb = f(x, d)
-        ((sigma * w_sigma).sum() + (rgb * w_rgb).sum()).backward()
-        results[use_kernel] = (sigma.detach(), rgb.detach(), {n: p.grad.clone() for n, p in f.named_parameters()})
-    (s1, c1, g1), (s0, c0, g0) = results[True], results[False]
-    assert torch.allclose(s1, s0, rtol=1e-5, atol=1e-6) and torch.allclose(c1, c0, atol=1e-6)
-    for name in g0:
-        scale = g0[name].abs().max().clamp_min(1e-6)
-        assert (g1[name] - g0[name]).abs().max() / scale < 1e-4, name
-
-
 @pytest.mark.parametrize("use_kernel", [True, False])
 def test_density_has_no_gradient_on_its_clamp(use_kernel):
     """``σ = exp(min(g_0, 15))``: the gradient of ``Σ w σ`` with respect to the last
     layer's σ bias is ``Σ w σ`` over the samples below the clamp only (brute force from
     the torch trunk's ``g_0``), in the kernel and in torch, with part of the samples
     pushed onto the clamp."""
-    from mvgnerf.nerf.fields import MAX_LOG_SIGMA
-
-    if use_kernel and _ext.load_kernel() is None:
+    if use_kernel and ops.load_kernel() is None:
         pytest.skip("C++ kernel unavailable (no compiler)")
     f = _small_field()
     x, d = _points()
@@ -124,26 +90,6 @@ def test_density_has_no_gradient_on_its_clamp(use_kernel):
         want = (w * sigma.detach() * below).sum()
         got = f.density_mlp[-1].bias.grad[0]
         assert abs(got - want) <= 1e-4 * want, (got, want)
-
-
-@needs_kernel
-def test_fused_density_only_path_matches_torch():
-    f = _small_field()
-    x, _ = _points()
-    out = {}
-    for use_kernel in (True, False):
-        f.use_kernel = use_kernel
-        f.zero_grad()
-        s = f.density(x)
-        (s * torch.linspace(0, 1, len(x))).sum().backward()
-        # every density parameter: the kernel's last layer backward only takes σ's row
-        out[use_kernel] = (s.detach(), f.table.grad.clone(),
-                           *[p.grad.clone() for p in f.density_mlp.parameters()])
-    for a, b in zip(out[True], out[False]):
-        assert (a - b).abs().max() / b.abs().max().clamp_min(1e-12) < 1e-4
-    last_w = out[True][-2]
-    assert torch.all(last_w[1:] == 0) and last_w[0].abs().max() > 0  # only g_0 = log σ has a gradient
-    assert torch.all(out[True][0][~f.inside(x)] == 0)
 
 
 @needs_kernel
@@ -172,24 +118,6 @@ def test_fused_central_differences_match_the_generic_function():
     with torch.no_grad():
         grad, mean = f.density_gradient_fd(x, h)
     assert torch.allclose(grad, out[True][0], rtol=1e-5, atol=1e-6) and torch.allclose(mean, out[True][1], rtol=1e-5, atol=1e-6)
-
-
-@needs_kernel
-@pytest.mark.parametrize("color_layers", [1, 2])
-def test_fused_inference_paths_match_torch(color_layers):
-    """Under no_grad the kernel saves nothing and computes only what is returned (density
-    alone: just the first output of the density MLP)."""
-    f = _small_field(color_layers)
-    x, d = _points()
-    out = {}
-    for use_kernel in (True, False):
-        f.use_kernel = use_kernel
-        with torch.no_grad():
-            s, c = f(x, d)
-            out[use_kernel] = (s, c, f.density(x))
-    (s1, c1, sd1), (s0, c0, sd0) = out[True], out[False]
-    assert torch.allclose(s1, s0, rtol=1e-5, atol=1e-6) and torch.allclose(c1, c0, atol=1e-6)
-    assert torch.allclose(sd1, sd0, rtol=1e-5, atol=1e-6) and torch.equal(sd1, s1)
 
 
 @needs_kernel
@@ -390,70 +318,3 @@ def test_occupancy_update_skips_cells_that_stay_occupied(thr, skip_above):
     assert torch.equal(grid.binary, (grid.occs > min(mean, thr)) & (grid.occs >= 0))
 
 
-@needs_kernel
-@pytest.mark.parametrize("warmup", [False, True])
-def test_occupancy_update_kernel_matches_torch(monkeypatch, warmup):
-    """The kernel's select and finish against the torch path: the same cells, points,
-    values and binary grid, bit for bit."""
-    results = []
-    for kernel in (True, False):
-        grid = _random_grid(24, 3)
-        seen = []
-
-        def field(x):
-            seen.append(x.clone())
-            return (x * 3).cos().abs().sum(-1) * 2
-
-        if not kernel:
-            monkeypatch.setattr(_ext, "load_kernel", lambda: None)
-        for step in range(3):
-            grid.update(field, threshold=2.0, decay=0.9, warmup=warmup, skip_above=1.5,
-                        generator=torch.Generator().manual_seed(step))
-        results.append((torch.cat(seen), grid.occs.clone(), grid.binary.clone()))
-    (x1, o1, b1), (x0, o0, b0) = results
-    assert len(x1) > 1000
-    assert torch.equal(x1, x0) and torch.equal(o1, o0) and torch.equal(b1, b0)
-
-
-_SCALAR_CHECK = """
-import torch
-from mvgnerf.nerf import _ext
-from mvgnerf.nerf.fields import FastField
-assert _ext.load_kernel() is not None and "-mavx2" not in _ext.extra_flags()
-torch.manual_seed(0)
-f = FastField(bound=1.5, levels=6, log2_table=10, base_resolution=4, finest_resolution=64)
-with torch.no_grad():
-    f.table.uniform_(-1, 1)
-g = torch.Generator().manual_seed(1)
-x, d = torch.rand(700, 3, generator=g) * 3.4 - 1.7, torch.randn(700, 3, generator=g)
-w = torch.randn(700, 3, generator=g)
-res = {}
-for k in (True, False):
-    f.use_kernel = k
-    f.zero_grad()
-    s, c = f(x, d)
-    sd = f.density(x)
-    (s.sum() + (c * w).sum() + (sd * w[:, 0]).sum()).backward()
-    res[k] = [s.detach(), c.detach(), sd.detach()] + [p.grad.clone() for p in f.parameters()]
-for a, b in zip(res[True], res[False]):
-    assert (a - b).abs().max() <= 1e-4 * b.abs().max().clamp_min(1e-6), (a - b).abs().max()
-"""
-
-
-@needs_kernel
-@pytest.mark.skipif("-mavx2" not in _ext.extra_flags(), reason="the default build is already the scalar one")
-def test_portable_scalar_kernel_matches_torch():
-    """The kernel built without AVX2 (its portable loops) agrees with the torch path too."""
-    import os
-    import subprocess
-    import sys
-
-    env = dict(os.environ, MVGNERF_EXT_NO_AVX2="1")
-    proc = subprocess.run([sys.executable, "-c", _SCALAR_CHECK], env=env, capture_output=True, text=True)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    # the sampler's march and the packed compositing, scalar paths, against their references
-    tests = Path(__file__).resolve().parent
-    proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
-                           str(tests / "test_model.py"), str(tests / "test_rendering.py"), "-k", "march or fused"],
-                          env=env, capture_output=True, text=True)
-    assert proc.returncode == 0 and " passed" in proc.stdout and "skipped" not in proc.stdout, proc.stdout[-3000:]

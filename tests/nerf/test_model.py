@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from mvgnerf.nerf.model import ModelConfig, RadianceModel
+from mvgnerf.nerf.ops.march import march_torch
 from mvgnerf.nerf.rendering import ray_aabb, sample_intervals, stratified_samples
 
 
@@ -29,25 +30,29 @@ def test_early_stop_rounds_keep_exactly_the_samples_of_a_full_pass(round_width):
     cfg = ModelConfig(field="fast", bound=1.5, levels=2, log2_table=8, finest_resolution=32, hidden=8,
                       samples=96, early_stop=1e-3, early_stop_round=round_width)
     model = RadianceModel(cfg)
-    model.field.use_kernel = False  # the torch rounds with an analytic density
+    aabb = model.aabb
     calls = []
 
-    def density(x):
-        calls.append(x.shape[0])
-        return _ball(x)
+    def density(x01):  # the march evaluates points of the box as x01
+        calls.append(x01.shape[0])
+        return _ball(aabb[0] + x01 * (aabb[1] - aabb[0]))
 
-    model.field.density = density
     gen = torch.Generator().manual_seed(0)
     o, d = _rays(64, gen)
-    near, far, _ = ray_aabb(o, d, model.aabb, cfg.near_min)
+    near, far, _ = ray_aabb(o, d, aabb, cfg.near_min)
     t = stratified_samples(near, far, cfg.samples, torch.rand(64, cfg.samples, generator=gen))
-    mask = torch.rand(64, cfg.samples, generator=gen) > 0.3  # stands in for the occupancy grid
-    mask &= (far > near)[:, None]
+    model.occupancy.binary = torch.rand(model.occupancy.binary.shape, generator=gen) > 0.3
+    mask = model.occupancy.query(o[:, None, :] + t[..., None] * d[:, None, :]) & (far > near)[:, None]
     starts, ends = sample_intervals(t, near, far)
     delta = (ends - starts) * d.norm(dim=-1, keepdim=True)
-    keep = model._early_stop_torch(o, d, t, delta, mask)
+    kept = march_torch(o, d, t, near, far, model.occupancy.binary, aabb, density, cfg.early_stop, round_width)
+    keep = torch.zeros(mask.numel(), dtype=torch.bool)
+    keep[kept.idx] = True
+    keep = keep.view(mask.shape)
+    assert torch.equal(kept.delta, delta[keep])
 
-    x = o[:, None, :] + t[..., None] * d[:, None, :]
+    x01 = ((o[:, None, :] + t[..., None] * d[:, None, :] - aabb[0]) / (aabb[1] - aabb[0])).clamp(0, 1)
+    x = aabb[0] + x01 * (aabb[1] - aabb[0])
     checked = 0
     for r in range(64):
         trans = 1.0
@@ -64,89 +69,6 @@ def test_early_stop_rounds_keep_exactly_the_samples_of_a_full_pass(round_width):
         assert sum(calls) < int(mask.sum())
     else:
         assert sum(calls) == int(mask.sum())
-
-
-def _kernel():
-    from mvgnerf.nerf import _ext
-
-    return _ext.load_kernel()
-
-
-needs_kernel = pytest.mark.skipif(_kernel() is None, reason="the C++ kernel does not build here")
-
-
-def _dense_model(samples: int) -> RadianceModel:
-    cfg = ModelConfig(field="fast", bound=1.5, levels=4, log2_table=10, finest_resolution=64, hidden=16,
-                      samples=samples, early_stop=1e-3)
-    torch.manual_seed(0)
-    model = RadianceModel(cfg)
-    with torch.no_grad():  # a dense, varied field so that rays stop at different depths
-        model.field.table.uniform_(-3.0, 3.0)
-        model.field.density_mlp[-1].bias[0] = 2.0
-    return model
-
-
-@needs_kernel
-@pytest.mark.parametrize("round_width", [16, 4])
-def test_kernel_march_matches_the_torch_reference(round_width):
-    """The C++ march (occupancy, intervals, early stop in one pass) keeps the samples of
-    the torch reference, with the same intervals; its saved density pass (rows of a store
-    of every evaluated sample, grown as needed) gives the full fused field's values and
-    parameter gradients at them."""
-    model = _dense_model(128)
-    cfg, f = model.cfg, model.field
-    cfg.early_stop_round = round_width
-    gen = torch.Generator().manual_seed(1)
-    model.occupancy.binary = torch.rand(model.occupancy.binary.shape, generator=gen) > 0.3
-    o, d = _rays(300, gen)
-    o[:20] += 5.0  # rays that miss the box: no samples
-    near, far, _ = ray_aabb(o, d, model.aabb, cfg.near_min)
-    dnorm = d.norm(dim=-1, keepdim=True)
-    t = stratified_samples(near, far, cfg.samples, torch.rand(300, cfg.samples, generator=gen))
-    idx_ref, delta_ref, _ = model._march_torch(o, d, t, near, far, dnorm)
-    idx, delta, state = f.march(o, d, t, near, far, model.occupancy.binary, cfg.early_stop,
-                                cfg.early_stop_round, save=True)
-    assert 1000 < idx_ref.numel() < 0.5 * (far > near).sum() * cfg.samples  # kept and stopped samples
-    common = torch.isin(idx, idx_ref)  # only ties at the threshold may differ
-    assert (~common).sum() + idx_ref.numel() - common.sum() <= 2
-    assert torch.equal(delta[common], delta_ref[torch.isin(idx_ref, idx)])
-    idx2, delta2, none = f.march(o, d, t, near, far, model.occupancy.binary, cfg.early_stop,
-                                 cfg.early_stop_round, save=False)
-    assert torch.equal(idx2, idx) and torch.equal(delta2, delta) and none is None
-    rows, stores = state[2], state[3]
-    assert stores[0].shape[0] > rows.numel() and not torch.equal(rows, torch.arange(rows.numel()))
-    if round_width == 4:  # more evaluated samples than the store's first capacity (2 rounds' worth)
-        assert stores[0].shape[0] > 2 * 300 * round_width
-    ray = idx // cfg.samples
-    x = o[ray] + t.reshape(-1)[idx, None] * d[ray]
-    s_ref, c_ref = f(x, d[ray])
-    s, c = f.forward_packed(state, d, ray)
-    assert torch.allclose(s, s_ref, rtol=1e-6, atol=1e-6) and torch.allclose(c, c_ref, atol=1e-6)
-    w_s, w_c = torch.randn_like(s), torch.randn_like(c)
-    params = list(f.parameters())
-    g_ref = torch.autograd.grad((s_ref * w_s).sum() + (c_ref * w_c).sum(), params)
-    g = torch.autograd.grad((s * w_s).sum() + (c * w_c).sum(), params)
-    for a, b in zip(g, g_ref):
-        assert torch.allclose(a, b, rtol=1e-5, atol=1e-5 * b.abs().max().item())
-    with torch.no_grad():
-        s0, c0 = f.forward_packed(state, d, ray)
-    assert torch.allclose(s0, s_ref, rtol=1e-6, atol=1e-6) and torch.allclose(c0, c_ref, atol=1e-6)
-
-
-@needs_kernel
-def test_kernel_occupancy_mask_matches_the_grid_query():
-    from mvgnerf.nerf.fields import OccupancyGrid
-
-    grid = OccupancyGrid(torch.tensor([[-1.0, -1.2, -0.8], [1.0, 1.2, 0.8]]), resolution=16)
-    gen = torch.Generator().manual_seed(2)
-    grid.binary = torch.rand(16**3, generator=gen) > 0.5
-    o = torch.randn(200, 3, generator=gen) * 2
-    d = torch.randn(200, 3, generator=gen)
-    t = torch.sort(torch.rand(200, 90, generator=gen) * 6, dim=-1)[0]
-    fast = grid.query_rays(o, d, t)
-    ref = grid.query(o[:, None, :] + t[..., None] * d[:, None, :])
-    assert ref.any() and (~ref).any()
-    assert torch.equal(fast, ref)
 
 
 def test_packed_fast_path_renders_like_dense_compositing():
@@ -170,8 +92,11 @@ def test_packed_fast_path_renders_like_dense_compositing():
     deltas = (ends - starts) * d.norm(dim=-1, keepdim=True)
     with torch.no_grad():
         x = o[:, None, :] + t[..., None] * d[:, None, :]
-        occupied = model.occupancy.query(x) & (far > near)[:, None]
-        mask = model._early_stop_torch(o, d, t, deltas, occupied)
+        kept = march_torch(o, d, t, near, far, model.occupancy.binary, model.aabb, model.field.density_evaluator(),
+                           cfg.early_stop, cfg.early_stop_round)
+        mask = torch.zeros(t.numel(), dtype=torch.bool)
+        mask[kept.idx] = True
+        mask = mask.view(t.shape)
         s, c = model.field(x.reshape(-1, 3), d[:, None, :].expand(-1, cfg.samples, 3).reshape(-1, 3))
     assert mask.any() and (mask.sum(-1) == 0).any()  # rays with and without samples
     sigma = torch.where(mask, s.reshape(mask.shape), 0.0)

@@ -8,10 +8,12 @@ import numpy as np
 import pytest
 import torch
 
+from mvgnerf.nerf.ops.composite import composite_packed
+from mvgnerf.nerf.ops.normals import top_weights, top_weights_torch
+from mvgnerf.nerf.ops.sampling import stratified
 from mvgnerf.nerf.rendering import (
     accumulate,
     accumulate_packed,
-    composite_packed,
     composite_rgb,
     distortion_packed,
     density_gradient_autograd,
@@ -26,8 +28,6 @@ from mvgnerf.nerf.rendering import (
     sample_intervals,
     sample_pdf,
     stratified_samples,
-    stratified_samples_drawn,
-    top_weights_packed,
 )
 
 
@@ -103,36 +103,28 @@ def test_packed_weights_and_sums_match_a_per_ray_loop():
     assert trans[ray == 4][0] == 1.0  # rays after the opaque one start at full transmittance
 
 
-def test_drawn_stratified_samples_kernel_matches_torch_and_stays_in_its_bins(monkeypatch):
-    """The C++ op against stratified_samples with the torch draws, bit for bit; one
-    sample per bin, uniform within it, and a new seed moves every sample."""
-    from mvgnerf.nerf import _ext
-
+def test_drawn_stratified_samples_stay_in_their_bins():
+    """One sample per bin, uniform within it, and a new seed moves every sample (the
+    kernel against its reference: test_ops.py)."""
     g = torch.Generator().manual_seed(2)
     near = torch.rand(300, generator=g) * 2
     far = near + torch.rand(300, generator=g) * 5
     near[7] = far[7]  # an empty interval
     S = 64
-    t = stratified_samples_drawn(near, far, S, seed=99)
-    if _ext.load_kernel() is not None:
-        monkeypatch.setattr(_ext, "load_kernel", lambda: None)
-        assert torch.equal(t, stratified_samples_drawn(near, far, S, seed=99))
-        monkeypatch.undo()
+    t = stratified(near, far, S, seed=99)
     width = ((far - near) / S)[:, None]
     u = (t - near[:, None] - torch.arange(S) * width) / width.clamp_min(1e-12)
     ok = far > near
     assert torch.all(u[ok] > -1e-4) and torch.all(u[ok] < 1 + 1e-4)
     assert abs(u[ok].mean().item() - 0.5) < 0.01 and abs(u[ok].var().item() - 1 / 12) < 0.005
     assert torch.all(t[7] == near[7])
-    other = stratified_samples_drawn(near, far, S, seed=100)
+    other = stratified(near, far, S, seed=100)
     assert (other[ok] != t[ok]).float().mean() > 0.99
 
 
-def test_top_weights_packed_matches_a_per_ray_loop(monkeypatch):
+def test_top_weights_match_a_per_ray_loop():
     """Each ray's k heaviest samples above the minimum, heaviest first, on the rays in
-    use: the kernel and the sort against a loop over the rays."""
-    from mvgnerf.nerf import _ext
-
+    use: the op and its sort-based reference against a loop over the rays."""
     g = torch.Generator().manual_seed(11)
     lengths = torch.randint(0, 25, (300,), generator=g)
     lengths[:3] = torch.tensor([0, 1, 40])
@@ -148,21 +140,18 @@ def test_top_weights_packed_matches_a_per_ray_loop(monkeypatch):
                 continue
             members = [i for i in torch.nonzero(ray == r).flatten().tolist() if w[i] > 0.01]
             ref += sorted(members, key=lambda i: -w[i].item())[:k]
-        got = [top_weights_packed(w, ray, R, k, 0.01, u).tolist()]
-        if _ext.load_kernel() is not None:
-            monkeypatch.setattr(_ext, "load_kernel", lambda: None)
-            got.append(top_weights_packed(w, ray, R, k, 0.01, u).tolist())
-            monkeypatch.undo()
+        got = [top_weights(w, ray, R, k, 0.01, u).tolist(), top_weights_torch(w, ray, R, k, 0.01, u).tolist()]
         assert len(ref) > 500 and all(x == ref for x in got)
 
 
 def test_fused_packed_compositing_matches_the_torch_functions_and_their_gradients():
     """composite_packed (the C++ kernel on the CPU) against render_weights_packed +
     accumulate_packed: outputs, and the gradients of a loss on all four outputs
-    (weights included, as the normals use them) w.r.t. density and colour."""
-    from mvgnerf.nerf import _ext
+    (weights included, as the normals use them) w.r.t. density and colour, with an
+    opaque sample, empty rays, and outputs left unused."""
+    from mvgnerf.nerf import ops
 
-    if _ext.load_kernel() is None:
+    if ops.load_kernel() is None:
         pytest.skip("the C++ kernel does not build here")
     g = torch.Generator().manual_seed(4)
     lengths = [5, 0, 12, 1, 30, 7, 0, 40]

@@ -11,9 +11,9 @@ A :class:`Field` maps NeRF-frame points to density and colour::
   frequencies for the position and 4 for the direction, 8 x 256 ReLU MLP with a skip
   connection into layer 5, density from layer 8, colour through one 128 layer.
 * :class:`FastField`: a multiresolution hash grid (instant-ngp) with tiny MLPs. On the
-  CPU a fused C++ kernel (:mod:`mvgnerf.nerf._ext`) runs the encoding and both MLPs
-  forward and backward; elsewhere (CUDA) or without a compiler the pure-torch path
-  computes the same function. Density ``σ = clamped_exp(g_0) = exp(min(g_0, 15))``
+  CPU the fused C++ kernel (:mod:`mvgnerf.nerf.ops.hash_mlp`) runs the encoding and both
+  MLPs forward and backward; elsewhere (CUDA) or without a compiler its pure-torch
+  reference computes the same function. Density ``σ = clamped_exp(g_0) = exp(min(g_0, 15))``
   with its true gradient, ``σ`` below the clamp and 0 on it. (instant-ngp's trunc_exp
   passes ``exp(15)`` through the clamp; there the loss on the central-difference normals
   kept pushing ``g_0`` up at saturated points, which cannot change ``σ``, until the run
@@ -30,12 +30,20 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
-from mvgnerf.nerf import _ext
-from mvgnerf.nerf.draws import hash32, new_seed, uniform
+from mvgnerf.nerf import ops
+from mvgnerf.nerf.draws import new_seed
+from mvgnerf.nerf.ops.hash_mlp import DensityEvaluator, HashGrid, MarchState, Mlp, field_forward, field_forward_torch
+from mvgnerf.nerf.ops.hash_mlp import head_forward
+from mvgnerf.nerf.ops.normals import fd_points
+from mvgnerf.nerf.ops.occupancy import (
+    cell_index,
+    cell_points,
+    occupancy_finish,
+    occupancy_mask,
+    occupancy_query_torch,
+    occupancy_select,
+)
 from mvgnerf.nerf.rendering import density_gradient_fd
-
-HASH_PRIMES = (1, 2654435761, 805459861)
-MAX_LOG_SIGMA = 15.0
 
 
 # ------------------------------------------------------------------- encodings
@@ -82,45 +90,6 @@ def hash_grid_resolutions(levels: int, base: int, finest: int) -> list[int]:
         return [base]
     b = math.exp((math.log(finest) - math.log(base)) / (levels - 1))
     return [int(math.floor(base * b**level)) for level in range(levels)]
-
-
-def hash_encode_torch(
-    x01: torch.Tensor,  # [N, 3] in [0, 1]
-    table: torch.Tensor,  # [L * T, F]
-    resolutions: list[int],
-    table_size: int,
-) -> torch.Tensor:
-    """Trilinear interpolation in every level of a multiresolution hash grid: ``[N, L F]``.
-
-    Level ``l`` has ``res_l + 1`` vertices per axis at ``x01 * res_l``; levels whose
-    ``(res_l + 1)^3`` vertices fit the table are indexed densely, the others with
-    instant-ngp's spatial hash ``(i * 1) ^ (j * 2654435761) ^ (k * 805459861) mod T``.
-    The reference implementation of the C++ kernel; twice differentiable in ``x01``.
-    """
-    corners = torch.tensor(
-        [[(c >> 0) & 1, (c >> 1) & 1, (c >> 2) & 1] for c in range(8)], device=x01.device
-    )  # [8, 3]
-    feats = []
-    for level, res in enumerate(resolutions):
-        p = x01 * res  # [N, 3]
-        p0 = torch.floor(p.detach()).clamp(0, res - 1)
-        f = p - p0  # [N, 3]
-        ijk = p0.long()[:, None, :] + corners  # [N, 8, 3]
-        side = res + 1
-        if side**3 <= table_size:
-            idx = ijk[..., 0] + side * (ijk[..., 1] + side * ijk[..., 2])
-        else:
-            idx = (ijk[..., 0] * HASH_PRIMES[0]) ^ (ijk[..., 1] * HASH_PRIMES[1]) ^ (ijk[..., 2] * HASH_PRIMES[2])
-            idx = idx & (table_size - 1)
-        w = torch.where(corners.bool(), f[:, None, :], 1.0 - f[:, None, :]).prod(dim=-1)  # [N, 8]
-        vals = table[level * table_size + idx]  # [N, 8, F]
-        feats.append((w[..., None] * vals).sum(dim=1))  # [N, F]
-    return torch.cat(feats, dim=-1)
-
-
-def clamped_exp(x: torch.Tensor) -> torch.Tensor:
-    """``exp(min(x, MAX_LOG_SIGMA))``; autograd gives its true gradient (0 on the clamp)."""
-    return torch.exp(x.clamp(max=MAX_LOG_SIGMA))
 
 
 # ---------------------------------------------------------------------- fields
@@ -192,54 +161,6 @@ class VanillaField(Field):
         return sigma, torch.sigmoid(self.color_head(c))
 
 
-class _FusedField(torch.autograd.Function):
-    """The C++ kernel as an autograd function (first derivatives only). With
-    ``dens_acts = (ray, rows, *stores)`` (the early stop's saved inputs of the density
-    layers, sample n's in row ``rows[n]`` of each store) the forward evaluates only the
-    rest of the field (``head_forward``); the backward is the same."""
-
-    @staticmethod
-    def forward(ctx, x01, sh, res, table_size, n_dens, n_col, color, dens_acts, table, *params):
-        # with dens_acts = (ray [N], density-layer inputs...), sh is per ray [R, 16]
-        ops = _ext.load_kernel()
-        dens_w, dens_b = list(params[0 : 2 * n_dens : 2]), list(params[1 : 2 * n_dens : 2])
-        col_w = list(params[2 * n_dens :: 2]) if color else []
-        col_b = list(params[2 * n_dens + 1 :: 2]) if color else []
-        rows = torch.empty(0, dtype=torch.long)
-        if dens_acts is not None:
-            ray, rows, *acts = dens_acts
-            out = ops.head_forward(acts[-1], sh, ray, rows, dens_w[-1], dens_b[-1], col_w, col_b)
-            sigma, rgb, saved = out[0], out[1], [*acts, *out[2:]]
-        else:
-            save = torch.is_grad_enabled() or any(ctx.needs_input_grad)
-            out = ops.field_forward(x01, sh, table, res, table_size, dens_w, dens_b, col_w, col_b, color, save)
-            sigma, rgb, saved = out[0], out[1], out[2:]
-        ctx.meta = (table_size, n_dens, n_col, color)
-        ctx.save_for_backward(x01, sigma, rgb, res, table, rows, *params, *saved)
-        ctx.n_params = len(params)
-        return sigma, rgb
-
-    @staticmethod
-    def backward(ctx, g_sigma, g_rgb):
-        table_size, n_dens, n_col, color = ctx.meta
-        saved = ctx.saved_tensors
-        x01, sigma, rgb, res, table, rows = saved[:6]
-        params = saved[6 : 6 + ctx.n_params]
-        acts = list(saved[6 + ctx.n_params :])
-        dens_w, dens_b = list(params[0 : 2 * n_dens : 2]), list(params[1 : 2 * n_dens : 2])
-        col_w = list(params[2 * n_dens :: 2]) if color else []
-        col_b = list(params[2 * n_dens + 1 :: 2]) if color else []
-        g_sigma = torch.zeros_like(sigma) if g_sigma is None else g_sigma.contiguous()
-        if color:
-            g_rgb = torch.zeros_like(rgb) if g_rgb is None else g_rgb.contiguous()
-        else:
-            g_rgb = torch.empty(0)
-        grads = _ext.load_kernel().field_backward(
-            x01, g_sigma, g_rgb, sigma, rgb, acts, rows, table, res, table_size, dens_w, dens_b, col_w, col_b, color
-        )
-        return (None, None, None, None, None, None, None, None, *grads)
-
-
 class FastField(Field):
     """Hash grid + tiny MLPs (instant-ngp style), with a fused CPU kernel."""
 
@@ -248,7 +169,7 @@ class FastField(Field):
         bound: float | Sequence[float],
         levels: int = 16,
         features: int = 2,
-        log2_table: int = 17,
+        log2_table: int = 15,
         base_resolution: int = 16,
         finest_resolution: int = 1024,
         hidden: int = 64,
@@ -277,122 +198,63 @@ class FastField(Field):
             self.density_mlp[-1].bias[0] = density_bias
         self.use_kernel = use_kernel  # None: the kernel on CPU when it builds
 
-    def _linears(self, mlp: nn.Sequential) -> list[nn.Linear]:
-        return [m for m in mlp if isinstance(m, nn.Linear)]
+    @staticmethod
+    def _mlp(seq: nn.Sequential) -> Mlp:
+        lins = [m for m in seq if isinstance(m, nn.Linear)]
+        return Mlp([m.weight for m in lins], [m.bias for m in lins])
+
+    def grid(self) -> HashGrid:
+        return HashGrid(self.table, self.res, self.resolutions, self.table_size)
+
+    def density_evaluator(self) -> DensityEvaluator:
+        """The density half (hash grid + density MLP) for the march: ``σ(x01)``."""
+        return DensityEvaluator(self.grid(), self._mlp(self.density_mlp), kernel=self.use_kernel is not False)
 
     def kernel_active(self, x: torch.Tensor) -> bool:
-        if self.use_kernel is False or x.device.type != "cpu" or x.dtype != torch.float32:
+        if self.use_kernel is False or x.requires_grad:  # autograd normals need second derivatives: torch path
             return False
-        if x.requires_grad:  # autograd normals need second derivatives: torch path
-            return False
-        ops = _ext.load_kernel()
-        if ops is None and self.use_kernel:
+        active = ops.use_kernel(x, self.table)
+        if not active and self.use_kernel and ops.load_kernel() is None:
             raise RuntimeError("FastField(use_kernel=True) but the C++ kernel is unavailable")
-        return ops is not None
+        return active
 
     def _x01(self, x: torch.Tensor) -> torch.Tensor:
         return ((x - self.aabb[0]) / (self.aabb[1] - self.aabb[0])).clamp(0.0, 1.0)
 
-    def _fused(self, x: torch.Tensor, sh: torch.Tensor | None, color: bool):
-        dens, cols = self._linears(self.density_mlp), self._linears(self.color_mlp)
-        params = [p for m in dens for p in (m.weight, m.bias)]
-        if color:
-            params += [p for m in cols for p in (m.weight, m.bias)]
-        sh = sh.contiguous() if sh is not None else torch.empty(0)
-        if not torch.is_grad_enabled():
-            # inference (e.g. the early-stop pass): nothing to save for a backward. Inside
-            # the autograd Function grad mode is always off and needs_input_grad holds even
-            # under no_grad, so it cannot tell this case apart.
-            ops = _ext.load_kernel()
-            dw, db = [m.weight for m in dens], [m.bias for m in dens]
-            cw, cb = ([m.weight for m in cols], [m.bias for m in cols]) if color else ([], [])
-            out = ops.field_forward(self._x01(x).contiguous(), sh, self.table, self.res, self.table_size,
-                                    dw, db, cw, cb, color, False)
-            return out[0], (out[1] if color else None)
-        return _FusedField.apply(
-            self._x01(x).contiguous(), sh, self.res, self.table_size, len(dens), len(cols), color, None, self.table, *params
-        )
+    def _eval(self, x01: torch.Tensor, sh: torch.Tensor | None, color: bool, kernel: bool):
+        fn = field_forward if kernel else field_forward_torch
+        return fn(x01, sh, self.grid(), self._mlp(self.density_mlp), self._mlp(self.color_mlp) if color else None)
 
-    def _torch(self, x: torch.Tensor, sh: torch.Tensor | None, color: bool):
-        enc = hash_encode_torch(self._x01(x), self.table, self.resolutions, self.table_size)
-        g = self.density_mlp(enc)
-        sigma = clamped_exp(g[:, 0])
-        rgb = torch.sigmoid(self.color_mlp(torch.cat([g, sh], dim=-1))) if color else None
-        return sigma, rgb
-
-    @torch.no_grad()
-    def march(self, origins, directions, t, near, far, binary, eps: float, width: int, save: bool):
-        """The fast sampler in one C++ pass (:meth:`RadianceModel._march_torch` is its
-        reference): the samples of ``t [R, S]`` that are occupied (by the grid
-        ``binary``) and kept by the early stop,
-        as ``idx [N]`` (flat indices into ``[R, S]``, ascending), their intervals
-        ``delta [N]`` and, with ``save``, the state for :meth:`forward_packed` (the kept
-        points, and the density pass's layer inputs of every evaluated sample with the
-        row of each kept one: pointing at rows costs less than copying them out); None
-        where the kernel does not run."""
-        if not self.kernel_active(t):
-            return None
-        dens = self._linears(self.density_mlp)
-        dnorm = directions.norm(dim=-1)
-        idx, delta, x01, inside, rows, *stores = _ext.load_kernel().march(
-            origins.contiguous(), directions.contiguous(), t.contiguous(), near.contiguous(), far.contiguous(),
-            dnorm.contiguous(), binary.contiguous(), self.aabb.contiguous(), float(eps), int(width), self.table, self.res, self.table_size,
-            [m.weight for m in dens], [m.bias for m in dens], save,
-        )
-        return idx, delta, ((x01, inside, rows, stores) if save else None)
-
-    def forward_packed(self, state, directions: torch.Tensor, ray: torch.Tensor,
+    def forward_packed(self, state: MarchState, directions: torch.Tensor, ray: torch.Tensor,
                        sh: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """``field(x, d)`` at the samples of :meth:`march` (its ``state``) on rays ``ray [N]``
-        with ``directions [R, 3]``, reusing the density activations the march computed:
-        only the last density layer and the colour MLP run, the direction encoding once
-        per ray (``sh [R, 16]`` if the caller has it); the backward is the fused one (the
-        same function of the parameters)."""
-        x01, inside, rows, stores = state
-        sh = (spherical_harmonics(directions) if sh is None else sh).contiguous()  # [R, 16]
-        ray = ray.contiguous()
-        dens, cols = self._linears(self.density_mlp), self._linears(self.color_mlp)
-        if not torch.is_grad_enabled():
-            out = _ext.load_kernel().head_forward(stores[-1], sh, ray, rows, dens[-1].weight, dens[-1].bias,
-                                                  [m.weight for m in cols], [m.bias for m in cols])
-            return out[0] * inside, out[1]
-        params = [p for m in dens + cols for p in (m.weight, m.bias)]
-        sigma, rgb = _FusedField.apply(x01, sh, self.res, self.table_size, len(dens), len(cols), True, (ray, rows, *stores),
-                                       self.table, *params)
-        return sigma * inside, rgb
+        """``field(x, d)`` at the kept samples of the kernel's march (its ``state``) on rays
+        ``ray [N]`` with ``directions [R, 3]`` (``sh [R, 16]`` if the caller has it),
+        reusing the march's density activations (:func:`~mvgnerf.nerf.ops.hash_mlp.head_forward`)."""
+        sh = spherical_harmonics(directions) if sh is None else sh  # [R, 16]
+        return head_forward(state, sh, ray, self.grid(), self._mlp(self.density_mlp), self._mlp(self.color_mlp))
 
     def density_gradient_fd(self, x: torch.Tensor, h: float) -> tuple[torch.Tensor, torch.Tensor]:
         """:func:`~mvgnerf.nerf.rendering.density_gradient_fd` with ``return_density``
         (``∇σ [P, 3]`` by central differences, the mean of the six densities ``[P]``):
-        on the CPU the six points of each ``x`` are made in C++ and evaluated in one
-        fused call, point-major; else the generic function."""
+        on the CPU the six points of each ``x`` are made by the kernel and evaluated in
+        one fused call, point-major; else the generic function."""
         if x.shape[0] == 0 or not self.kernel_active(x):
             return super().density_gradient_fd(x, h)
-        x01, inside = _ext.load_kernel().fd_points(x.contiguous(), float(h), self.aabb.contiguous())
-        dens = self._linears(self.density_mlp)
-        params = [p for m in dens for p in (m.weight, m.bias)]
-        if torch.is_grad_enabled():
-            sigma, _ = _FusedField.apply(x01, torch.empty(0), self.res, self.table_size, len(dens), 0, False, None,
-                                         self.table, *params)
-        else:
-            sigma = _ext.load_kernel().field_forward(x01, torch.empty(0), self.table, self.res, self.table_size,
-                                                     params[0::2], params[1::2], [], [], False, False)[0]
+        x01, inside = fd_points(x, h, self.aabb)
+        sigma, _ = self._eval(x01, None, False, kernel=True)
         sig = (sigma * inside).view(-1, 6)  # [P, 6]: +x, +y, +z, -x, -y, -z
         return (sig[:, :3] - sig[:, 3:]) / (2.0 * h), sig.mean(dim=1)
 
     def density(self, x: torch.Tensor) -> torch.Tensor:
         if x.shape[0] == 0:
             return x.new_zeros(0)
-        fn = self._fused if self.kernel_active(x) else self._torch
-        sigma, _ = fn(x, None, False)
+        sigma, _ = self._eval(self._x01(x), None, False, self.kernel_active(x))
         return sigma * self.inside(x)
 
     def forward(self, x: torch.Tensor, d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         if x.shape[0] == 0:
             return x.new_zeros(0), x.new_zeros(0, 3)
-        sh = spherical_harmonics(d)
-        fn = self._fused if self.kernel_active(x) else self._torch
-        sigma, rgb = fn(x, sh, True)
+        sigma, rgb = self._eval(self._x01(x), spherical_harmonics(d), True, self.kernel_active(x))
         return sigma * self.inside(x), rgb
 
 
@@ -465,19 +327,13 @@ class OccupancyGrid(nn.Module):
         self.register_buffer("binary", torch.ones(resolution**3, dtype=torch.bool))
 
     def cell_centers(self, idx: torch.Tensor, jitter: torch.Tensor | None = None) -> torch.Tensor:
-        r = self.resolution
-        ijk = torch.stack([idx // (r * r), (idx // r) % r, idx % r], dim=-1).to(self.aabb.dtype)  # [N, 3]
-        off = 0.5 if jitter is None else jitter
-        return self.aabb[0] + (ijk + off) / r * (self.aabb[1] - self.aabb[0])
+        return cell_points(idx, self.resolution, self.aabb, jitter)
 
     def cell_index(self, x: torch.Tensor) -> torch.Tensor:
-        r = self.resolution
-        ijk = ((x - self.aabb[0]) / (self.aabb[1] - self.aabb[0]) * r).long().clamp(0, r - 1)
-        return (ijk[..., 0] * r + ijk[..., 1]) * r + ijk[..., 2]
+        return cell_index(x, self.resolution, self.aabb)
 
     def query(self, x: torch.Tensor) -> torch.Tensor:  # [..., 3] -> [...] bool
-        inside = ((x >= self.aabb[0]) & (x <= self.aabb[1])).all(dim=-1)
-        return self.binary[self.cell_index(x)] & inside
+        return occupancy_query_torch(x, self.binary, self.aabb)
 
     def query_rays(
         self,
@@ -485,12 +341,8 @@ class OccupancyGrid(nn.Module):
         directions: torch.Tensor,  # [R, 3]
         t: torch.Tensor,  # [R, S]
     ) -> torch.Tensor:  # [R, S] bool
-        """``query(o + t d)`` without the ``[R, S, 3]`` points: the C++ kernel on the CPU."""
-        ops = _ext.load_kernel() if t.device.type == "cpu" and t.dtype == torch.float32 else None
-        if ops is None:
-            return self.query(origins[:, None, :] + t[..., None] * directions[:, None, :])
-        return ops.occupancy_mask(origins.contiguous(), directions.contiguous(), t.contiguous(), self.binary.contiguous(),
-                                  self.aabb.contiguous())
+        """``query(o + t d)`` without the ``[R, S, 3]`` points where the kernel runs."""
+        return occupancy_mask(origins, directions, t, self.binary, self.aabb)
 
     @torch.no_grad()
     def mark_unseen(self, K: torch.Tensor, cams_from_nerf: torch.Tensor, sizes: torch.Tensor,
@@ -546,35 +398,7 @@ class OccupancyGrid(nn.Module):
         index, so the C++ kernel (CPU) and the torch path pick the same cells."""
         p_uniform, p_occupied = self.visit_thresholds(fraction, warmup)
         seed = new_seed(generator, self.occs.device)
-        ops = _ext.load_kernel() if self.occs.device.type == "cpu" and self.occs.dtype == torch.float32 else None
-        if ops is not None:
-            idx, x = ops.occupancy_select(self.occs, self.binary, self.aabb.contiguous(), p_uniform, p_occupied, seed,
-                                          decay, skip_above * threshold)
-        else:
-            idx, x = self._select_torch(p_uniform, p_occupied, seed, decay, skip_above * threshold)
+        idx, x = occupancy_select(self.occs, self.binary, self.aabb, p_uniform, p_occupied, seed, decay,
+                                  skip_above * threshold)
         new = torch.cat([density_fn(x[s : s + chunk]) for s in range(0, len(idx), chunk)]) if len(idx) else x[:, 0]
-        if ops is not None:
-            self.binary = ops.occupancy_finish(self.occs, idx, new.contiguous(), threshold)
-        else:
-            self.binary = self._finish_torch(idx, new, threshold)
-
-    def _select_torch(self, p_uniform: int, p_occupied: int, seed: int, decay: float, skip_level: float):
-        """Reference of the kernel's ``occupancy_select``: decays the visited seen cells
-        in place; returns those at or below ``skip_level`` (``idx [E]``, ascending) and a
-        random point in each ``[E, 3]``."""
-        cells = torch.arange(self.resolution**3, device=self.occs.device)
-        visit = (hash32(cells, seed, 0) >> 8 < p_uniform) | (self.binary & (hash32(cells, seed, 1) >> 8 < p_occupied))
-        idx = torch.nonzero(visit & (self.occs >= 0)).flatten()
-        decayed = self.occs[idx] * decay
-        self.occs[idx] = decayed
-        idx = idx[decayed <= skip_level]
-        jitter = torch.stack([uniform(idx, seed, k, self.occs.dtype) for k in (2, 3, 4)], dim=-1)
-        return idx, self.cell_centers(idx, jitter)
-
-    def _finish_torch(self, idx: torch.Tensor, new: torch.Tensor, threshold: float) -> torch.Tensor:
-        """Reference of the kernel's ``occupancy_finish``: ``occs[idx] = max(occs[idx],
-        σ)`` and the new binary grid."""
-        self.occs[idx] = torch.maximum(self.occs[idx], new)
-        valid = self.occs >= 0
-        mean = self.occs[valid].double().mean().item() if valid.any() else 0.0
-        return (self.occs > torch.tensor(min(mean, threshold), dtype=self.occs.dtype)) & valid
+        self.binary = occupancy_finish(self.occs, idx, new, threshold)

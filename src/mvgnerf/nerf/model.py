@@ -23,7 +23,7 @@ Samplers:
   is below ``early_stop`` (the ray is already opaque); the rest are evaluated and
   composited packed (:func:`~mvgnerf.nerf.rendering.render_weights_packed`), so the
   cost follows the samples kept, not ``samples`` per ray. On the CPU one C++ pass does
-  the occupancy test, intervals and early stop (:meth:`RadianceModel._march`), and in
+  the occupancy test, intervals and early stop (:mod:`mvgnerf.nerf.ops.march`), and in
   training the kept samples reuse its density activations. (Extra samples around the
   MVS depth, NerfingMVS-style, were tried and removed: on the object scene they cost
   throughput and made the normals worse, benchmarks/RESULTS.md,
@@ -36,7 +36,7 @@ Normals ``n = -∇σ/|∇σ|`` and ``N̂ = Σ w n`` (packed samples for both fie
 * ``normal_samples = k > 0`` (``--normal-points heaviest``, the default, beyond the
   paper; it measured far better at a CPU budget): over each
   ray's ``k`` samples of largest (detached) weight above ``normal_weight_min``
-  (:func:`~mvgnerf.nerf.rendering.top_weights_packed`); once the density concentrates at
+  (:func:`~mvgnerf.nerf.ops.normals.top_weights`); once the density concentrates at
   surfaces they carry nearly all the weight, at a bounded cost of ``6 k`` density
   evaluations per ray for the central differences.
 
@@ -51,6 +51,7 @@ loss gradient grew without bound and made long runs diverge.
 
 from __future__ import annotations
 
+import inspect
 from dataclasses import dataclass
 
 import torch
@@ -58,8 +59,11 @@ from torch import nn
 
 from mvgnerf.nerf.draws import new_seed
 from mvgnerf.nerf.fields import Background, FastField, OccupancyGrid, VanillaField, spherical_harmonics
+from mvgnerf.nerf.ops.composite import composite_packed
+from mvgnerf.nerf.ops.march import march
+from mvgnerf.nerf.ops.normals import top_weights
+from mvgnerf.nerf.ops.sampling import stratified
 from mvgnerf.nerf.rendering import (
-    composite_packed,
     composite_rgb,
     distortion_packed,
     density_gradient_autograd,
@@ -72,9 +76,10 @@ from mvgnerf.nerf.rendering import (
     sample_intervals,
     sample_pdf,
     stratified_samples,
-    stratified_samples_drawn,
-    top_weights_packed,
 )
+
+
+_FAST = inspect.signature(FastField).parameters
 
 
 @dataclass
@@ -91,12 +96,12 @@ class ModelConfig:
     # vanilla
     coarse_samples: int = 64
     fine_samples: int = 128
-    # fast
-    levels: int = 16
-    log2_table: int = 15
-    finest_resolution: int = 1024
-    hidden: int = 64
-    color_layers: int = 1
+    # fast (the architecture's defaults are FastField's, written once there)
+    levels: int = _FAST["levels"].default
+    log2_table: int = _FAST["log2_table"].default
+    finest_resolution: int = _FAST["finest_resolution"].default
+    hidden: int = _FAST["hidden"].default
+    color_layers: int = _FAST["color_layers"].default
     samples: int = 256
     occ_resolution: int = 128
     occ_threshold: float = 0.01
@@ -163,65 +168,11 @@ class RadianceModel(nn.Module):
         s, c = field(x.reshape(-1, 3), d[:, None, :].expand(R, S, 3).reshape(-1, 3))
         return s.reshape(R, S), c.reshape(R, S, 3)
 
-    @torch.no_grad()
-    def _march(self, o, d, t, near, far, dnorm, save: bool):
-        """The fast sampler after the candidates ``t [R, S]``: the samples kept, as
-        ``idx [N]`` (flat indices into ``[R, S]``, ascending), their intervals ``delta [N]``
-        and, from the kernel with ``save``, the density pass's state for
-        :meth:`FastField.forward_packed` (else None). The kernel
-        (:meth:`FastField.march`) where it runs, else :meth:`_march_torch`."""
-        if isinstance(self.field, FastField):
-            out = self.field.march(o, d, t, near, far, self.occupancy.binary, self.cfg.early_stop,
-                                   self.cfg.early_stop_round, save)
-            if out is not None:
-                return out
-        return self._march_torch(o, d, t, near, far, dnorm)
-
-    @torch.no_grad()
-    def _march_torch(self, o, d, t, near, far, dnorm):
-        """Reference of the kernel's march: the candidates in occupied cells, their
-        intervals, then :meth:`_early_stop_torch`."""
-        mask = self.occupancy.query(o[:, None, :] + t[..., None] * d[:, None, :]) & (far > near)[:, None]
-        starts, ends = sample_intervals(t, near, far)
-        deltas = (ends - starts) * dnorm  # [R, S]
-        if self.cfg.early_stop > 0:
-            mask = self._early_stop_torch(o, d, t, deltas, mask)
-        idx = torch.nonzero(mask.reshape(-1)).flatten()
-        return idx, deltas.reshape(-1)[idx], None
-
-    @torch.no_grad()
-    def _early_stop_torch(self, o, d, t, deltas, mask):
-        """Drop samples behind which the ray is already opaque: a density-only pass
-        without gradients gives the transmittance ``T_i``; samples with
-        ``T_i < early_stop`` can change neither the colour nor any gradient by more
-        than that fraction (nerfacc's ``early_stop_eps``).
-
-        The pass runs front to back in rounds over each ray's occupied samples (ranks
-        ``[0, 16)``, ``[16, 32)``, ...): a ray whose transmittance after a round
-        is below ``early_stop`` is not evaluated further. ``T_i`` is a prefix sum, so the
-        samples kept are exactly those of one pass over every occupied sample, which
-        evaluates many more densities behind surfaces."""
-        R, S = t.shape
-        rank = torch.cumsum(mask, dim=-1, dtype=torch.int32) - 1  # among the ray's occupied samples
-        sigma = torch.zeros(R * S, device=t.device, dtype=t.dtype)
-        evaluated = torch.zeros_like(mask)
-        active = torch.ones(R, dtype=torch.bool, device=t.device)
-        lo, width = 0, self.cfg.early_stop_round
-        while lo < S:
-            hi = lo + width
-            sel = mask & (rank >= lo) & (rank < hi) & active[:, None]
-            idx = torch.nonzero(sel.reshape(-1)).flatten()
-            if idx.numel() == 0:
-                break
-            ray = idx // S
-            x = o[ray] + t.reshape(-1)[idx, None] * d[ray]
-            sigma[idx] = self.field.density(x)
-            evaluated |= sel
-            optical = (sigma.view(R, S) * deltas).sum(dim=-1)
-            active &= torch.exp(-optical) > self.cfg.early_stop
-            lo = hi
-        _, trans = render_weights(sigma.view(R, S), deltas)
-        return evaluated & (trans > self.cfg.early_stop)
+    def _march(self, o, d, t, near, far, save: bool):
+        """The fast sampler after the candidates ``t [R, S]``
+        (:func:`~mvgnerf.nerf.ops.march.march` on the field's density)."""
+        return march(o, d, t, near, far, self.occupancy.binary, self.aabb, self.field.density_evaluator(),
+                     self.cfg.early_stop, self.cfg.early_stop_round, save)
 
     def _normals(self, field, o, d, ray, t, weights, num_rays, normal_rays, R_cam):
         """``N̂ = R Σ w n`` ``[R, 3]`` over the packed samples (``ray``, ``t``, ``weights``,
@@ -230,8 +181,8 @@ class RadianceModel(nn.Module):
         saturated density, where ``n`` is undefined."""
         cfg = self.cfg
         if cfg.normal_samples > 0:
-            idx = top_weights_packed(weights.detach(), ray, num_rays, cfg.normal_samples, cfg.normal_weight_min,
-                                     normal_rays)
+            idx = top_weights(weights.detach(), ray, num_rays, cfg.normal_samples, cfg.normal_weight_min,
+                              normal_rays)
         else:
             w_min = cfg.normal_weight_min if torch.is_grad_enabled() else max(cfg.normal_weight_min,
                                                                                cfg.render_normal_weight_min)
@@ -297,7 +248,7 @@ class RadianceModel(nn.Module):
             t, _ = torch.sort(torch.cat([t_c, t_f], dim=-1), dim=-1)
             field = self.field
         else:
-            t = (stratified_samples_drawn(near, far, cfg.samples, new_seed(generator, o.device)) if train
+            t = (stratified(near, far, cfg.samples, new_seed(generator, o.device)) if train
                  else stratified_samples(near, far, cfg.samples))  # [R, S]
             field = self.field
             sh = spherical_harmonics(d)  # [R, 16]: the background's and the colour MLP's
@@ -317,7 +268,7 @@ class RadianceModel(nn.Module):
                 t_k, w_k = t.reshape(-1), weights.reshape(-1)
         else:  # fast: packed samples, only the kept ones
             S = t.shape[1]
-            idx, delta_k, state = self._march(o, d, t, near, far, dnorm, save=torch.is_grad_enabled())
+            idx, delta_k, state = self._march(o, d, t, near, far, save=torch.is_grad_enabled())
             ray = idx // S
             t_k = t.reshape(-1)[idx]
             if state is not None:  # the march's density pass, reused

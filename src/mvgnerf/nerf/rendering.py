@@ -24,6 +24,8 @@ Conventions (see :mod:`mvgnerf.data.camera`)
 Packed samples (the fast sampler, as nerfacc's): ``N`` samples in one flat array with
 ``ray_indices [N]`` non-decreasing, each ray's samples contiguous and in order along
 the ray; the ``*_packed`` functions equal their dense versions on the same samples.
+The fused kernel versions of some of these (compositing, sampling, normal selection)
+are in :mod:`mvgnerf.nerf.ops`, which uses these as their references.
 
 Shapes are in comments: ``R`` rays, ``S`` samples per ray, ``N`` points.
 """
@@ -34,8 +36,6 @@ from collections.abc import Callable
 
 import torch
 
-from mvgnerf.nerf import _ext
-from mvgnerf.nerf.draws import uniform
 
 DensityFn = Callable[[torch.Tensor], torch.Tensor]  # x [N, 3] -> sigma [N]
 
@@ -78,23 +78,6 @@ def stratified_samples(
     return near[:, None] + (k + u) * ((far - near) / num)[:, None]  # [R, S]
 
 
-def stratified_samples_drawn(
-    near: torch.Tensor,  # [R]
-    far: torch.Tensor,  # [R]
-    num: int,
-    seed: int,
-) -> torch.Tensor:
-    """:func:`stratified_samples` with ``u[r, k]`` the uniform of counter ``r num + k``
-    under ``seed`` (:mod:`~mvgnerf.nerf.draws`): ``t [R, num]``. The C++ kernel on the
-    CPU (no ``[R, num]`` random tensor: 4x faster than torch's generator), else torch."""
-    ops = _ext.load_kernel() if near.device.type == "cpu" and near.dtype == torch.float32 else None
-    if ops is not None:
-        return ops.stratified(near.contiguous(), far.contiguous(), num, seed)
-    R = near.shape[0]
-    u = uniform(torch.arange(R * num, device=near.device), seed, 0, near.dtype).view(R, num)
-    return stratified_samples(near, far, num, u)
-
-
 def sample_intervals(
     t: torch.Tensor,  # [R, S] sorted
     near: torch.Tensor,  # [R]
@@ -132,34 +115,6 @@ def packed_ray_starts(ray_indices: torch.Tensor, num_rays: int) -> torch.Tensor:
     non-decreasing)."""
     counts = torch.bincount(ray_indices, minlength=num_rays)  # [R]
     return (torch.cumsum(counts, dim=0) - counts)[ray_indices]
-
-
-def top_weights_packed(
-    weights: torch.Tensor,  # [N] packed, by ray
-    ray_indices: torch.Tensor,  # [N] non-decreasing
-    num_rays: int,
-    k: int,
-    w_min: float,
-    use: torch.Tensor | None = None,  # [R] bool: rays to select on (None: all)
-) -> torch.Tensor:
-    """Indices ``[M]`` of each ray's ``k`` largest weights above ``w_min`` (on the rays
-    with ``use``), by ray, heaviest first: the points whose normals enter ``N̂``. The C++
-    kernel on the CPU (ties: the earlier sample), else a sort by ``(ray, -w)``."""
-    ops = _ext.load_kernel() if weights.device.type == "cpu" and weights.dtype == torch.float32 else None
-    if ops is not None:
-        no_use = torch.empty(0, dtype=torch.bool)
-        return ops.top_weights(weights.contiguous(), ray_indices.contiguous(), num_rays,
-                               no_use if use is None else use.contiguous(), float(w_min), int(k))
-    cand = weights > w_min
-    if use is not None:
-        cand &= use[ray_indices]
-    idx = torch.nonzero(cand).flatten()
-    r = ray_indices[idx]
-    # sort by (ray, -w): w in (0, 1], so r * 2 - w orders both (float64 keeps the rays apart)
-    order = torch.argsort(r.double() * 2.0 - weights[idx].double())
-    idx, r = idx[order], r[order]
-    rank = torch.arange(len(r), device=weights.device) - packed_ray_starts(r, num_rays)
-    return idx[rank < k]
 
 
 def exclusive_sum_packed(values: torch.Tensor, ray_indices: torch.Tensor, num_rays: int) -> torch.Tensor:
@@ -221,52 +176,6 @@ def distortion_packed(
     U = exclusive_sum_packed(weights * s, ray_indices, num_rays)
     per_sample = 2.0 * weights * (s * W - U) + weights * weights * deltas / 3.0
     return weights.new_zeros(num_rays).index_add(0, ray_indices, per_sample)
-
-
-class _CompositePacked(torch.autograd.Function):
-    """The C++ kernel's packed compositing (forward and backward in one pass each)."""
-
-    @staticmethod
-    def forward(ctx, sigma, rgb, deltas, t, ray_indices, num_rays):
-        ops = _ext.load_kernel()
-        C, D, A, w, T = ops.composite_forward(sigma, rgb, deltas, t, ray_indices, num_rays)
-        ctx.save_for_backward(sigma, rgb, deltas, t, ray_indices, w, T)
-        ctx.num_rays = num_rays
-        return C, D, A, w
-
-    @staticmethod
-    def backward(ctx, g_C, g_D, g_A, g_w):
-        sigma, rgb, deltas, t, ray_indices, w, T = ctx.saved_tensors
-        R = ctx.num_rays
-
-        def grad(g, shape):
-            return torch.zeros(shape, dtype=sigma.dtype) if g is None else g.contiguous()
-
-        g_w = torch.empty(0) if g_w is None else g_w.contiguous()
-        g_sigma, g_rgb = _ext.load_kernel().composite_backward(
-            grad(g_C, (R, 3)), grad(g_D, (R,)), grad(g_A, (R,)), g_w, sigma, rgb, deltas, t, ray_indices, w, T, R)
-        return g_sigma, g_rgb, None, None, None, None
-
-
-def composite_packed(
-    sigma: torch.Tensor,  # [N] >= 0
-    rgb: torch.Tensor,  # [N, 3]
-    deltas: torch.Tensor,  # [N]
-    t: torch.Tensor,  # [N]
-    ray_indices: torch.Tensor,  # [N] int64, non-decreasing
-    num_rays: int,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Colour ``Σ w c [R, 3]``, depth ``Σ w t [R]``, opacity ``Σ w [R]`` and the weights
-    ``w [N]`` of packed samples: :func:`render_weights_packed` then
-    :func:`accumulate_packed`, or the C++ kernel's fused version of both (on the CPU,
-    float32; tested against them)."""
-    tensors = (sigma, rgb, deltas, t)
-    if (sigma.device.type == "cpu" and all(x.dtype == torch.float32 for x in tensors)
-            and _ext.load_kernel() is not None):
-        return _CompositePacked.apply(*(x.contiguous() for x in tensors), ray_indices.contiguous(), num_rays)
-    w, _ = render_weights_packed(sigma, deltas, ray_indices, num_rays)
-    return (accumulate_packed(w, rgb, ray_indices, num_rays), accumulate_packed(w, t, ray_indices, num_rays),
-            accumulate_packed(w, None, ray_indices, num_rays), w)
 
 
 def accumulate(

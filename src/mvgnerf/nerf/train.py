@@ -30,7 +30,7 @@ from mvgnerf.data.device import resolve_device
 from mvgnerf.data.normalization import Normalization
 from mvgnerf.data.workspace import Workspace
 from mvgnerf.errors import MvgnerfError
-from mvgnerf.nerf import _ext, distributed
+from mvgnerf.nerf import distributed, ops
 from mvgnerf.nerf.checkpoint import (
     CHECKPOINT_NAME,
     model_config_dict,
@@ -341,7 +341,7 @@ class _Run:
         from mvgnerf.data.atomic import atomic_write_text
 
         info = {"method": self.config.method, "field": self.config.field, "train": self.config.to_dict(),
-                "model": model_config_dict(self.model_cfg), "kernel": _ext.kernel_status() if self.config.field == "fast" else None,
+                "model": model_config_dict(self.model_cfg), "kernel": ops.kernel_status() if self.config.field == "fast" else None,
                 "priors": self.bank_stats}
         atomic_write_text(self.run_dir / "config.json", json.dumps(info, indent=2) + "\n")
 
