@@ -9,7 +9,7 @@ scene workspace (with its MVS priors) is kept and only the comparison is redone.
     python benchmarks/bench_compare.py --quick               # the --quick demo
     python benchmarks/bench_compare.py --presets object --clock process --threads 1
     python benchmarks/bench_compare.py --record-existing WS --note "how WS was made"
-    python benchmarks/bench_compare.py --variants old=/tmp/old/src new=src heaviest=src:normal_points=heaviest \
+    python benchmarks/bench_compare.py --variants old=/tmp/old/src new=src heaviest=src:train.normal_points=heaviest \
         --clock process --threads 1     # side by side in one run (each variant a process)
 
 ``--variants NAME=SRC[:key=value,...]``: the comparison with the code under ``SRC`` (a
@@ -17,12 +17,17 @@ scene workspace (with its MVS priors) is kept and only the comparison is redone.
 ``CompareConfig`` fields, on copies of one scene workspace with the same MVS priors;
 the variants run at once, one process each (use ``--clock process``), and one table
 puts them side by side. CD there is the paper's sum of both directions, for every
-variant (older results stored the mean).
+variant (older results stored the mean). A training option is ``train.NAME``
+(``train.steps=100``, as ``mvgnerf compare --train.steps``); for an older ``src/``,
+whose ``CompareConfig`` holds them flat, it is set as the flat field (``train.max_minutes``
+as ``train_minutes``), and a flat key (``steps=100``) works with either code, so one
+setting can be given to old and new code alike (:func:`apply_overrides`).
 """
 
 from __future__ import annotations
 
 import argparse
+import inspect
 import json
 import shutil
 import sys
@@ -81,7 +86,7 @@ def main() -> None:
         else:
             ws_root = generate_scene(scene_cfg).root
             scene_s = time.perf_counter() - t0
-        cfg = replace(demo.compare_config(ws_root), clock=args.clock, threads=args.threads, progress=False)
+        cfg = demo.compare_config(ws_root).with_train(clock=args.clock, threads=args.threads, progress=False)
         t1 = time.perf_counter()
         run_compare(cfg)
         compare_s = time.perf_counter() - t1
@@ -101,14 +106,35 @@ def _parse_variant(spec: str) -> tuple[str, Path, dict]:
     return name, Path(src).resolve(), overrides
 
 
-_CHILD = """
+def apply_overrides(cfg, overrides: dict):
+    """``cfg`` (a ``CompareConfig``) with ``overrides`` set: ``train.NAME`` and a flat
+    training option such as ``steps`` go into its nested ``cfg.train``, or, for an older
+    flat ``CompareConfig`` without one, to the flat field of that name (``max_minutes``
+    was ``train_minutes`` there). Runs in the variant's process, with its code: it is
+    sent as source and imports nothing of the code it runs with."""
+    from dataclasses import replace
+
+    nested = hasattr(cfg, "train")
+    top, train = {}, {}
+    for key, value in overrides.items():
+        head, _, name = key.rpartition(".")
+        if head not in ("", "train"):
+            raise ValueError(f"unknown nested config {head!r} in {key!r}")
+        if nested and (head or not hasattr(cfg, key)):
+            train[{"train_minutes": "max_minutes"}.get(name, name)] = value
+        else:
+            top[{"max_minutes": "train_minutes"}.get(name, name) if head else key] = value
+    return replace(cfg, **top, **({"train": replace(cfg.train, **train)} if train else {}))
+
+
+_CHILD = inspect.getsource(apply_overrides) + """
 import json, sys
-from dataclasses import replace
 from pathlib import Path
 from mvgnerf.pipeline import DemoConfig, run_compare
 ws, preset, train_minutes, clock, threads, overrides = sys.argv[1:]
 demo = DemoConfig(preset=preset, train_minutes=float(train_minutes)) if float(train_minutes) > 0 else DemoConfig(preset=preset)
-cfg = replace(demo.compare_config(Path(ws)), clock=clock, threads=int(threads), progress=False, **json.loads(overrides))
+cfg = apply_overrides(demo.compare_config(Path(ws)),
+                      {"clock": clock, "threads": int(threads), "progress": False, **json.loads(overrides)})
 run_compare(cfg)
 """
 

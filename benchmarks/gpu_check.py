@@ -112,14 +112,17 @@ def throughput(ws: Path, device: str, quick: bool) -> list[list]:
 
 # --quick: the fast field instead of the vanilla one (whose renders with normals take
 # minutes on a CPU; the throughput part and the device tests cover it)
-QUICK_PAPER = {"mesh_resolution": 48, "figure_views": 1, "batch_rays": 64, "field": "fast"}
+QUICK_PAPER = {"mesh_resolution": 48, "figure_views": 1}
+QUICK_PAPER_TRAIN = {"batch_rays": 64, "field": "fast"}
 
 
 def paper_compare(ws: Path, device: str, steps: int, quick: bool) -> str:
     from mvgnerf.pipeline import CompareConfig, run_compare
 
-    cfg = CompareConfig.from_preset("paper", workspace=ws, steps=steps, device=device, lpips=False, progress=False,
-                        overwrite=True, **QUICK_PAPER if quick else {})
+    # train: merged into the preset's training options (`--train.steps ...` on the command line)
+    cfg = CompareConfig.from_preset("paper", workspace=ws, device=device, lpips=False, overwrite=True,
+                                    train={"steps": steps, "progress": False, **(QUICK_PAPER_TRAIN if quick else {})},
+                                    **(QUICK_PAPER if quick else {}))
     t0 = time.perf_counter()
     run_compare(cfg)
     md = (ws / "compare" / "table.md").read_text()

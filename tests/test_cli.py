@@ -1,5 +1,7 @@
 """The `mvgnerf` command as a user runs it: a subprocess, its exit status and its output."""
 
+import os
+import re
 import subprocess
 import sys
 
@@ -77,3 +79,67 @@ def test_progress_bars_are_sparse_when_not_on_a_terminal(tmp_path):
                          capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
     assert 1 <= out.stderr.count("rendering views:") <= 3, out.stderr
+
+
+# `mvgnerf train --help`'s flags as they were before `mvgnerf compare` nested the training
+# options (`--train.steps`, ...): splitting them off TrainConfig must not change them
+TRAIN_FLAGS = {
+    "-h", "--help", "--preset", "--method", "--field", "--run-name", "--steps", "--max-minutes", "--clock",
+    "--batch-rays", "--target-samples", "--max-batch-rays", "--lr", "--lr-final", "--lambda-geom", "--lambda-dist",
+    "--huber-delta-depth", "--huber-delta-normal", "--normals", "--normal-step", "--normal-points", "--bound",
+    "--background", "--samples", "--log2-table", "--occ-update-every", "--occ-update-fraction", "--eval-every",
+    "--eval-views", "--eval-downscale", "--checkpoint-every", "--checkpoint-minutes", "--log-every", "--seed",
+    "--resume", "--no-resume", "--overwrite", "--no-overwrite", "--device", "--threads", "--progress",
+    "--no-progress", "--nproc",
+}
+# those a comparison sets per method (or for all its stages) itself, which it does not nest
+TRAIN_ONLY = {"-h", "--help", "--preset", "--method", "--run-name", "--resume", "--no-resume", "--overwrite",
+              "--no-overwrite", "--device", "--nproc"}
+COMPARE_OWN = {"-h", "--help", "--preset", "--methods", "--baseline", "--no-baseline", "--mesh-resolution", "--threshold",
+               "--gt", "--fscore-tau", "--figure-views", "--lpips", "--no-lpips", "--output", "--overwrite",
+               "--no-overwrite", "--device"}
+
+
+def help_of(command: str) -> str:
+    out = subprocess.run([sys.executable, "-m", "mvgnerf.cli", command, "--help"], capture_output=True, text=True,
+                         timeout=300, env={**os.environ, "COLUMNS": "200"})
+    assert out.returncode == 0, out.stderr
+    return out.stdout
+
+
+def help_flags(text: str) -> set[str]:
+    """The flags that ``--help`` defines (a line of its box that starts with them)."""
+    lines = (re.match(r"│ (-[-\w.]+(?:, -[-\w.]+)*)", line) for line in text.splitlines())
+    return {flag for m in lines if m for flag in m.group(1).split(", ")}
+
+
+def field_docstrings(cls) -> dict[str, str]:
+    """Each dataclass field's docstring, from the classes that declare them."""
+    import ast
+    import inspect
+
+    docs = {}
+    for base in cls.__mro__[::-1]:
+        if "__dataclass_fields__" not in vars(base):
+            continue
+        body = ast.parse(inspect.getsource(base)).body[0].body
+        docs.update({a.target.id: b.value.value for a, b in zip(body, body[1:]) if isinstance(a, ast.AnnAssign)
+                     and isinstance(b, ast.Expr) and isinstance(b.value, ast.Constant)})
+    return docs
+
+
+def test_train_help_is_unchanged_and_compare_nests_the_training_options():
+    import dataclasses
+
+    from mvgnerf.nerf.train import TrainConfig
+
+    train = help_of("train")
+    assert help_flags(train) == TRAIN_FLAGS
+    text = " ".join(train.replace("│", " ").split())  # unwrapped
+    docs = field_docstrings(TrainConfig)
+    assert set(docs) == {f.name for f in dataclasses.fields(TrainConfig)}
+    for name, doc in docs.items():
+        assert " ".join(doc.split()) in text, name
+    compare = help_of("compare")
+    assert "--train.steps INT" in compare and "--train.max-minutes FLOAT" in compare
+    assert help_flags(compare) == COMPARE_OWN | {"--train." + f[2:] for f in TRAIN_FLAGS - TRAIN_ONLY}

@@ -13,6 +13,7 @@ from mvgnerf.data.arrays import read_array
 from mvgnerf.data.images import read_image
 from mvgnerf.data.workspace import Workspace
 from mvgnerf.errors import MvgnerfError
+from mvgnerf.nerf.train import TrainOptions
 from mvgnerf.pipeline import CompareConfig, run_compare
 
 
@@ -24,8 +25,9 @@ def compared(tmp_path_factory):
     root = tmp_path_factory.mktemp("compare") / "ws"
     generate_scene(SceneConfig(output=root, num_views=8, width=96, height=72, supersample=1, num_gt_points=3000,
                                num_sparse_points=300, test_fraction=0.2))
-    cfg = CompareConfig(workspace=root, methods=("nerf", "mvg-nerf"), train_minutes=0.0, steps=120, target_samples=16384,
-                        mesh_resolution=32, threshold="auto", lpips=False, progress=False, threads=1, figure_views=1)
+    cfg = CompareConfig(workspace=root, methods=("nerf", "mvg-nerf"),
+                        train=TrainOptions(max_minutes=0.0, steps=120, target_samples=16384, progress=False, threads=1),
+                        mesh_resolution=32, threshold="auto", lpips=False, figure_views=1)
     assert run_compare(cfg) == 0
     return root, cfg
 
@@ -44,6 +46,8 @@ def test_compare_writes_table_results_figures_and_report(compared):
     assert base.get("error") or np.isfinite(base["chamfer"])
     assert base.get("psnr") is None  # a mesh has no image metrics
     assert {c["id"] for c in results["claim"]["checks"]} >= {"lowest_chamfer", "chamfer_20pct_below_nerf", "psnr_within_half_db"}
+    # the nested training options reached every NeRF's training, and the results record them
+    assert results["settings"]["train"]["steps"] == 120 and [m["steps"] for m in results["methods"][:2]] == [120, 120]
     for m in results["methods"][:2]:  # the paper's equation: the sum of both directions
         assert m["chamfer"] == pytest.approx(m["chamfer_gt_to_mesh"] + m["chamfer_mesh_to_gt"])
         assert m["chamfer_mean"] == pytest.approx(m["chamfer"] / 2)
@@ -103,6 +107,8 @@ def test_compare_refuses_bad_requests(compared, tmp_path):
         run_compare(CompareConfig(workspace=root, methods=(), baseline=False))
     with pytest.raises(MvgnerfError):
         run_compare(CompareConfig(workspace=tmp_path / "missing"))
+    with pytest.raises(MvgnerfError, match="--train.max-minutes and --train.steps are both 0"):
+        run_compare(CompareConfig(workspace=root).with_train(max_minutes=0.0, steps=0))
     # a workspace whose split has no test view
     copy = tmp_path / "ws"
     shutil.copytree(root, copy, ignore=shutil.ignore_patterns("nerf", "compare"))

@@ -2,16 +2,16 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import ClassVar
 
 import pytest
 
 from mvgnerf import cli
-from mvgnerf.nerf.train import TrainConfig
-from mvgnerf.pipeline import CompareConfig, mvs_backend_for, protocol_caption
-from mvgnerf.presets import from_preset
+from mvgnerf.nerf.train import TrainConfig, TrainOptions
+from mvgnerf.pipeline import CompareConfig, DemoConfig, mvs_backend_for, protocol_caption, train_config
+from mvgnerf.presets import from_preset, parse
 
 
 @dataclass
@@ -30,6 +30,33 @@ def test_from_preset_explicit_fields_win_even_at_their_default():
         from_preset(_Cfg, "bad")
     with pytest.raises(ValueError, match="no preset"):
         from_preset(_Cfg, "nope")
+
+
+@dataclass
+class _Inner:
+    x: int = 1
+    y: str = "y"
+    z: float = 0.5
+
+
+@dataclass
+class _Outer:
+    PRESETS: ClassVar[dict] = {"p": {"inner": {"x": 7, "y": "preset"}, "a": 3}, "bad": {"inner": {"nope": 1}}}
+    inner: _Inner = field(default_factory=lambda: _Inner(z=2.0))  # the class's own default of the nested config
+    a: int = 1
+    preset: str = "default"
+
+
+def test_from_preset_merges_a_nested_config_field_by_field():
+    # the preset's nested fields on top of the class's default of it
+    assert from_preset(_Outer, "p") == _Outer(inner=_Inner(x=7, y="preset", z=2.0), a=3, preset="p")
+    # a dict of nested fields wins over the preset's one by one, also at the class default ("y")
+    assert from_preset(_Outer, "p", inner={"x": 9, "y": "y"}).inner == _Inner(x=9, y="y", z=2.0)
+    assert from_preset(_Outer, "default", inner={"x": 9}).inner == _Inner(x=9, z=2.0)
+    # an instance replaces the nested config whole
+    assert from_preset(_Outer, "p", inner=_Inner()).inner == _Inner()
+    with pytest.raises(ValueError, match=r"unknown fields \['inner.nope'\]"):
+        from_preset(_Outer, "bad")
 
 
 def test_cli_preset_supplies_defaults_and_explicit_options_win(monkeypatch, tmp_path):
@@ -67,7 +94,8 @@ def test_train_paper_preset_is_the_papers_protocol():
 
 def test_compare_paper_preset_and_its_caption():
     cfg = CompareConfig.from_preset("paper", workspace=Path("ws"))
-    assert (cfg.field, cfg.train_minutes, cfg.steps, cfg.threshold, cfg.mesh_resolution) == ("vanilla", 0.0, 250_000, 50.0, 256)
+    assert ((cfg.train.field, cfg.train.max_minutes, cfg.train.steps, cfg.threshold, cfg.mesh_resolution)
+            == ("vanilla", 0.0, 250_000, 50.0, 256))
     import pycolmap
 
     backend = mvs_backend_for(cfg)
@@ -81,12 +109,71 @@ def test_compare_paper_preset_and_its_caption():
     assert default.startswith("Protocol: mvgnerf's defaults, beyond the paper") and "2.5 min" in default
     assert "COLMAP's PatchMatch (as in the paper)" in default
     assert "lambda_geom 0.3, the paper: 0.1; normals at each ray's 8 heaviest samples (beyond the paper)" in default
-    explicit = protocol_caption(CompareConfig(workspace=Path("ws"), lambda_geom=0.1, normal_points="all"), None)
+    explicit = protocol_caption(CompareConfig(workspace=Path("ws")).with_train(lambda_geom=0.1, normal_points="all"), None)
     assert "lambda_geom 0.1, as in the paper; normals over every sample" in explicit
 
 
-def test_the_rank_entry_point_parses_presets_like_the_cli(tmp_path):
-    from mvgnerf.presets import parse
+# `train_config(ws, "mvg-nerf", CompareConfig(workspace=ws)).to_dict()` as it was when
+# CompareConfig copied the training options one by one (before they were nested in
+# CompareConfig.train): what every NeRF variant of `mvgnerf compare` trains with
+COMPARE_TRAIN_BEFORE = {
+    "workspace": "ws", "preset": "default", "method": "mvg-nerf", "field": "fast", "run_name": "mvg-nerf",
+    "steps": 1000000, "max_minutes": 2.5, "clock": "wall", "batch_rays": 4096, "target_samples": 32768,
+    "max_batch_rays": 16384, "lr": 0.0, "lr_final": 0.1, "lambda_geom": 0.3, "lambda_dist": 0.0,
+    "huber_delta_depth": 0.05, "huber_delta_normal": 0.1, "normals": "finite-difference", "normal_step": 0.01,
+    "normal_points": "heaviest", "bound": 2.0, "background": "learned", "samples": 256, "log2_table": 15,
+    "occ_update_every": 16, "occ_update_fraction": 0.25, "eval_every": 1000, "eval_views": 2, "eval_downscale": 2,
+    "checkpoint_every": 1000, "checkpoint_minutes": 2.0, "log_every": 50, "seed": 0, "resume": False,
+    "overwrite": True, "device": "auto", "threads": 0, "progress": True, "nproc": 1,
+}
+# the same with `--preset paper` (`mvgnerf train --preset paper`'s settings)
+PAPER_TRAIN_BEFORE = {**COMPARE_TRAIN_BEFORE, "preset": "paper", "field": "vanilla", "steps": 250000, "max_minutes": 0.0,
+                      "batch_rays": 1024, "lr": 0.0005, "lambda_geom": 0.1, "normal_points": "all"}
 
-    c = parse(TrainConfig, [str(tmp_path), "--preset", "paper", "--steps", "7"], "python -m mvgnerf.nerf.train")
-    assert (c.preset, c.field, c.batch_rays, c.steps) == ("paper", "vanilla", 1024, 7)
+
+@pytest.mark.parametrize("method", ["nerf", "nerf-depth", "mvg-nerf"])
+def test_compare_trains_each_method_as_before_the_options_were_nested(method):
+    ws = Path("ws")
+    want = {"method": method, "run_name": method}
+    assert train_config(ws, method, CompareConfig(workspace=ws)).to_dict() == {**COMPARE_TRAIN_BEFORE, **want}
+    paper = CompareConfig.from_preset("paper", workspace=ws)
+    assert train_config(ws, method, paper).to_dict() == {**PAPER_TRAIN_BEFORE, **want}
+    # the command line gives the same
+    assert train_config(ws, method, parse(CompareConfig, ["ws"], "mvgnerf compare")) == train_config(
+        ws, method, CompareConfig(workspace=ws))
+    assert train_config(ws, method, parse(CompareConfig, ["ws", "--preset", "paper"], "mvgnerf compare")) == \
+        train_config(ws, method, paper)
+    # the demo: the comparison's defaults but for its budget
+    for quick, minutes in ((False, 2.0), (True, 1.0 / 3.0)):
+        demo = train_config(ws, method, DemoConfig(quick=quick).compare_config(ws)).to_dict()
+        assert demo == {**COMPARE_TRAIN_BEFORE, **want, "max_minutes": minutes}
+
+
+def test_compare_preset_paper_with_nested_train_options(monkeypatch, tmp_path):
+    """`mvgnerf compare WS --train.steps 7 --preset paper`: the paper's settings but the steps given."""
+    seen = {}
+
+    def fake_run(config):
+        seen["config"] = config
+        return 0
+
+    from mvgnerf import pipeline
+
+    monkeypatch.setattr(pipeline, "run_compare", fake_run)
+    assert cli.main(["compare", str(tmp_path), "--train.steps", "7", "--preset", "paper"]) == 0
+    c = seen["config"]
+    t = train_config(tmp_path, "mvg-nerf", c).to_dict()
+    assert t == {**PAPER_TRAIN_BEFORE, "workspace": str(tmp_path), "steps": 7}
+    assert (c.preset, c.threshold, c.mesh_resolution) == ("paper", 50.0, 256)
+    # explicit values win over the preset, also ones equal to the class default
+    assert cli.main(["compare", str(tmp_path), "--preset=paper", "--train.field", "fast", "--train.max-minutes", "2.5",
+                     "--train.steps", "1000000", "--train.lambda-geom", "0.3", "--threshold", "50.0"]) == 0
+    c = seen["config"]
+    assert (c.train.field, c.train.max_minutes, c.train.steps, c.train.lambda_geom) == ("fast", 2.5, 1_000_000, 0.3)
+    assert (c.train.batch_rays, c.train.lr, c.train.normal_points) == (1024, 5e-4, "all")  # the rest: the paper's
+    assert cli.main(["compare", str(tmp_path), "--train.steps", "7"]) == 0
+    assert seen["config"].train == TrainOptions(steps=7, max_minutes=2.5)  # the comparison's own defaults
+    assert cli.main(["compare", "--preset", "paper"]) == 2  # the workspace is still required
+    # library code: a dict of training options merges with the preset's too
+    lib = CompareConfig.from_preset("paper", workspace=tmp_path, train={"steps": 7})
+    assert train_config(tmp_path, "mvg-nerf", lib).to_dict() == {**PAPER_TRAIN_BEFORE, "workspace": str(tmp_path), "steps": 7}

@@ -39,7 +39,7 @@ import json
 import platform
 import shutil
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Annotated, ClassVar, Literal
 
@@ -51,6 +51,7 @@ from mvgnerf.data.workspace import Workspace, render_path
 from mvgnerf.errors import MvgnerfError
 from mvgnerf.mvs.config import MAX_IMAGE_SIZE
 from mvgnerf.nerf.losses import METHODS, MethodName
+from mvgnerf.nerf.train import PAPER_TRAIN, TrainOptions
 from mvgnerf.presets import from_preset
 from mvgnerf.scenes.synthetic import SceneConfig, generate_scene
 from mvgnerf.scenes.objects import PresetName
@@ -65,9 +66,14 @@ LABELS = {
 }
 
 
-# `--preset paper`: the paper's protocol (each NeRF at `mvgnerf train --preset paper`)
-PAPER_COMPARE = {"field": "vanilla", "train_minutes": 0.0, "steps": 250_000, "threshold": 50.0, "mesh_resolution": 256,
-                 "batch_rays": 1024}
+# The comparison's training where it differs from `mvgnerf train`'s defaults: a budget in
+# minutes that ends every variant's training (the steps only bound it), so that the
+# variants get the same time
+COMPARE_TRAIN = {"max_minutes": 2.5, "steps": 1_000_000}
+
+# `--preset paper`: the paper's protocol (each NeRF at `mvgnerf train --preset paper`, on
+# top of the comparison's training defaults)
+PAPER_COMPARE = {"train": PAPER_TRAIN, "threshold": 50.0, "mesh_resolution": 256}
 
 
 @dataclass
@@ -82,22 +88,8 @@ class CompareConfig:
     """NeRF variants to train, in table order (ablations: mvg-nerf-noconf, mvg-nerf-binary)."""
     baseline: bool = True
     """Also run COLMAP stereo fusion + Poisson meshing on the same MVS maps (the paper's COLMAP row)."""
-    field: Literal["fast", "vanilla"] = "fast"
-    """Radiance field of every NeRF variant (see `mvgnerf train --help`)."""
-    train_minutes: float = 2.5
-    """Training budget of each NeRF variant, in minutes of --clock time (the lr schedule follows it)."""
-    steps: int = 1_000_000
-    """Upper bound on the optimisation steps of each variant (the budget usually ends training first)."""
-    clock: Literal["wall", "process"] = "wall"
-    """Clock of --train-minutes: wall time, or this process's CPU time (fairer on a shared machine)."""
-    batch_rays: int = 4096
-    """Rays per step (the fast field adapts it to --target-samples; --preset paper: 1,024)."""
-    target_samples: int = 32768
-    """Fast field: field samples per training step (the ray batch adapts to it; see `mvgnerf train --help`)."""
-    lambda_geom: float | None = None
-    """λ_geom of every geometric NeRF variant (default: `mvgnerf train`'s, 0.3; --preset paper: the paper's 0.1)."""
-    normal_points: Literal["all", "heaviest"] | None = None
-    """Samples whose normals enter the rendered normal: all (the paper's) or each ray's 8 heaviest (default: `mvgnerf train`'s, heaviest; --preset paper: all)."""
+    train: TrainOptions = field(default_factory=lambda: TrainOptions(**COMPARE_TRAIN))
+    """Training of every NeRF variant alike, with `mvgnerf train`'s options (see its --help) but for the budget: by default --train.max-minutes of --train.clock time ends each variant's training (the lr schedule follows it) and --train.steps only bounds it; --preset paper: `mvgnerf train --preset paper`'s."""
     mesh_resolution: int = 256
     """Marching-cubes grid along the longest side of the scene box (paper: 256)."""
     threshold: float | Literal["auto"] = 50.0
@@ -114,17 +106,15 @@ class CompareConfig:
     """Folder of the results (default: WORKSPACE/compare)."""
     overwrite: bool = False
     """Redo methods whose results exist in the output folder (by default a rerun reuses them)."""
-    seed: int = 0
-    """Seed of every training run."""
-    threads: int = 0
-    """CPU threads for torch (0: torch's default)."""
     device: str = "auto"
-    """torch device of training, rendering and meshing: auto, cpu, cuda, cuda:1, ..."""
-    progress: bool = True
-    """Show progress bars."""
+    """torch device of MVS, training, rendering and meshing: auto, cpu, cuda, cuda:1, ..."""
 
     def output_dir(self) -> Path:
         return self.output if self.output is not None else self.workspace / "compare"
+
+    def with_train(self, **options) -> "CompareConfig":
+        """This comparison with the training options ``options`` changed."""
+        return replace(self, train=replace(self.train, **options))
 
     PRESETS: ClassVar[dict[str, dict]] = {"paper": PAPER_COMPARE}
 
@@ -146,16 +136,12 @@ def mvs_backend_for(config: CompareConfig) -> str:
 
 
 def train_config(ws_root: Path, method: str, config: CompareConfig):
-    """The `mvgnerf train` config of one NeRF variant of the comparison."""
+    """The `mvgnerf train` config of one NeRF variant of the comparison: its training
+    options, the variant's method and run name, and the comparison's preset and device."""
     from mvgnerf.nerf import TrainConfig
 
-    given = {k: v for k in ("lambda_geom", "normal_points") if (v := getattr(config, k)) is not None}
-    return TrainConfig.from_preset(
-        config.preset, workspace=ws_root, method=method, field=config.field, run_name=method, steps=config.steps,
-        max_minutes=config.train_minutes, clock=config.clock, batch_rays=config.batch_rays,
-        target_samples=config.target_samples, overwrite=True, seed=config.seed, threads=config.threads,
-        device=config.device, progress=config.progress, **given,
-    )
+    return TrainConfig.from_options(config.train, workspace=ws_root, preset=config.preset, method=method,
+                                    run_name=method, overwrite=True, device=config.device)
 
 
 def protocol_caption(config: CompareConfig, mvs: dict | None) -> str:
@@ -174,15 +160,15 @@ def protocol_caption(config: CompareConfig, mvs: dict | None) -> str:
                else "normals at each ray's 8 heaviest samples (beyond the paper)")
     weight = "as in the paper" if train.lambda_geom == 0.1 else "the paper: 0.1"
     loss = f"the paper's loss terms (L_rgb summed over channels; lambda_geom {train.lambda_geom:g}, {weight}; {normals})"
-    field = ("fast field (hash grid, occupancy grid; the paper's is the vanilla 8x256 MLP), an adaptive batch of "
-             f"{config.target_samples:,} samples per step (the paper: 1,024 rays)" if config.field == "fast"
-             else f"vanilla NeRF (8x256 MLP, 64 + 128 samples), {config.batch_rays:,} rays per step")
+    nerf = ("fast field (hash grid, occupancy grid; the paper's is the vanilla 8x256 MLP), an adaptive batch of "
+            f"{train.target_samples:,} samples per step (the paper: 1,024 rays)" if train.field == "fast"
+            else f"vanilla NeRF (8x256 MLP, 64 + 128 samples), {train.batch_rays:,} rays per step")
     if config.preset == "paper":
-        budget = f"{config.steps:,} steps" + (f" or {config.train_minutes:g} min" if config.train_minutes > 0 else "")
-        return f"Protocol: the paper's (--preset paper): {field}, lr 5e-4 to 5e-5, {budget}; {loss}; {mesh}; {priors}."
-    budget = (f"{config.train_minutes:g} min ({config.clock} clock) per NeRF" if config.train_minutes > 0
-              else f"{config.steps:,} steps per NeRF") + " instead of the paper's 250k steps"
-    return f"Protocol: mvgnerf's defaults, beyond the paper: {field}; {budget}; {loss}; {mesh}; {priors}."
+        budget = f"{train.steps:,} steps" + (f" or {train.max_minutes:g} min" if train.max_minutes > 0 else "")
+        return f"Protocol: the paper's (--preset paper): {nerf}, lr 5e-4 to 5e-5, {budget}; {loss}; {mesh}; {priors}."
+    budget = (f"{train.max_minutes:g} min ({train.clock} clock) per NeRF" if train.max_minutes > 0
+              else f"{train.steps:,} steps per NeRF") + " instead of the paper's 250k steps"
+    return f"Protocol: mvgnerf's defaults, beyond the paper: {nerf}; {budget}; {loss}; {mesh}; {priors}."
 
 
 def _rel(path: Path, root: Path) -> str:
@@ -302,7 +288,7 @@ def _run_nerf(ws: Workspace, method: str, config: CompareConfig, out: Path, gt, 
         seconds["eval_mesh"] = time.perf_counter() - t
     train_stage = (ws.stage("train") or {}).get("runs", {}).get(method, {})
     result.update({
-        "name": method, "label": LABELS.get(method, method), "kind": "nerf", "field": config.field,
+        "name": method, "label": LABELS.get(method, method), "kind": "nerf", "field": config.train.field,
         "steps": train_stage.get("steps"), "train_seconds": train_stage.get("train_seconds", seconds["train"]),
         "mesh": _rel(mesh_path, out), "run": _rel(run_dir, ws.root), "seconds": seconds,
         "total_seconds": sum(seconds.values()),
@@ -464,9 +450,10 @@ def _priors_figure(ws: Workspace, names: list[str], path: Path) -> tuple[str, Pa
             "confidence c = exp(-(e/e_bar)^2) (white = 1); black = no estimate. The paper's Fig. 5.")
 
 
-def _check_training_budget(train_minutes: float, steps: int) -> None:
-    if train_minutes <= 0 and steps <= 0:
-        raise MvgnerfError("--train-minutes and --steps are both 0: training would never stop")
+def _check_training_budget(minutes: float, steps: int, flags: str) -> None:
+    """``flags``: the command's names of the two options, for the message."""
+    if minutes <= 0 and steps <= 0:
+        raise MvgnerfError(f"{flags} are both 0: training would never stop")
 
 
 def run_compare(config: CompareConfig) -> int:
@@ -483,7 +470,7 @@ def run_compare(config: CompareConfig) -> int:
         raise MvgnerfError("nothing to compare: no --methods and --no-baseline")
     if len(set(config.methods)) != len(config.methods):
         raise MvgnerfError(f"--methods lists a method twice: {' '.join(config.methods)}")
-    _check_training_budget(config.train_minutes, config.steps)
+    _check_training_budget(config.train.max_minutes, config.train.steps, "--train.max-minutes and --train.steps")
     split = ws.split()
     if not split.test:
         raise MvgnerfError(f"the split of {ws.root} has no test views", hint="the comparison scores held-out views")
@@ -527,8 +514,8 @@ def run_compare(config: CompareConfig) -> int:
         notes.append("No ground-truth geometry (--gt): CD, F-score, depth and normal errors are not computed.")
     results = {
         "title": ws.root.name,
-        "subtitle": (f"{len(split.train)} training / {len(split.test)} test views; {config.field} field, "
-                     f"{config.train_minutes:g} min ({config.clock} clock) per NeRF; meshes at {config.mesh_resolution}^3, "
+        "subtitle": (f"{len(split.train)} training / {len(split.test)} test views; {config.train.field} field, "
+                     f"{config.train.max_minutes:g} min ({config.train.clock} clock) per NeRF; meshes at {config.mesh_resolution}^3, "
                      f"threshold {config.threshold}; {platform.machine()}, {time.strftime('%Y-%m-%d %H:%M')}"),
         "protocol": protocol_caption(config, ws.stage("mvs")),
         "workspace": str(ws.root.resolve()),
@@ -638,7 +625,7 @@ def run_all(config: RunConfig) -> int:
     from mvgnerf.sfm import run_sfm
 
     start = time.perf_counter()
-    _check_training_budget(config.train_minutes, config.steps)
+    _check_training_budget(config.train_minutes, config.steps, "--train-minutes and --steps")
     if config.render_downscale < 1:
         raise MvgnerfError(f"--render-downscale must be at least 1, got {config.render_downscale}")
     ws = Workspace(config.output)
@@ -838,10 +825,13 @@ class DemoConfig:
         return SceneConfig(output=self.output / "scene", preset=self.preset, overwrite=self.overwrite, **size)
 
     def compare_config(self, workspace: Path) -> CompareConfig:
-        cfg = CompareConfig(workspace=workspace, train_minutes=self.train_minutes, overwrite=self.overwrite)
+        """`mvgnerf compare` at its defaults but for the demo's budget (its one training
+        option, mapped into the comparison's training here) and the --quick sizes."""
+        cfg = CompareConfig(workspace=workspace, overwrite=self.overwrite)
+        cfg = cfg.with_train(max_minutes=1.0 / 3.0 if self.quick else self.train_minutes)
         if self.quick:
             # 20 s of training rarely reaches the paper's tau anywhere: mesh each method at its own level
-            cfg = replace(cfg, train_minutes=1.0 / 3.0, mesh_resolution=128, threshold="auto", figure_views=1)
+            cfg = replace(cfg, mesh_resolution=128, threshold="auto", figure_views=1)
         return cfg
 
 

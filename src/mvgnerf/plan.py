@@ -7,7 +7,7 @@ Estimates come from rates measured on this machine in a few seconds, not from co
   every reference, and the geometric pass adds ``geom_iterations / num_iterations`` of it.
 * **confidence**: the forward-backward reprojection of that small map against itself,
   per (pixel x source), scaled to every map and its sources.
-* **train**: the budget itself (``--train-minutes``), the stage stops on it.
+* **train**: the budget itself (``run --train-minutes``, ``compare --train.max-minutes``), the stage stops on it.
 * **render**: the field renders a small view; per ray, scaled to the views' pixels.
   Before training that is an untrained field, whose cost per ray differs from the
   trained one's (a fog costs more than empty space or a surface), so ``run``
@@ -97,7 +97,7 @@ def estimate_nerf(ws: Workspace, train_config, render_views: float, mesh_resolut
     out = []
     if train_config.max_minutes > 0:
         out.append(Estimate("train", 60.0 * train_config.max_minutes,
-                            f"the budget, --train-minutes {train_config.max_minutes:g} ({train_config.clock} clock)"))
+                            f"the budget, {train_config.max_minutes:g} min ({train_config.clock} clock)"))
     else:
         out.append(Estimate("train", None, f"no time budget: {train_config.steps:,} steps (the bar shows the ETA)"))
     norm = ws.normalization()

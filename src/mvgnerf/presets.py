@@ -6,6 +6,12 @@ when the config is built: by :func:`from_preset` in library code, and by the com
 line, where ``--preset NAME`` makes the preset's values the defaults that tyro parses
 the other options against (:func:`cli_default`). Either way every option given
 explicitly wins, also one that happens to equal the class default.
+
+A nested config (a dataclass field with a ``default_factory``, such as
+``CompareConfig.train``, which tyro shows as ``--train.steps`` ...) takes a dict of its
+own fields in a preset, on top of the class's default of it; ``from_preset`` also takes
+such a dict, whose fields win over the preset's one by one (a dataclass instance there
+replaces the whole nested config).
 """
 
 from __future__ import annotations
@@ -27,15 +33,35 @@ def preset_fields(cls, name: str) -> dict:
     presets = getattr(cls, "PRESETS", {})
     if name not in presets:
         raise ValueError(f"{cls.__name__} has no preset {name!r} (presets: default, {', '.join(presets)})")
-    unknown = set(presets[name]) - {f.name for f in dataclasses.fields(cls)}
+    by_name = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = set(presets[name]) - set(by_name)
+    unknown |= {f"{k}.{sub}" for k, v in presets[name].items() if k in by_name and isinstance(v, dict)
+                and (nested := _nested_default(by_name[k])) is not None
+                for sub in set(v) - {f.name for f in dataclasses.fields(nested)}}
     if unknown:
         raise ValueError(f"preset {name!r} names unknown fields {sorted(unknown)} of {cls.__name__}")
     return dict(presets[name])
 
 
+def _nested_default(field: dataclasses.Field):
+    """The default of a nested config field (the dataclass its ``default_factory`` makes), else None."""
+    if field.default_factory is dataclasses.MISSING:  # type: ignore[misc]
+        return None
+    value = field.default_factory()  # type: ignore[misc]
+    return value if dataclasses.is_dataclass(value) else None
+
+
 def from_preset(cls: type[C], name: str, **fields) -> C:
-    """``cls`` built from preset ``name`` with ``fields`` on top of it."""
-    return cls(**{**preset_fields(cls, name), **fields, "preset": name})
+    """``cls`` built from preset ``name`` with ``fields`` on top of it (a nested config's
+    fields merged one by one when given as a dict, see the module's doc)."""
+    values = preset_fields(cls, name)
+    for f in dataclasses.fields(cls):
+        nested, preset, given = _nested_default(f), values.get(f.name), fields.get(f.name)
+        if nested is None or dataclasses.is_dataclass(given) or not (isinstance(preset, dict) or isinstance(given, dict)):
+            continue  # not a nested config, one given whole, or nothing to merge
+        values[f.name] = dataclasses.replace(nested, **{**(preset or {}), **(given or {})})
+        fields.pop(f.name, None)
+    return cls(**{**values, **fields, "preset": name})
 
 
 def cli_default(cls: type[C], name: str) -> C:

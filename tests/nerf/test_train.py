@@ -309,16 +309,43 @@ def test_configs_parse_like_the_cli():
     import ast
     import inspect
 
-    for cls in (TrainConfig, RenderConfig):  # every field has a one-line docstring
-        src = inspect.getsource(cls)
-        body = ast.parse(src).body[0].body
-        documented = {
-            stmt.target.id
-            for stmt, nxt in zip(body, body[1:])
-            if isinstance(stmt, ast.AnnAssign) and isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant)
-            and "\n" not in nxt.value.value.strip()
-        }
+    for cls in (TrainConfig, RenderConfig):  # every field has a one-line docstring, in the class that declares it
+        documented = set()
+        for base in cls.__mro__:
+            if "__dataclass_fields__" not in vars(base):
+                continue
+            body = ast.parse(inspect.getsource(base)).body[0].body
+            documented |= {
+                stmt.target.id
+                for stmt, nxt in zip(body, body[1:])
+                if isinstance(stmt, ast.AnnAssign) and isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant)
+                and "\n" not in nxt.value.value.strip()
+            }
         assert documented == {f.name for f in dataclasses.fields(cls)}, cls
+
+
+def test_train_config_splits_into_shared_options_and_the_run():
+    """TrainConfig = TrainTarget (workspace first, positional) + TrainOptions (what a
+    comparison shares) + the run's own fields; its model defaults are ModelConfig's."""
+    import dataclasses
+    from pathlib import Path
+
+    from mvgnerf.nerf.model import ModelConfig
+    from mvgnerf.nerf.train import TrainOptions, TrainTarget
+
+    names = [f.name for f in dataclasses.fields(TrainConfig)]
+    target = [f.name for f in dataclasses.fields(TrainTarget)]
+    options = [f.name for f in dataclasses.fields(TrainOptions)]
+    assert names[: len(target)] == target == ["workspace", "preset", "method", "run_name"]
+    assert names[len(target): len(target) + len(options)] == options
+    assert set(names) - set(target) - set(options) == {"resume", "overwrite", "device", "nproc"}
+    cfg = TrainConfig(Path("ws"), steps=3)  # positional workspace, as before the split
+    assert cfg.workspace == Path("ws") and cfg.steps == 3
+    # one place for every default: the model's come from ModelConfig
+    assert cfg.model_config((1.0, 1.0, 1.0)) == ModelConfig()
+    opts = TrainOptions(steps=9, lambda_geom=0.1)
+    run = TrainConfig.from_options(opts, workspace=Path("ws"), method="nerf", steps=10)
+    assert (run.method, run.lambda_geom, run.steps) == ("nerf", 0.1, 10)  # the fields given win over the options
 
 
 def test_time_based_checkpoints_survive_a_kill(scene_copy):

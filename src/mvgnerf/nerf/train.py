@@ -14,6 +14,7 @@ count give the same run on the CPU (the fused kernel reduces in a fixed order).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import sys
@@ -48,14 +49,20 @@ from mvgnerf.presets import parse as parse_config
 
 # `--preset paper`: the paper's NeRF (vanilla 8x256 MLP, 64 + 128 samples, which are the
 # vanilla field's own), 1,024 rays per step, lr 5e-4 decaying to 5e-5 over 250k steps,
-# the loss as written (normals over every sample)
+# the loss as written (normals over every sample); every field is one of TrainOptions'
 PAPER_TRAIN = {"field": "vanilla", "batch_rays": 1024, "steps": 250_000, "max_minutes": 0.0, "lr": 5e-4,
                "lr_final": 0.1, "lambda_geom": 0.1, "lambda_dist": 0.0, "normal_points": "all"}
 
 
+# `mvgnerf train`'s options are split in three dataclasses so that `mvgnerf compare` can
+# nest the settings its NeRF variants share (`--train.steps`, ...) without the ones it
+# sets per variant itself (TrainTarget's, and resume, overwrite, device, nproc).
+# TrainConfig(TrainOptions, TrainTarget) has TrainTarget's fields first (dataclasses
+# collect them in reverse MRO order), so the workspace is still its first positional
+# argument and `--help` keeps its flags, in nearly their old order.
 @dataclass
-class TrainConfig:
-    """Train a NeRF (nerf, nerf-depth or mvg-nerf) on the training split."""
+class TrainTarget:
+    """What one `mvgnerf train` run trains and where: workspace, the preset it was built from, method and run folder."""
 
     workspace: tyro.conf.Positional[Path]
     """Workspace with images, poses, split and (for geometric methods) MVS maps in stereo/."""
@@ -63,10 +70,16 @@ class TrainConfig:
     """default: the settings below; paper: the paper's protocol as the defaults (options given explicitly win): --field vanilla (8x256 MLP, 64 + 128 samples), --batch-rays 1024, --steps 250000 with no time limit, --lr 5e-4 decaying to 5e-5 (--lr-final 0.1), the loss as written (--lambda-geom 0.1, --normal-points all). Meant for a GPU: on 2 CPU cores one step takes tens of seconds."""
     method: MethodName = "mvg-nerf"
     """nerf: colour only; nerf-depth: + confidence-weighted depth; mvg-nerf: + depth and normals; -noconf: c = 1; -binary: 0/1 confidence maps."""
-    field: Literal["fast", "vanilla"] = "fast"
-    """fast: hash grid + tiny MLPs + occupancy grid (CPU default); vanilla: the paper's 8x256 NeRF MLP (for GPUs)."""
     run_name: str | None = None
     """Name of the run folder WS/nerf/RUN_NAME (default: METHOD-FIELD)."""
+
+
+@dataclass
+class TrainOptions:
+    """How a NeRF is trained: field, budget, batch, loss, sampler, evaluation and checkpoints (every method alike)."""
+
+    field: Literal["fast", "vanilla"] = ModelConfig.field
+    """fast: hash grid + tiny MLPs + occupancy grid (CPU default); vanilla: the paper's 8x256 NeRF MLP (for GPUs)."""
     steps: int = 5000
     """Number of optimisation steps (the run also stops at --max-minutes)."""
     max_minutes: float = 0.0
@@ -91,19 +104,19 @@ class TrainConfig:
     """Huber δ of the depth term, in NeRF units (the scene box has half-size 1)."""
     huber_delta_normal: float = 0.1
     """Huber δ of the normal term, per component of the unit normal."""
-    normals: Literal["finite-difference", "autograd"] = "finite-difference"
+    normals: Literal["finite-difference", "autograd"] = ModelConfig.normals
     """How n = -∇σ/|∇σ| is computed: central differences (paper's choice) or autograd (slower, torch path)."""
-    normal_step: float = 0.01
+    normal_step: float = ModelConfig.normal_step
     """Step h of the central differences, in NeRF units."""
     normal_points: Literal["all", "heaviest"] = "heaviest"
     """Samples whose normals enter N̂ = Σ w n: all: every sample the renderer keeps (the paper's integral, --preset paper); heaviest (the default, beyond the paper): each ray's 8 heaviest samples with w > 0.01, which measured far better at a CPU budget (mvg-nerf F-score 0.66 against 0.06 with all on object, 0.31 against 0.12 on truck, with 2.4x the steps in 2 minutes; benchmarks/RESULTS.md, `compare-loss-balance-object`, `compare-loss-balance-truck`). Both leave out points where the density is flat or saturated (∇σ = 0: the normal is undefined there, and its loss gradient made long runs diverge). Rendered normal maps skip samples of weight below 1e-4 either way."""
-    bound: float = 2.0
+    bound: float = ModelConfig.bound
     """Half-size of the field's box as a multiple of the scene box's on each axis (the scene box, from the SfM points, has largest half-size 1 NeRF unit; the rest holds surroundings). Following the scene box's shape keeps empty air out of the box, where floaters grew in front of the test views."""
-    background: Literal["learned", "envmap", "white", "black"] = "learned"
+    background: Literal["learned", "envmap", "white", "black"] = ModelConfig.background
     """Colour of rays leaving the box by direction: a small MLP (learned), learned equirectangular textures (envmap), or fixed."""
-    samples: int = 256
+    samples: int = ModelConfig.samples
     """Fast field: stratified candidate samples per ray before occupancy filtering."""
-    log2_table: int = 15
+    log2_table: int = ModelConfig.log2_table
     """Fast field: log2 of the hash table size per level."""
     occ_update_every: int = 16
     """Fast field: steps between occupancy-grid updates."""
@@ -123,28 +136,10 @@ class TrainConfig:
     """Steps between lines in log.jsonl."""
     seed: int = 0
     """Seed of initialisation, ray batches and sample jitter."""
-    resume: bool = False
-    """Continue the run in WS/nerf/RUN_NAME from its checkpoint."""
-    overwrite: bool = False
-    """Replace an existing run of the same name."""
-    device: str = "auto"
-    """torch device: auto (cuda if available, else cpu), cpu, cuda, cuda:1, ..."""
     threads: int = 0
     """CPU threads for torch (0: torch's default)."""
     progress: bool = True
     """Show a progress bar."""
-    nproc: int = 1
-    """Data-parallel ranks on this machine: N > 1 launches torchrun with N processes (gloo on CPU, NCCL on CUDA), each with its own rays, so the global batch is N times --batch-rays. Under torchrun (`torchrun --nproc-per-node N -m mvgnerf train ...`) the ranks come from its environment instead."""
-
-    PRESETS: ClassVar[dict[str, dict]] = {"paper": PAPER_TRAIN}
-
-    @classmethod
-    def from_preset(cls, name: str, **fields) -> "TrainConfig":
-        """Built from preset ``name`` (``default``, ``paper``); ``fields`` win over it."""
-        return from_preset(cls, name, **fields)
-
-    def resolved_run_name(self) -> str:
-        return self.run_name or f"{self.method}-{self.field}"
 
     def resolved_lr(self) -> float:
         return self.lr if self.lr > 0 else (1e-2 if self.field == "fast" else 5e-4)
@@ -155,14 +150,42 @@ class TrainConfig:
             field=self.field, bound=self.bound, extent=extent, background=self.background, samples=self.samples,
             log2_table=self.log2_table,
             normals=self.normals, normal_step=self.normal_step,
-            **({"normal_samples": 8, "normal_weight_min": 1e-2} if self.normal_points == "heaviest"
-               else {"normal_samples": 0, "normal_weight_min": 0.0}),
+            # heaviest: ModelConfig's own selection of the points (its k heaviest above its weight floor)
+            **({"normal_samples": ModelConfig.normal_samples, "normal_weight_min": ModelConfig.normal_weight_min}
+               if self.normal_points == "heaviest" else {"normal_samples": 0, "normal_weight_min": 0.0}),
         )
+
+
+@dataclass
+class TrainConfig(TrainOptions, TrainTarget):
+    """Train a NeRF (nerf, nerf-depth or mvg-nerf) on the training split."""
+
+    resume: bool = False
+    """Continue the run in WS/nerf/RUN_NAME from its checkpoint."""
+    overwrite: bool = False
+    """Replace an existing run of the same name."""
+    device: str = "auto"
+    """torch device: auto (cuda if available, else cpu), cpu, cuda, cuda:1, ..."""
+    nproc: int = 1
+    """Data-parallel ranks on this machine: N > 1 launches torchrun with N processes (gloo on CPU, NCCL on CUDA), each with its own rays, so the global batch is N times --batch-rays. Under torchrun (`torchrun --nproc-per-node N -m mvgnerf train ...`) the ranks come from its environment instead."""
+
+    PRESETS: ClassVar[dict[str, dict]] = {"paper": PAPER_TRAIN}
+
+    @classmethod
+    def from_preset(cls, name: str, **fields) -> "TrainConfig":
+        """Built from preset ``name`` (``default``, ``paper``); ``fields`` win over it."""
+        return from_preset(cls, name, **fields)
+
+    @classmethod
+    def from_options(cls, options: TrainOptions, **fields) -> "TrainConfig":
+        """The run of ``options`` with ``fields`` (``workspace``, ``method``, ...) on top of them."""
+        return cls(**{**{f.name: getattr(options, f.name) for f in dataclasses.fields(TrainOptions)}, **fields})
+
+    def resolved_run_name(self) -> str:
+        return self.run_name or f"{self.method}-{self.field}"
 
     def to_dict(self) -> dict:
         return {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(self).items()}
-
-
 
 
 def keep_freed_memory() -> None:
