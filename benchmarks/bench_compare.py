@@ -9,6 +9,7 @@ scene workspace (with its MVS priors) is kept and only the comparison is redone.
     python benchmarks/bench_compare.py --quick               # the --quick demo
     python benchmarks/bench_compare.py --presets object --clock process --threads 1
     python benchmarks/bench_compare.py --record-existing WS --note "how WS was made"
+    python benchmarks/bench_compare.py --extraction WS [WS ...]   # each NeRF's mesh from density and from renders
     python benchmarks/bench_compare.py --variants old=/tmp/old/src new=src heaviest=src:train.normal_points=heaviest \
         --clock process --threads 1     # side by side in one run (each variant a process)
 
@@ -54,6 +55,9 @@ def main() -> None:
     p.add_argument("--tau-sweep", type=Path, default=None,
                    help="re-mesh the NeRF runs of this compared workspace at each --taus and score the meshes")
     p.add_argument("--taus", type=float, nargs="+", default=[10.0, 25.0, 50.0, 100.0])
+    p.add_argument("--extraction", type=Path, nargs="+", default=None, metavar="WS",
+                   help="finished comparisons: mesh every NeRF run from its density (tau) and from TSDF fusion of its "
+                        "renders of the training views, scored like Table 1 beside the baseline")
     p.add_argument("--variants", nargs="+", default=None, metavar="NAME=SRC[:key=value,...]",
                    help="compare code versions / settings side by side (see the module doc)")
     args = p.parse_args()
@@ -63,6 +67,10 @@ def main() -> None:
         return
     if args.tau_sweep is not None:
         tau_sweep(args.tau_sweep, args.taus)
+        return
+    if args.extraction is not None:
+        for ws_root in args.extraction:
+            extraction(ws_root)
         return
     if args.record_existing is not None:
         results = json.loads((args.record_existing / "compare" / "results.json").read_text())
@@ -237,6 +245,50 @@ def tau_sweep(ws_root: Path, taus: list[float]) -> None:
             + f"\n\nThe NeRF runs of the comparison in `{ws_root.name}` ({results['subtitle']}) re-meshed at fixed "
             "density levels (NeRF units; 'auto' is the comparison's own level), scored like Table 1.")
     record("Comparison meshes at fixed density thresholds", body, id="compare-thresholds")
+
+
+def extraction(ws_root: Path) -> None:
+    """Each NeRF run of a finished comparison meshed two ways, scored like Table 1: the
+    comparison's own marching cubes on the density, and ``mvgnerf mesh --from renders``
+    (TSDF fusion of ``mvgnerf render --views train``), beside COLMAP fusion + Poisson."""
+    from mvgnerf.data.workspace import Workspace
+    from mvgnerf.eval.geometry import evaluate_geometry, load_ground_truth, load_mesh
+    from mvgnerf.eval.region import BoxRegion
+    from mvgnerf.mesh import MeshConfig, run_mesh
+    from mvgnerf.nerf import RenderConfig, run_render
+
+    results = json.loads((ws_root / "compare" / "results.json").read_text())
+    ws = Workspace(ws_root)
+    norm = ws.normalization()
+    gt, _ = load_ground_truth(ws.gt_dir / "points.ply")
+    region = BoxRegion(norm.box_min, norm.box_max)
+    preset = (ws.stage("scene") or {}).get("config", {}).get("preset", ws_root.name)
+    rows = []
+
+    def score(name, how, path, seconds):
+        r = evaluate_geometry(load_mesh(path), gt, region)
+        rows.append([name, how, f"{r['chamfer']:.3e}", round(r["fscore"], 3), round(r["precision"], 3),
+                     round(r["recall"], 3), "-" if seconds is None else round(seconds, 1)])
+
+    for m in results["methods"]:
+        if m["kind"] != "nerf":
+            score(m["name"], "COLMAP fusion + Poisson", ws_root / "compare" / m["mesh"], m.get("total_seconds"))
+            continue
+        run = Path(m["run"]).name
+        score(m["name"], f"density, tau = {m['threshold']:g}", ws_root / "compare" / m["mesh"], m["seconds"].get("mesh"))
+        t = time.perf_counter()
+        run_render(RenderConfig(workspace=ws_root, run=run, views="train", normals=False))
+        render_s = time.perf_counter() - t
+        out = ws_root / "compare" / "extraction" / f"{m['name']}-renders.ply"
+        t = time.perf_counter()
+        run_mesh(MeshConfig(workspace=ws_root, run=run, source="renders", output=out, color=False))
+        score(m["name"], f"TSDF of renders (render {render_s:.0f} s + fusion)", out, render_s + time.perf_counter() - t)
+    body = (table(["method", "mesh", "CD", "F-score", "precision", "recall", "seconds"], rows)
+            + f"\n\nThe NeRF runs of the comparison in `{ws_root.name}` ({results['subtitle']}), each meshed by the "
+            "comparison's marching cubes on the density and by `mvgnerf mesh --from renders`: TSDF fusion (Open3D, "
+            "256 voxels along the scene box, truncation 4 voxels) of its depth renders of every training view at full "
+            "size; scored like Table 1 (CD: the sum of the two mean squared distances; F-score at 1 % of the box).")
+    record(f"Mesh extraction from the field's renders on '{preset}'", body, id=f"compare-extraction-{preset}")
 
 
 def record_results(results: dict, preset: str, scene_s: float, compare_s: float | None, note: str) -> None:

@@ -137,6 +137,9 @@ def test_largest_component_and_crop():
     lo, hi = np.array([-1.0, -1.0, -1.0]), np.array([1.0, 1.0, 0.1])
     v2, f2 = crop_to_box(v, f, lo, hi)
     assert len(f2) < len(f) and np.all(v2[:, 2] <= 0.1)
+    # a per-vertex attribute (here the vertex itself, as a colour would be) stays with its vertex
+    v4, f4, a4 = crop_to_box(v, f, lo, hi, v * 2.0)
+    assert np.array_equal(v4, v2) and np.array_equal(f4, f2) and np.array_equal(a4, v2 * 2.0)
     v3, _ = extract_mesh(both, *BOX, resolution=48, crop=(lo, hi))
     assert np.all(v3[:, 2] <= 0.1)
 

@@ -123,3 +123,47 @@ def test_config_parses_threshold_auto_or_number():
     assert tyro.cli(MeshConfig, args=["ws", "--threshold", "auto"]).threshold == "auto"
     cfg = tyro.cli(MeshConfig, args=["ws", "--threshold", "12.5", "--resolution", "512", "--largest-component"])
     assert cfg.threshold == 12.5 and cfg.resolution == 512 and cfg.largest_component
+
+
+def _ball_depth(view: View) -> np.ndarray:
+    """Exact z-depth of the ball at every pixel centre of ``view`` (0 where the ray misses)."""
+    cam, cw = view.camera, view.cam_from_world
+    R, t = cw[:, :3], cw[:, 3]
+    c = -R.T @ t
+    u, v = np.meshgrid(np.arange(cam.width) + 0.5, np.arange(cam.height) + 0.5)
+    K = cam.K
+    d = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1) @ R  # camera z = 1
+    oc = c - CENTER
+    a, b, cc = (d * d).sum(-1), 2 * (d @ oc), oc @ oc - RADIUS**2
+    disc = b * b - 4 * a * cc
+    return np.where(disc > 0, (-b - np.sqrt(np.maximum(disc, 0))) / (2 * a), 0.0)
+
+
+def test_mesh_from_depth_renders_is_the_ball(ws, fake_nerf):
+    """--from renders: the exact depth renders of the training views (as `mvgnerf render
+    --views train` writes them) fuse into the ball, within a voxel; a missing render is a
+    clear error naming the render command."""
+    from mvgnerf.data.arrays import write_array
+    from mvgnerf.data.workspace import render_path
+    from mvgnerf.mesh import tsdf
+
+    try:
+        tsdf.open3d()
+    except MvgnerfError as exc:
+        pytest.skip(str(exc))
+    views = ws.views()
+    ws.update(split={"train": [v.name for v in views[:5]], "test": [views[5].name], "seed": 0, "test_fraction": 0.2})
+    run_dir = ws.run_dir("ball")
+    run_dir.mkdir(parents=True)
+    with pytest.raises(MvgnerfError, match="5 are missing") as err:
+        run_mesh(MeshConfig(ws.root, source="renders", run=str(run_dir), device="cpu"))
+    assert "mvgnerf render" in err.value.hint and "--views train" in err.value.hint
+    big = Camera.pinhole(256, 192, 240.0, 240.0, 128.0, 96.0)  # renders at 4x the photos: the cameras follow
+    for v in views[:5]:
+        write_array(render_path(run_dir, "train", Path(v.name).stem, "depth.bin"), _ball_depth(View(v.name, big, v.cam_from_world)))
+    assert run_mesh(MeshConfig(ws.root, source="renders", run=str(run_dir), resolution=96, device="cpu")) == 0
+    mesh = trimesh.load(ws.root / "mesh" / "ball-renders.ply", process=False)
+    voxel = float((NORM.box_max - NORM.box_min).max()) / 96
+    r = np.linalg.norm(mesh.vertices - CENTER, axis=1)
+    assert len(mesh.faces) > 1000 and np.abs(r - RADIUS).max() < voxel
+    assert Workspace(ws.root).stage("mesh")["views"] == 5

@@ -82,7 +82,7 @@ def _dump_dom(exe: str, tmp_path, page) -> str:
 def test_report_opens_in_headless_chromium_and_the_viewer_draws(tmp_path):
     exe = _chromium()
     if exe is None:
-        pytest.skip("no Chromium found (CI installs it: scripts/install_chromium.sh)")
+        pytest.skip("no Chromium found (CI installs it: scripts/install_system_packages.sh)")
     out, _ = _report(tmp_path)
     dom = _dump_dom(exe, tmp_path, out)
     body = re.search(r"<body[^>]*>", dom).group(0)
@@ -122,7 +122,7 @@ def test_run_report_holds_the_summary_scores_timings_figures_and_mesh(tmp_path):
 def test_run_report_opens_in_headless_chromium_and_the_viewer_draws(tmp_path):
     exe = _chromium()
     if exe is None:
-        pytest.skip("no Chromium found (CI installs it: scripts/install_chromium.sh)")
+        pytest.skip("no Chromium found (CI installs it: scripts/install_system_packages.sh)")
     dom = _dump_dom(exe, tmp_path, _run_report(tmp_path))
     body = re.search(r"<body[^>]*>", dom).group(0)
     assert 'data-viewer="ready"' in body, body

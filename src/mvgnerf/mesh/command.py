@@ -1,4 +1,8 @@
-"""``mvgnerf mesh``: marching cubes on a trained NeRF, written as a PLY in world units.
+"""``mvgnerf mesh``: a trained NeRF's surface, written as a PLY in world units.
+
+``--from density`` (the paper's): marching cubes on the density at ``tau``.
+``--from renders``: TSDF fusion (:mod:`mvgnerf.mesh.tsdf`) of the run's depth renders of
+the training views, ``WS/nerf/RUN/renders/train/`` (``mvgnerf render --views train``).
 
 The trained field comes from the nerf stage through one function,
 :func:`load_trained_field` (``mvgnerf.nerf.load_field``); this is the only place the
@@ -27,6 +31,7 @@ from mvgnerf.data.workspace import Workspace
 from mvgnerf.errors import MvgnerfError
 from mvgnerf.mesh.extract import (
     DEFAULT_CHUNK,
+    crop_to_box,
     extract_mesh,
     vertex_colors,
     vertex_normals,
@@ -37,10 +42,12 @@ from mvgnerf.mesh.threshold import auto_threshold
 
 @dataclass
 class MeshConfig:
-    """Marching cubes on the trained density field, written as PLY in world units."""
+    """The trained field's surface as a PLY in world units: marching cubes on its density (default), or TSDF fusion of its depth renders (--from renders)."""
 
     workspace: tyro.conf.Positional[Annotated[Path, tyro.conf.arg(metavar="WORKSPACE")]]
     """Workspace holding a trained NeRF (written by `mvgnerf train`)."""
+    source: Annotated[Literal["density", "renders"], tyro.conf.arg(name="from")] = "density"
+    """density: marching cubes on the field's density at --threshold (the paper's); renders: TSDF fusion (Open3D) of the run's depth renders of the training views (make them with `mvgnerf render WS --views train`), on the scene box at --resolution (beyond the paper)."""
     run: str | None = None
     """Training run to mesh: a run name (WS/nerf/RUN) or a path (default: the workspace's latest run)."""
     resolution: int = 256
@@ -126,11 +133,58 @@ def _grid_box(norm: Normalization, grid: str) -> tuple[np.ndarray, np.ndarray]:
     return norm.nerf_from_world_points(norm.box_min), norm.nerf_from_world_points(norm.box_max)
 
 
+def render_depth_views(ws: Workspace, run_dir: Path) -> list:
+    """The training views' depth renders of a run as :class:`~mvgnerf.mesh.tsdf.DepthView`
+    (cameras scaled to the render's size)."""
+    from mvgnerf.data.arrays import read_array
+    from mvgnerf.data.images import read_image
+    from mvgnerf.data.workspace import render_path
+    from mvgnerf.mesh.tsdf import DepthView
+
+    views = {v.name: v for v in ws.views()}
+    names = [n for n in ws.split().train if n in views]
+    out, missing = [], []
+    for name in names:
+        stem = Path(name).stem
+        depth_file = render_path(run_dir, "train", stem, "depth.bin")
+        if not depth_file.exists():
+            missing.append(name)
+            continue
+        depth = read_array(depth_file).astype(np.float32)
+        depth = depth[..., 0] if depth.ndim == 3 else depth
+        rgb_file = render_path(run_dir, "train", stem, "rgb.png")
+        rgb = read_image(rgb_file)[..., :3] if rgb_file.exists() else None
+        cam = views[name].camera.resized(depth.shape[1], depth.shape[0])
+        out.append(DepthView(cam.K, views[name].cam_from_world, depth, rgb))
+    if not out or missing:
+        raise MvgnerfError(
+            f"--from renders needs depth renders of every training view in {run_dir / 'renders' / 'train'}; "
+            f"{len(missing)} of {len(names)} are missing",
+            hint=f"render them first: mvgnerf render {ws.root} --run {run_dir.name} --views train",
+        )
+    return out
+
+
+def _mesh_from_renders(config: MeshConfig, ws: Workspace, norm: Normalization, run_dir: Path):
+    from mvgnerf.mesh.tsdf import fuse_depth_maps
+
+    views = render_depth_views(ws, run_dir)
+    vertices, faces, colors = fuse_depth_maps(views, norm.box_min, norm.box_max, config.resolution)
+    if config.crop and len(faces):
+        if colors is None:
+            vertices, faces = crop_to_box(vertices, faces, norm.box_min, norm.box_max)
+        else:
+            vertices, faces, colors = crop_to_box(vertices, faces, norm.box_min, norm.box_max, colors)
+    return vertices, faces, colors, len(views)
+
+
 def run_mesh(config: MeshConfig) -> int:
     """Load the field, (choose the threshold,) march, colour, write the PLY atomically."""
     start = time.perf_counter()
     ws = Workspace(config.workspace)
     ws.read_manifest()  # a clear error when this is not a workspace
+    if config.source == "renders":
+        return _run_mesh_from_renders(config, ws, start)
     if config.threshold != "auto" and not float(config.threshold) > 0:
         raise MvgnerfError(f"--threshold must be positive or 'auto', got {config.threshold}")
     device = resolve_device(config.device)
@@ -182,4 +236,33 @@ def run_mesh(config: MeshConfig) -> int:
         field_path=str(run_path(ws, config.run)),
     )
     print(f"wrote {out}: {len(vertices)} vertices, {len(faces)} faces (tau = {threshold:.4g}) in {seconds:.1f} s")
+    return 0
+
+
+def _run_mesh_from_renders(config: MeshConfig, ws: Workspace, start: float) -> int:
+    device = resolve_device(config.device)
+    path = run_path(ws, config.run)
+    _, norm, metadata = load_trained_field(path, device)  # the run's normalisation and name
+    run_name = (metadata.get("run_name") if isinstance(metadata, dict) else None) or Path(path).name
+    run_dir = path if (Path(path) / "renders").exists() or config.run else ws.run_dir(run_name)
+    vertices, faces, colors, n_views = _mesh_from_renders(config, ws, norm, Path(run_dir))
+    if len(faces) == 0:
+        raise MvgnerfError("TSDF fusion of the depth renders gave an empty mesh",
+                           hint="check the renders (WS/nerf/RUN/renders/train/*_depth.png)")
+    name = Path(config.run).name if config.run else run_name
+    out = config.output if config.output is not None else ws.root / "mesh" / f"{name}-renders.ply"
+    write_mesh_ply(out, vertices, faces, colors if config.color else None)
+    seconds = time.perf_counter() - start
+    try:
+        output = str(out.resolve().relative_to(ws.root.resolve()))
+    except ValueError:
+        output = str(out)
+    ws.record_stage(
+        "mesh",
+        {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(config).items()},
+        outputs={"mesh": output}, seconds=seconds, views=n_views,
+        counts={"vertices": len(vertices), "faces": len(faces)}, field_path=str(path),
+    )
+    print(f"wrote {out}: {len(vertices)} vertices, {len(faces)} faces (TSDF of {n_views} depth renders) "
+          f"in {seconds:.1f} s")
     return 0

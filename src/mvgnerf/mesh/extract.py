@@ -240,20 +240,22 @@ def keep_largest_component(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.
     return compact(vertices, faces[face_label == best])
 
 
-def compact(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Drop vertices no face uses and renumber the faces."""
+def compact(vertices: np.ndarray, faces: np.ndarray, *per_vertex: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Drop vertices no face uses and renumber the faces; ``per_vertex`` arrays (``[V, ...]``,
+    e.g. colours) are kept in step: ``(vertices, faces, *per_vertex)``."""
     used = np.unique(faces)
     remap = np.full(len(vertices), -1, dtype=np.int64)
     remap[used] = np.arange(len(used))
-    return vertices[used], remap[faces]
+    return (vertices[used], remap[faces], *(a[used] for a in per_vertex))
 
 
 def crop_to_box(
-    vertices: np.ndarray, faces: np.ndarray, box_min: np.ndarray, box_max: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """Keep the faces whose three vertices lie inside ``[box_min, box_max]`` (same frame)."""
+    vertices: np.ndarray, faces: np.ndarray, box_min: np.ndarray, box_max: np.ndarray, *per_vertex: np.ndarray
+) -> tuple[np.ndarray, ...]:
+    """Keep the faces whose three vertices lie inside ``[box_min, box_max]`` (same frame);
+    returns ``(vertices, faces, *per_vertex)`` as :func:`compact`."""
     inside = np.all((vertices >= np.asarray(box_min)) & (vertices <= np.asarray(box_max)), axis=1)  # [V]
-    return compact(vertices, faces[inside[faces].all(axis=1)])
+    return compact(vertices, faces[inside[faces].all(axis=1)], *per_vertex)
 
 
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
