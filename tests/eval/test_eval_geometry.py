@@ -18,6 +18,8 @@ from mvgnerf.eval.geometry import (
     chamfer,
     evaluate_geometry,
     load_ground_truth,
+    object_classes,
+    per_class_scores,
     run_eval_mesh,
     sample_surface,
 )
@@ -167,6 +169,7 @@ def test_command_on_files(tmp_path, capsys):
     )
     loaded, kind = load_ground_truth(tmp_path / "gt.ply")
     assert kind == "points" and loaded.normals is not None and len(loaded) == 20_000
+    assert np.array_equal(loaded.object_ids, np.ones(20_000))
     icosphere(0.5, subdivisions=4).export(tmp_path / "gt_mesh.ply")
     assert load_ground_truth(tmp_path / "gt_mesh.ply", num_samples=1000)[1] == "mesh"
 
@@ -226,3 +229,44 @@ def test_workspace_regions_on_the_synthetic_scene(small_scene, tmp_path):
     for r in (box, masks):
         assert r["recall"] > 0.99 and r["completeness"] < 0.01
         assert r["precision"] > 0.7
+        # the scene's object classes come from its manifest: every class is there, and whole
+        assert set(r["per_class"]) <= {"textured", "textureless", "shiny", "thin", "ground"}
+        assert "textured" in r["per_class"] and all(c["recall"] > 0.99 for c in r["per_class"].values())
+
+
+def test_object_classes_from_tags():
+    objects = {"1": {"name": "floor", "tags": ["ground", "textureless"]}, "2": {"name": "bunny", "tags": []},
+               "3": {"name": "pole", "tags": ["thin"]}, "4": {"name": "ball", "tags": ["shiny"]}}
+    assert object_classes(objects) == {1: "textureless", 2: "textured", 3: "thin", 4: "shiny"}
+
+
+def test_per_class_scores_match_brute_force():
+    rng = np.random.default_rng(3)
+    gt, ids = rng.random((300, 3)), rng.integers(1, 4, 300)
+    pred = np.concatenate([gt[:150] + rng.normal(scale=0.02, size=(150, 3)), rng.random((40, 3)) + 2.0])
+    classes, tau, cap = {1: "shiny", 2: "thin", 3: "textured"}, 0.03, 0.15
+    dist = np.linalg.norm(pred[:, None] - gt[None], axis=2)  # [P, G] brute force
+    d_p2g, i_p2g = dist.min(1), dist.argmin(1)
+    d_g2p = dist.min(0)
+    far = d_p2g > cap  # as the k-d tree query leaves them: no neighbour within the cap
+    out = per_class_scores(np.where(far, np.inf, d_p2g), np.where(far, len(gt), i_p2g), d_g2p, ids, classes, tau)
+    assert set(out) == {"shiny", "thin", "textured"}
+    for k, c in classes.items():
+        g = ids == k
+        p = ~far & (ids[i_p2g] == k)
+        assert out[c]["recall"] == pytest.approx(np.mean(d_g2p[g] < tau))
+        assert out[c]["precision"] == pytest.approx(np.mean(d_p2g[p] < tau))
+        assert out[c]["num_gt_points"] == g.sum() and out[c]["num_mesh_samples"] == p.sum()
+
+
+def test_per_class_recall_sees_a_missing_object():
+    """GT on two spheres of different classes, the mesh only on the first: recall 1 and 0."""
+    a, b = sphere_points(0.5, 20_000, (-1.0, 0, 0)), sphere_points(0.5, 20_000, (1.0, 0, 0), seed=1)
+    gt = PointSet(np.concatenate([a.points, b.points]), np.concatenate([a.normals, b.normals]),
+                  np.repeat([1, 2], 20_000))
+    r = evaluate_geometry(icosphere(0.5, (-1.0, 0, 0)), gt, tau=0.02, num_samples=20_000,
+                          classes={1: "textured", 2: "shiny"})
+    assert r["per_class"]["textured"]["recall"] > 0.99 and r["per_class"]["textured"]["precision"] > 0.99
+    assert r["per_class"]["shiny"]["recall"] == 0.0 and r["per_class"]["shiny"]["num_mesh_samples"] == 0
+    assert r["recall"] == pytest.approx(r["per_class"]["textured"]["recall"] / 2, abs=0.01)
+    assert "per_class" not in evaluate_geometry(icosphere(0.5, (-1.0, 0, 0)), gt, tau=0.02, num_samples=2000)

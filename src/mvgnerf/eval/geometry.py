@@ -38,6 +38,14 @@ Definitions (``d(x, Y) = min_{y in Y} |x - y|``, nearest neighbours by ``cKDTree
       recall    = |{g in G : d(g, P) < tau}| / |G|
       F         = 2 precision recall / (precision + recall)      (0 when both are 0)
 
+* **Per object class** (synthetic scenes, whose GT points carry the object they lie on,
+  with the classes of :func:`object_classes`): recall of class ``C`` over the GT points
+  of ``C``; precision of ``C`` over the mesh samples whose nearest GT point (within the
+  outlier cap) lies on ``C``; samples with none within the cap belong to no class.
+
+      recall_C    = |{g in G_C : d(g, P) < tau}| / |G_C|
+      precision_C = |{p in P_C : d(p, G) < tau}| / |P_C|,   P_C = {p : nearest(p, G) in G_C}
+
 * **Normal consistency**: mean over ``P`` of ``|n_p . n_g|`` with ``g`` the nearest GT
   point, and the same from ``G`` to ``P``, averaged, over the pairs closer than ``c``
   (absolute value: orientation-free, so a mesh with flipped faces is not punished).
@@ -70,15 +78,21 @@ from mvgnerf.eval.region import BoxRegion, MaskRegion
 DEFAULT_SAMPLES = 200_000
 
 
+# object classes, most specific tag first (untagged objects are "textured")
+CLASS_TAGS = ("shiny", "textureless", "thin", "ground")
+
+
 @dataclass
 class PointSet:
-    """Points ``[N, 3]`` with optional unit normals ``[N, 3]``."""
+    """Points ``[N, 3]`` with optional unit normals ``[N, 3]`` and object ids ``[N]``."""
 
     points: np.ndarray
     normals: np.ndarray | None = None
+    object_ids: np.ndarray | None = None
 
     def select(self, keep: np.ndarray) -> "PointSet":
-        return PointSet(self.points[keep], None if self.normals is None else self.normals[keep])
+        return PointSet(self.points[keep], None if self.normals is None else self.normals[keep],
+                        None if self.object_ids is None else self.object_ids[keep])
 
     def __len__(self) -> int:
         return len(self.points)
@@ -137,7 +151,8 @@ def load_ground_truth(path: str | os.PathLike, num_samples: int = DEFAULT_SAMPLE
         if all(f"n{k}" in props for k in "xyz"):
             normals = np.stack([props[f"n{k}"] for k in "xyz"], axis=1).astype(np.float64)
             normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
-        return PointSet(points, normals), "points"
+        ids = props["object_id"].astype(np.int64) if "object_id" in props else None
+        return PointSet(points, normals, ids), "points"
     return sample_surface(load_mesh(path), num_samples, seed + 1), "mesh"
 
 
@@ -220,6 +235,34 @@ def fscore(d_pred_to_gt: np.ndarray, d_gt_to_pred: np.ndarray, tau: float) -> di
     return {"precision": p, "recall": r, "fscore": f, "tau": float(tau)}
 
 
+def object_classes(objects: dict) -> dict[int, str]:
+    """Object id -> class, from a synthetic scene's ``{id: {"name", "tags"}}`` (manifest
+    ``scene.objects``): the first of :data:`CLASS_TAGS` among its tags, else "textured"."""
+    return {int(k): next((c for c in CLASS_TAGS if c in o["tags"]), "textured") for k, o in objects.items()}
+
+
+def per_class_scores(
+    d_pred_to_gt: np.ndarray,  # [P], inf beyond the cap
+    i_pred_to_gt: np.ndarray,  # [P], len(gt) beyond the cap
+    d_gt_to_pred: np.ndarray,  # [G]
+    gt_ids: np.ndarray,  # [G] object ids
+    classes: dict[int, str],
+    tau: float,
+) -> dict[str, dict]:
+    """Precision, recall and F-score per object class (module doc), classes without GT
+    points left out."""
+    gt_class = np.array([classes.get(int(i), "other") for i in gt_ids], dtype=object)  # [G]
+    found = i_pred_to_gt < len(gt_ids)
+    pred_class = np.full(len(i_pred_to_gt), None, dtype=object)  # [P]
+    pred_class[found] = gt_class[i_pred_to_gt[found]]
+    out = {}
+    for c in sorted(set(gt_class), key=lambda c: (c == "other", c)):
+        g, p = gt_class == c, pred_class == c
+        out[c] = {**fscore(d_pred_to_gt[p], d_gt_to_pred[g], tau), "num_gt_points": int(g.sum()),
+                  "num_mesh_samples": int(p.sum())}
+    return out
+
+
 def normal_consistency(pred: PointSet, gt: PointSet, i_pred_to_gt: np.ndarray, i_gt_to_pred: np.ndarray) -> float | None:
     """Mean ``|n_p . n_g|`` over nearest pairs, both directions averaged (module doc).
 
@@ -244,11 +287,14 @@ def evaluate_geometry(
     cap: float | None = None,
     num_samples: int = DEFAULT_SAMPLES,
     seed: int = 0,
+    classes: dict[int, str] | None = None,
 ) -> dict:
     """Every metric of the module doc, as a JSON-ready dict.
 
     ``tau`` defaults to 1 % and ``cap`` to 5 % of the region box's largest side (or of
-    the GT's bounding box without a box region); both are in world units.
+    the GT's bounding box without a box region); both are in world units. ``classes``
+    (object id -> class, :func:`object_classes`) adds ``per_class`` scores when the GT
+    points carry object ids.
     """
     if len(mesh.faces) == 0:
         raise MvgnerfError("the mesh is empty: nothing to evaluate")
@@ -281,6 +327,8 @@ def evaluate_geometry(
         **fscore(d_p2g, d_g2p, tau),
         "normal_consistency": normal_consistency(pred, gt, i_p2g, i_g2p),
     }
+    if classes is not None and gt.object_ids is not None:
+        result["per_class"] = per_class_scores(d_p2g, i_p2g, d_g2p, gt.object_ids, classes, tau)
     return result
 
 
@@ -304,6 +352,9 @@ def format_table(result: dict) -> str:
         ("points (GT / mesh samples / vertices)",
          f"{result['num_gt_points']} / {result['num_mesh_samples']} / {result['num_mesh_vertices']}"),
     ]
+    for name, c in result.get("per_class", {}).items():
+        rows.append((f"{name}: precision / recall / F", f"{f(c['precision'], True)} / {f(c['recall'], True)} / "
+                     f"{f(c['fscore'], True)}"))
     width = max(len(k) for k, _ in rows)
     return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)
 
@@ -339,6 +390,14 @@ class EvalMeshConfig:
     """Seed of the surface sampling."""
     output: Path | None = None
     """Where to write the JSON report (default: beside the mesh, MESH_STEM.eval.json)."""
+
+
+def workspace_classes(ws: Workspace | None) -> dict[int, str] | None:
+    """Object id -> class of a synthetic scene's workspace (:func:`object_classes`), else None."""
+    if ws is None or not ws.exists():
+        return None
+    objects = ws.read_manifest().get("scene", {}).get("objects")
+    return object_classes(objects) if objects else None
 
 
 def find_workspace(*paths: Path) -> Workspace | None:
@@ -384,7 +443,9 @@ def run_eval_mesh(config: EvalMeshConfig) -> int:
     mesh = load_mesh(config.mesh)
     gt, gt_kind = load_ground_truth(config.gt, config.num_samples, config.seed)
     region = build_region(config)
-    result = evaluate_geometry(mesh, gt, region, config.tau, config.outlier_cap, config.num_samples, config.seed)
+    ws = Workspace(config.workspace) if config.workspace is not None else find_workspace(config.gt, config.mesh)
+    result = evaluate_geometry(mesh, gt, region, config.tau, config.outlier_cap, config.num_samples, config.seed,
+                               classes=workspace_classes(ws))
     result |= {"mesh_path": str(config.mesh), "gt_path": str(config.gt), "gt_kind": gt_kind}
     out = config.output if config.output is not None else config.mesh.with_name(config.mesh.stem + ".eval.json")
     atomic_write_text(out, json.dumps(result, indent=2) + "\n")
