@@ -95,7 +95,7 @@ TRAIN_FLAGS = {
 # those a comparison sets per method (or for all its stages) itself, which it does not nest
 TRAIN_ONLY = {"-h", "--help", "--preset", "--method", "--run-name", "--resume", "--no-resume", "--overwrite",
               "--no-overwrite", "--device", "--nproc"}
-COMPARE_OWN = {"-h", "--help", "--preset", "--methods", "--baseline", "--no-baseline", "--mesh-resolution", "--threshold",
+COMPARE_OWN = {"-h", "--help", "--preset", "--methods", "--baseline", "--no-baseline", "--from-renders", "--mesh-resolution", "--threshold",
                "--gt", "--fscore-tau", "--figure-views", "--lpips", "--no-lpips", "--output", "--overwrite",
                "--no-overwrite", "--device"}
 

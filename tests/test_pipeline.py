@@ -36,7 +36,7 @@ def test_compare_writes_table_results_figures_and_report(compared):
     root, _ = compared
     out = root / "compare"
     results = json.loads((out / "results.json").read_text())
-    assert [m["name"] for m in results["methods"]] == ["nerf", "mvg-nerf", "colmap-poisson"]
+    assert [m["name"] for m in results["methods"]] == ["nerf", "mvg-nerf", "colmap-poisson", "mvg-nerf+renders"]
     for m in results["methods"][:2]:
         for key in ("psnr", "ssim", "chamfer", "fscore", "depth_mae", "normal_deg", "train_seconds", "threshold"):
             assert m[key] is not None and np.isfinite(m[key]), (m["name"], key)
@@ -52,16 +52,39 @@ def test_compare_writes_table_results_figures_and_report(compared):
         assert m["chamfer"] == pytest.approx(m["chamfer_gt_to_mesh"] + m["chamfer_mesh_to_gt"])
         assert m["chamfer_mean"] == pytest.approx(m["chamfer"] / 2)
     md = (out / "table.md").read_text().strip().splitlines()
-    assert len(md) == 2 + 3 + 3 and md[5] == ""  # the table, then its caption
-    assert md[6].startswith("Protocol: mvgnerf's defaults, beyond the paper") and "builtin PatchMatch" in md[6]
-    assert results["protocol"] == md[6]
+    assert md[6] == ""  # the table (4 rows), then its caption, then the per-class table
+    assert md[7].startswith("Protocol: mvgnerf's defaults, beyond the paper") and "builtin PatchMatch" in md[7]
+    assert "+renders rows: TSDF fusion" in md[7]
+    assert results["protocol"] == md[7]
+    assert any(line.startswith("| method | textured P / R") for line in md)
     assert (out / "table.csv").read_text().splitlines()[0].startswith("method,psnr,ssim,lpips,chamfer")
     for fig in results["figures"]:
         assert (out / fig["path"]).is_file()
     assert {f["path"] for f in results["figures"]} >= {"figures/priors.png", "figures/meshes.png"}
     page = (out / "report.html").read_text()
-    assert "MVG-NeRF" in page and 'id="viewer"' in page
+    assert "MVG-NeRF" in page and 'id="viewer"' in page and "By object class" in page
     assert Workspace(root).stage("compare")["outputs"]["report"] == "compare/report.html"
+
+
+def test_compare_scores_per_object_class_and_meshes_mvg_nerf_from_its_renders(compared):
+    root, _ = compared
+    out = root / "compare"
+    results = json.loads((out / "results.json").read_text())
+    by = {m["name"]: m for m in results["methods"]}
+    manifest = json.loads((root / "manifest.json").read_text())
+    tags = {t for o in manifest["scene"]["objects"].values() for t in o["tags"]}
+    for name in ("nerf", "mvg-nerf", "mvg-nerf+renders"):
+        per_class = by[name]["per_class"]
+        assert "textured" in per_class and set(per_class) - {"textured"} <= tags
+        # every GT point belongs to one class: the classes' recalls average to the overall recall
+        n = sum(c["num_gt_points"] for c in per_class.values())
+        assert sum(c["recall"] * c["num_gt_points"] for c in per_class.values()) / n == pytest.approx(by[name]["recall"])
+    row = by["mvg-nerf+renders"]
+    assert row["kind"] == "from-renders" and row["parent"] == "mvg-nerf" and "beyond the paper" in row["label"]
+    assert row.get("psnr") is None  # the same field: its image metrics are mvg-nerf's row's
+    assert row["train_seconds"] == by["mvg-nerf"]["train_seconds"] and (out / row["mesh"]).is_file()
+    assert np.isfinite(row["chamfer"]) and 0 < row["fscore"] <= 1
+    assert len(list((root / by["mvg-nerf"]["run"] / "renders" / "train").glob("*_depth.bin"))) == len(Workspace(root).split().train)
 
 
 def test_compare_psnr_matches_the_rendered_pngs(compared):
@@ -103,6 +126,8 @@ def test_compare_refuses_bad_requests(compared, tmp_path):
     root, cfg = compared
     with pytest.raises(MvgnerfError, match="twice"):
         run_compare(CompareConfig(workspace=root, methods=("nerf", "nerf")))
+    with pytest.raises(MvgnerfError, match="--from-renders names nerf-depth"):
+        run_compare(CompareConfig(workspace=root, methods=("nerf",), from_renders=("nerf-depth",)))
     with pytest.raises(MvgnerfError, match="nothing to compare"):
         run_compare(CompareConfig(workspace=root, methods=(), baseline=False))
     with pytest.raises(MvgnerfError):

@@ -12,7 +12,8 @@ evaluates everything on the held-out split. It writes ``WS/compare/``::
     results.json          every number, per method, with the settings and timings
     table.md, table.csv   Table 1
     methods/NAME.json     one method's results (a rerun reuses them; --overwrite redoes)
-    meshes/NAME.ply       the NeRF variants' meshes (world units)
+    meshes/NAME.ply       the NeRF variants' meshes (world units); NAME-renders.ply: the
+                          --from-renders rows' (TSDF fusion of the training views' renders)
     baseline/             COLMAP fusion + Poisson: fused.ply and mesh.ply
     figures/*.png         test renders, priors with confidence, meshes from one camera
     report.html           one self-contained page: table, figures, 3-D mesh viewer
@@ -26,6 +27,11 @@ is the paper's protocol and the fairer one: with ``auto`` the sharp density of
 ``mvg-nerf`` got a high level (76) that cut holes in its mesh, while the diffuse
 density of ``nerf`` got a low one (11) that turned its fog into surfaces
 (``benchmarks/RESULTS.md``, ``compare-thresholds``).
+
+Rows beyond the paper follow the paper's: ``--from-renders`` meshes the listed variants
+again with ``mvgnerf mesh --from renders`` (TSDF fusion of their depth renders of every
+training view), rows named ``METHOD+renders``. On synthetic scenes every mesh is also
+scored per object class (textured, textureless, shiny, thin, ground; the scene's tags).
 
 The demo renders the built-in scene and runs ``compare`` on it. Its scene workspace has
 exact cameras, so depth, normals and meshes compare with the ground truth in one frame
@@ -76,6 +82,10 @@ COMPARE_TRAIN = {"max_minutes": 2.5, "steps": 1_000_000}
 PAPER_COMPARE = {"train": PAPER_TRAIN, "threshold": 50.0, "mesh_resolution": 256}
 
 
+# the variants meshed from their renders too, by default (compare's rows beyond the paper)
+DEFAULT_FROM_RENDERS = ("mvg-nerf",)
+
+
 @dataclass
 class CompareConfig:
     """Table 1 of the paper on one workspace: nerf, nerf-depth, mvg-nerf and COLMAP fusion + Poisson, with figures and an HTML report."""
@@ -88,6 +98,8 @@ class CompareConfig:
     """NeRF variants to train, in table order (ablations: mvg-nerf-noconf, mvg-nerf-binary)."""
     baseline: bool = True
     """Also run COLMAP stereo fusion + Poisson meshing on the same MVS maps (the paper's COLMAP row)."""
+    from_renders: tuple[MethodName, ...] = DEFAULT_FROM_RENDERS
+    """Variants of --methods also meshed by `mvgnerf mesh --from renders` (TSDF fusion of their depth renders of every training view), each as its own row after the paper's, METHOD+renders, beyond the paper (the default's variants are left out when --methods has none of them); --from-renders with no value: none."""
     train: TrainOptions = field(default_factory=lambda: TrainOptions(**COMPARE_TRAIN))
     """Training of every NeRF variant alike, with `mvgnerf train`'s options (see its --help) but for the budget: by default --train.max-minutes of --train.clock time ends each variant's training (the lr schedule follows it) and --train.steps only bounds it; --preset paper: `mvgnerf train --preset paper`'s."""
     mesh_resolution: int = 256
@@ -111,6 +123,12 @@ class CompareConfig:
 
     def output_dir(self) -> Path:
         return self.output if self.output is not None else self.workspace / "compare"
+
+    def renders_rows(self) -> list[str]:
+        """The variants meshed from their renders: --from-renders, less the default's that --methods lacks."""
+        if self.from_renders == DEFAULT_FROM_RENDERS:
+            return [m for m in self.from_renders if m in self.methods]
+        return list(self.from_renders)
 
     def with_train(self, **options) -> "CompareConfig":
         """This comparison with the training options ``options`` changed."""
@@ -155,6 +173,9 @@ def protocol_caption(config: CompareConfig, mvs: dict | None) -> str:
         priors = ("MVS priors from mvgnerf's builtin PatchMatch" + (f" (at most {src} sources)" if src else "")
                   + ", not COLMAP's" + (" (pycolmap has no CUDA here)" if config.preset == "paper" else ""))
     mesh = f"meshes by marching cubes at tau = {config.threshold} on {config.mesh_resolution}^3"
+    if config.renders_rows():
+        mesh += (f" (+renders rows: TSDF fusion of the field's depth renders of the training views on "
+                 f"{config.mesh_resolution}^3, beyond the paper)")
     train = train_config(Path(config.workspace), "mvg-nerf", config)
     normals = ("normals over every sample" if train.normal_points == "all"
                else "normals at each ray's 8 heaviest samples (beyond the paper)")
@@ -248,16 +269,16 @@ def _image_and_map_metrics(ws: Workspace, run_dir: Path, config: CompareConfig) 
     return out
 
 
-def _geometry(mesh_path: Path, gt, region, tau: float | None) -> dict:
+def _geometry(mesh_path: Path, gt, region, tau: float | None, classes: dict[int, str] | None = None) -> dict:
     from mvgnerf.eval.geometry import evaluate_geometry, load_mesh
 
-    r = evaluate_geometry(load_mesh(mesh_path), gt, region, tau=tau)
+    r = evaluate_geometry(load_mesh(mesh_path), gt, region, tau=tau, classes=classes)
     keys = ("chamfer", "chamfer_mean", "chamfer_gt_to_mesh", "chamfer_mesh_to_gt", "accuracy", "completeness", "precision", "recall",
-            "fscore", "tau", "normal_consistency", "num_mesh_faces")
-    return {k: r[k] for k in keys}
+            "fscore", "tau", "normal_consistency", "num_mesh_faces", "per_class")
+    return {k: r[k] for k in keys if k in r}
 
 
-def _run_nerf(ws: Workspace, method: str, config: CompareConfig, out: Path, gt, region) -> dict:
+def _run_nerf(ws: Workspace, method: str, config: CompareConfig, out: Path, gt, region, classes) -> dict:
     from mvgnerf.mesh import MeshConfig, run_mesh
     from mvgnerf.nerf import RenderConfig, run_render, run_train
 
@@ -284,7 +305,7 @@ def _run_nerf(ws: Workspace, method: str, config: CompareConfig, out: Path, gt, 
     seconds["mesh"] = time.perf_counter() - t
     if gt is not None and "error" not in result:
         t = time.perf_counter()
-        result.update(_geometry(mesh_path, gt, region, config.fscore_tau))
+        result.update(_geometry(mesh_path, gt, region, config.fscore_tau, classes))
         seconds["eval_mesh"] = time.perf_counter() - t
     train_stage = (ws.stage("train") or {}).get("runs", {}).get(method, {})
     result.update({
@@ -296,7 +317,40 @@ def _run_nerf(ws: Workspace, method: str, config: CompareConfig, out: Path, gt, 
     return result
 
 
-def _run_baseline(ws: Workspace, config: CompareConfig, out: Path, gt, region) -> dict:
+def _run_from_renders(ws: Workspace, parent: dict, config: CompareConfig, out: Path, gt, region, classes) -> dict:
+    """A trained variant's row beyond the paper: its mesh by TSDF fusion of its renders of
+    the training views (``mvgnerf mesh --from renders``); image metrics are its parent's."""
+    from mvgnerf.mesh import MeshConfig, run_mesh
+    from mvgnerf.nerf import RenderConfig, run_render
+
+    method = parent["name"]
+    seconds: dict[str, float] = {}
+    t = time.perf_counter()
+    run_render(RenderConfig(workspace=ws.root, run=method, views="train", normals=False, device=config.device))
+    seconds["render_train"] = time.perf_counter() - t
+    mesh_path = out / "meshes" / f"{method}-renders.ply"
+    result: dict = {}
+    t = time.perf_counter()
+    try:
+        run_mesh(MeshConfig(workspace=ws.root, run=method, source="renders", resolution=config.mesh_resolution,
+                            output=mesh_path, device=config.device))
+    except MvgnerfError as exc:
+        result["error"] = f"no mesh: {exc}"
+    seconds["fusion"] = time.perf_counter() - t
+    if gt is not None and "error" not in result:
+        t = time.perf_counter()
+        result.update(_geometry(mesh_path, gt, region, config.fscore_tau, classes))
+        seconds["eval_mesh"] = time.perf_counter() - t
+    result.update({
+        "name": f"{method}+renders", "label": f"{parent['label']}, TSDF of renders (beyond the paper)",
+        "kind": "from-renders", "parent": method, "field": parent.get("field"), "steps": parent.get("steps"),
+        "train_seconds": parent.get("train_seconds"), "mesh": _rel(mesh_path, out), "run": parent.get("run"),
+        "seconds": seconds, "total_seconds": (parent.get("train_seconds") or 0.0) + sum(seconds.values()),
+    })
+    return result
+
+
+def _run_baseline(ws: Workspace, config: CompareConfig, out: Path, gt, region, classes) -> dict:
     from mvgnerf.mesh import BaselineConfig, run_baseline
 
     mesh_path = out / "baseline" / "mesh.ply"
@@ -310,7 +364,7 @@ def _run_baseline(ws: Workspace, config: CompareConfig, out: Path, gt, region) -
     seconds = {"fusion_poisson": time.perf_counter() - t}
     if gt is not None and "error" not in result:
         t = time.perf_counter()
-        result.update(_geometry(mesh_path, gt, region, config.fscore_tau))
+        result.update(_geometry(mesh_path, gt, region, config.fscore_tau, classes))
         seconds["eval_mesh"] = time.perf_counter() - t
     result.update({"seconds": seconds, "total_seconds": sum(seconds.values())})
     return result
@@ -410,6 +464,7 @@ def _compare_plan(ws: Workspace, config: CompareConfig) -> list:
         estimates += estimate_mvs(ws, MvsConfig(workspace=ws.root, backend=mvs_backend_for(config), device=config.device),
                                   conf)
     todo = [m for m in config.methods if config.overwrite or not (config.output_dir() / "methods" / f"{m}.json").is_file()]
+    later = []
     if todo:
         parts = {e.stage: e for e in estimate_nerf(ws, train_config(ws.root, todo[0], config), len(ws.split().test),
                                                    config.mesh_resolution)}
@@ -417,8 +472,15 @@ def _compare_plan(ws: Workspace, config: CompareConfig) -> list:
         seconds = None if any(x is None for x in known) else sum(known)
         basis = "; ".join(f"{k} {parts[k].basis}" for k in ("train", "render", "mesh") if k in parts)
         estimates += [Estimate(m, seconds, basis if i == 0 else "as above") for i, m in enumerate(todo)]
+        split = ws.split()
+        render = parts.get("render")
+        per_train = (None if render is None or render.seconds is None or not split.test
+                     else render.seconds * len(split.train) / len(split.test))
+        later = [Estimate(f"{m}+renders", per_train, f"render of the {len(split.train)} training views as "
+                          "the test views' above, then TSDF fusion") for m in config.renders_rows() if m in todo]
     if config.baseline and (config.overwrite or not (config.output_dir() / "methods" / "colmap-poisson.json").is_file()):
         estimates.append(Estimate("colmap-poisson", None, "not estimated (fusion + Poisson, usually well under a minute)"))
+    estimates += later
     if estimates:
         print(f"\n{format_plan(estimates)}\n  (calibrated in {time.perf_counter() - t:.0f} s)", flush=True)
     return estimates
@@ -457,7 +519,7 @@ def _check_training_budget(minutes: float, steps: int, flags: str) -> None:
 
 
 def run_compare(config: CompareConfig) -> int:
-    from mvgnerf.eval.geometry import load_ground_truth
+    from mvgnerf.eval.geometry import load_ground_truth, workspace_classes
     from mvgnerf.eval.region import BoxRegion
     from mvgnerf.report import tables
     from mvgnerf.report.figures import load_mesh_for_figure
@@ -470,6 +532,9 @@ def run_compare(config: CompareConfig) -> int:
         raise MvgnerfError("nothing to compare: no --methods and --no-baseline")
     if len(set(config.methods)) != len(config.methods):
         raise MvgnerfError(f"--methods lists a method twice: {' '.join(config.methods)}")
+    if extra := [m for m in config.renders_rows() if m not in config.methods]:
+        raise MvgnerfError(f"--from-renders names {' '.join(extra)}, which --methods does not train",
+                           hint="add it to --methods, or leave it out of --from-renders")
     _check_training_budget(config.train.max_minutes, config.train.steps, "--train.max-minutes and --train.steps")
     split = ws.split()
     if not split.test:
@@ -481,14 +546,16 @@ def run_compare(config: CompareConfig) -> int:
     _ensure_priors(ws, config, timings)
 
     gt_path = config.gt if config.gt is not None else (ws.gt_dir / "points.ply" if (ws.gt_dir / "points.ply").is_file() else None)
-    gt = region = None
+    gt = region = classes = None
     norm = ws.normalization()
     if gt_path is not None:
         gt, _ = load_ground_truth(gt_path)
         region = BoxRegion(norm.box_min, norm.box_max)
+        classes = workspace_classes(ws)
     method_dir = out / "methods"
     methods: list[dict] = []
-    names = list(config.methods) + (["colmap-poisson"] if config.baseline else [])
+    names = (list(config.methods) + (["colmap-poisson"] if config.baseline else [])
+             + [f"{m}+renders" for m in config.renders_rows()])
     for k, name in enumerate(names, 1):
         cached = method_dir / f"{name}.json"
         if cached.is_file() and not config.overwrite:
@@ -497,9 +564,12 @@ def run_compare(config: CompareConfig) -> int:
             continue
         print(f"\n[compare {k}/{len(names)}] {name}", flush=True)
         if name == "colmap-poisson":
-            result = _run_baseline(ws, config, out, gt, region)
+            result = _run_baseline(ws, config, out, gt, region, classes)
+        elif name.endswith("+renders"):
+            parent = next(m for m in methods if m["name"] == name.removesuffix("+renders"))
+            result = _run_from_renders(ws, parent, config, out, gt, region, classes)
         else:
-            result = _run_nerf(ws, name, config, out, gt, region)
+            result = _run_nerf(ws, name, config, out, gt, region, classes)
         atomic_write_text(cached, json.dumps(result, indent=2) + "\n")
         methods.append(result)
 
@@ -554,7 +624,7 @@ def run_compare(config: CompareConfig) -> int:
     from mvgnerf.plan import format_actuals
 
     actual = {**{k: v for k, v in timings.items() if k in ("mvs", "confidence")},
-              **{m["name"]: m["total_seconds"] for m in methods if "total_seconds" in m}}
+              **{m["name"]: sum(m["seconds"].values()) for m in methods if "seconds" in m}}  # a row's own work
     print("\n" + format_actuals(estimates, actual))
     print(f"\ncompare finished in {total:.0f} s; report: {(out / 'report.html').resolve()}")
     return 0

@@ -18,7 +18,8 @@ from mvgnerf.report.html import cluster_vertices, simplify, write_report, write_
 def _results():
     return {"title": "t", "methods": [
         {"name": "nerf", "label": "NeRF", "kind": "nerf", "psnr": 20.0, "chamfer": 2e-3, "fscore": 0.5},
-        {"name": "mvg-nerf", "label": "MVG-NeRF", "kind": "nerf", "psnr": 20.1, "chamfer": 1e-3, "fscore": 0.7},
+        {"name": "mvg-nerf", "label": "MVG-NeRF", "kind": "nerf", "psnr": 20.1, "chamfer": 1e-3, "fscore": 0.7,
+         "per_class": {"shiny": {"precision": 0.9, "recall": 0.4}}},
     ], "claim": {"holds": True, "checks": [{"id": "x", "holds": True, "text": "a check"}]}, "notes": ["a note"]}
 
 
@@ -55,6 +56,7 @@ def test_report_is_self_contained_and_embeds_table_figures_and_meshes(tmp_path):
     page = out.read_text()
     assert not re.search(r"""(src|href)\s*=\s*["']?(https?:)?//""", page), "the page must not fetch anything"
     assert "MVG-NeRF" in page and "a check" in page and "a note" in page
+    assert "By object class" in page and "0.900 / 0.400" in page
     assert "data:image/png;base64," in page
     payload = json.loads(re.search(r'<script type="application/json" id="mesh-data">(.*?)</script>', page, re.S).group(1))
     assert payload[0]["name"] == "sphere" and payload[0]["num_faces"] == len(sphere.faces)

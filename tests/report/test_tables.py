@@ -32,3 +32,18 @@ def test_markdown_has_one_line_per_method_and_csv_keeps_full_precision():
     rows = list(csv.DictReader(io.StringIO(tables.to_csv(_results()))))
     assert [r["method"] for r in rows] == ["nerf", "mvg-nerf", "colmap-poisson"]
     assert float(rows[1]["chamfer"]) == 1e-3 and rows[2]["psnr"] == ""
+
+
+def test_class_table_marks_the_best_recall_per_class_and_skips_methods_without_classes():
+    results = _results()
+    results["methods"][1]["per_class"] = {"shiny": {"precision": 0.9, "recall": 0.4}, "textured": {"precision": 0.95, "recall": 0.9}}
+    results["methods"][2]["per_class"] = {"shiny": {"precision": 0.8, "recall": 0.6}, "thin": {"precision": 0.5, "recall": 0.1}}
+    assert tables.class_names(results) == ["textured", "shiny", "thin"]
+    assert tables.class_header(results) == ["method", "textured P / R", "shiny P / R", "thin P / R"]
+    rows = {r[0]: r for r in tables.class_rows(results)}
+    assert set(rows) == {"MVG-NeRF", "COLMAP"}  # NeRF has no per-class scores
+    assert rows["MVG-NeRF"] == ["MVG-NeRF", "0.950 / 0.900*", "0.900 / 0.400", "-"]
+    assert rows["COLMAP"] == ["COLMAP", "-", "0.800 / 0.600*", "0.500 / 0.100*"]
+    md = tables.to_markdown(results)
+    assert "| method | textured P / R | shiny P / R | thin P / R |" in md and md.count("| COLMAP |") == 2
+    assert "By object class" not in tables.to_markdown(_results())

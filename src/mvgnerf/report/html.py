@@ -277,6 +277,16 @@ def write_page(
     atomic_write_text(path, page)
 
 
+def _classes_html(results: dict) -> str:
+    if not tables.class_names(results):
+        return ""
+    return f"""<h2>By object class</h2>
+{html_table(tables.class_header(results), tables.class_rows(results), "classes")}
+<p class="note">Precision / recall at the F-score's tau per object class of the scene's tags (* best recall of the
+column): recall over the ground-truth points on objects of the class, precision over the mesh samples whose nearest
+ground-truth point lies on one.</p>"""
+
+
 def write_report(
     path: Path,
     results: dict,
@@ -295,6 +305,7 @@ def write_report(
 nearest-neighbour distances, ground-truth points against mesh vertices (world units squared; results.json keeps their
 mean as chamfer_mean); F-score at tau = {html.escape(str(results.get('fscore_tau', '-')))} world units. Image metrics on the
 held-out test views; depth MAE (world units) and normal error on their ground-truth surface pixels.</p>
+{_classes_html(results)}
 <h2>The claim</h2>
 {_claim_html(results.get('claim'))}
 <ul class="note">{notes}</ul>

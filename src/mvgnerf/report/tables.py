@@ -2,7 +2,9 @@
 
 ``results["methods"]`` is a list of dicts, one per method, with the keys of
 :data:`COLUMNS` (``None`` where a metric does not apply or is unavailable, e.g.
-image metrics of the COLMAP + Poisson mesh, or LPIPS without its weights).
+image metrics of the COLMAP + Poisson mesh, or LPIPS without its weights), and on
+synthetic scenes ``per_class``: ``{class: {"precision", "recall", ...}}`` (the second
+table, :func:`class_rows`).
 """
 
 from __future__ import annotations
@@ -55,13 +57,53 @@ def rows(results: dict) -> list[list[str]]:
     return out
 
 
+# the per-class table's column order (eval.geometry.CLASS_TAGS, textured first)
+CLASS_ORDER = ("textured", "textureless", "shiny", "thin", "ground")
+
+
+def class_names(results: dict) -> list[str]:
+    """Object classes scored in any method, in :data:`CLASS_ORDER` (others after)."""
+    seen = {c for m in results["methods"] for c in (m.get("per_class") or {})}
+    return [c for c in CLASS_ORDER if c in seen] + sorted(seen - set(CLASS_ORDER))
+
+
+def class_header(results: dict) -> list[str]:
+    return ["method"] + [f"{c} P / R" for c in class_names(results)]
+
+
+def class_rows(results: dict) -> list[list[str]]:
+    """Per method (those with per-class scores), precision / recall of each class at the
+    F-score's tau; the best recall of each class is marked with ``*``."""
+    names = class_names(results)
+    methods = [m for m in results["methods"] if m.get("per_class")]
+    best = {c: max((m["per_class"][c]["recall"] for m in methods if c in m["per_class"]), default=None) for c in names}
+    out = []
+    for m in methods:
+        row = [m.get("label", m["name"])]
+        for c in names:
+            s = m["per_class"].get(c)
+            if s is None:
+                row.append("-")
+                continue
+            mark = "*" if len(methods) > 1 and format(s["recall"], ".3f") == format(best[c], ".3f") else ""
+            row.append(f"{s['precision']:.3f} / {s['recall']:.3f}{mark}")
+        out.append(row)
+    return out
+
+
+def _markdown_table(head: list[str], body: list[list[str]]) -> list[str]:
+    return ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)] + ["| " + " | ".join(r) + " |" for r in body]
+
+
 def to_markdown(results: dict) -> str:
-    head = header()
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    lines += ["| " + " | ".join(r) + " |" for r in rows(results)]
+    lines = _markdown_table(header(), rows(results))
     if results.get("protocol"):
         lines += ["", results["protocol"], "CD: the paper's Chamfer distance, the sum of the two mean squared "
                   "nearest-neighbour distances (world units squared)."]
+    if class_names(results):
+        lines += ["", "By object class (the scene's tags): precision / recall at the F-score's tau; a mesh sample "
+                  "belongs to the class of its nearest ground-truth point.", ""]
+        lines += _markdown_table(class_header(results), class_rows(results))
     return "\n".join(lines) + "\n"
 
 
