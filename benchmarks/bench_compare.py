@@ -10,6 +10,7 @@ scene workspace (with its MVS priors) is kept and only the comparison is redone.
     python benchmarks/bench_compare.py --presets object --clock process --threads 1
     python benchmarks/bench_compare.py --record-existing WS --note "how WS was made"
     python benchmarks/bench_compare.py --extraction WS [WS ...]   # each NeRF's mesh from density and from renders
+    python benchmarks/bench_compare.py --timeline WS [WS ...] --minutes 1 2 5 10   # mvg-nerf's geometry against time
     python benchmarks/bench_compare.py --variants old=/tmp/old/src new=src heaviest=src:train.normal_points=heaviest \
         --clock process --threads 1     # side by side in one run (each variant a process)
 
@@ -58,6 +59,10 @@ def main() -> None:
     p.add_argument("--extraction", type=Path, nargs="+", default=None, metavar="WS",
                    help="finished comparisons: mesh every NeRF run from its density (tau) and from TSDF fusion of its "
                         "renders of the training views, scored like Table 1 beside the baseline")
+    p.add_argument("--timeline", type=Path, nargs="+", default=None, metavar="WS",
+                   help="finished comparisons: train mvg-nerf again for each of --minutes and score both its meshes "
+                        "(density and renders) beside the comparison's baseline")
+    p.add_argument("--minutes", type=float, nargs="+", default=[1.0, 2.0, 5.0, 10.0])
     p.add_argument("--variants", nargs="+", default=None, metavar="NAME=SRC[:key=value,...]",
                    help="compare code versions / settings side by side (see the module doc)")
     args = p.parse_args()
@@ -67,6 +72,10 @@ def main() -> None:
         return
     if args.tau_sweep is not None:
         tau_sweep(args.tau_sweep, args.taus)
+        return
+    if args.timeline is not None:
+        for ws_root in args.timeline:
+            timeline(ws_root, args.minutes, args.clock, args.threads)
         return
     if args.extraction is not None:
         for ws_root in args.extraction:
@@ -291,12 +300,58 @@ def extraction(ws_root: Path) -> None:
     record(f"Mesh extraction from the field's renders on '{preset}'", body, id=f"compare-extraction-{preset}")
 
 
+HARD_CLASSES = ("textureless", "shiny", "thin")
+
+
+def timeline(ws_root: Path, minutes: list[float], clock: str, threads: int) -> None:
+    """Geometry against training time: for each budget, ``mvgnerf compare`` of mvg-nerf
+    alone (its density mesh at the comparison's tau and its ``+renders`` row) into
+    ``WS/compare-timeline/Nmin``, one training per budget (the lr schedule follows the
+    budget, as in every comparison), beside the comparison's COLMAP fusion + Poisson,
+    whose time is the MVS priors' and its own."""
+    from mvgnerf.pipeline import CompareConfig, run_compare
+
+    main_results = json.loads((ws_root / "compare" / "results.json").read_text())
+    manifest = json.loads((ws_root / "manifest.json").read_text())
+    preset = manifest.get("stages", {}).get("scene", {}).get("config", {}).get("preset", ws_root.name)
+    head = ["budget", "mesh", "steps", "PSNR", "CD", "F-score", *(f"{c} recall" for c in HARD_CLASSES)]
+
+    def row(budget: str, m: dict) -> list:
+        per_class = m.get("per_class") or {}
+        return [budget, m["label"], m.get("steps") or "-", "-" if m.get("psnr") is None else round(m["psnr"], 2),
+                "-" if m.get("chamfer") is None else f"{m['chamfer']:.3e}",
+                "-" if m.get("fscore") is None else round(m["fscore"], 3),
+                *(round(per_class[c]["recall"], 3) if c in per_class else "-" for c in HARD_CLASSES)]
+
+    rows = []
+    base = next((m for m in main_results["methods"] if m["kind"] == "baseline"), None)
+    if base is not None:
+        prior_s = sum(v for k, v in main_results["prior_seconds"].items() if k in ("mvs", "confidence"))
+        rows.append(row(f"MVS + fusion, {prior_s + base['seconds']['fusion_poisson']:.0f} s", base))
+    for budget in minutes:
+        out = ws_root / "compare-timeline" / f"{budget:g}min"
+        cfg = CompareConfig(workspace=ws_root, methods=("mvg-nerf",), baseline=False, output=out, figure_views=1,
+                            overwrite=True).with_train(max_minutes=budget, clock=clock, threads=threads, progress=False)
+        run_compare(cfg)
+        for m in json.loads((out / "results.json").read_text())["methods"]:
+            parent = m if m["kind"] == "nerf" else None
+            rows.append(row(f"{budget:g} min", {**m, "psnr": (parent or {}).get("psnr")}))
+    body = (table(head, rows)
+            + f"\n\nPreset `{preset}`, the scene and MVS priors of the comparison in `{ws_root.name}` "
+            f"({main_results['subtitle']}). Each budget is its own `mvgnerf compare --methods mvg-nerf` "
+            f"(--train.max-minutes N, {clock} clock, {threads or 'default'} torch threads): the density mesh at the "
+            "comparison's tau and the TSDF fusion of its renders of the training views (+renders); the baseline is "
+            "the comparison's COLMAP fusion + Poisson, whose time is the MVS priors' (with confidence) and its own. "
+            "CD: the sum of the two mean squared distances; F-score and per-class recall at 1 % of the box.")
+    record(f"Geometry against training time on '{preset}'", body, id=f"compare-timeline-{preset}")
+
+
 def record_results(results: dict, preset: str, scene_s: float, compare_s: float | None, note: str) -> None:
     from mvgnerf.report import tables
 
     checks = (results["claim"] or {}).get("checks", [])
     parts = ([("scene", scene_s)] if scene_s else []) + [(k, v) for k, v in results["prior_seconds"].items()]
-    parts += [(m["name"], m["total_seconds"]) for m in results["methods"]]
+    parts += [(m["name"], sum(m["seconds"].values())) for m in results["methods"]]  # each row's own work
     extra_rows = [[m["name"], *(m.get(k) if m.get(k) is None else round(m[k], 5) for k in
                                  ("chamfer_gt_to_mesh", "chamfer_mesh_to_gt", "accuracy", "completeness", "precision",
                                   "recall", "normal_consistency", "num_mesh_faces", "threshold"))]
@@ -308,7 +363,7 @@ def record_results(results: dict, preset: str, scene_s: float, compare_s: float 
         tables.to_markdown(results)
         + "\n"
         + "\n".join(f"- {'holds' if c['holds'] else 'DOES NOT HOLD'}: {c['text']}" for c in checks)
-        + "\n\nGeometry in detail (CD = mean of the two squared terms; accuracy/completeness unsquared, capped):\n\n"
+        + "\n\nGeometry in detail (the two squared terms whose sum is CD; accuracy/completeness unsquared, capped):\n\n"
         + table(["method", "CD gt->mesh", "CD mesh->gt", "accuracy", "completeness", "precision", "recall",
                  "normal cons.", "faces", "tau"], extra_rows)
         + "\n\n"

@@ -177,7 +177,7 @@ def test_run_chains_the_stages_on_photos_with_known_poses_and_resumes(small_scen
     mse = float(np.mean((pred - photo) ** 2))
     assert f"<td>{10 * np.log10(1 / mse):.2f}</td>" in page
     assert len(list((out / "nerf" / "mvg-nerf" / "renders" / "path").glob("frame_*_rgb.png"))) == ORBIT_FRAMES
-    assert "<td>mvs</td>" in page and "mesh/mvg-nerf.ply" in page and 'id="viewer"' in page
+    assert "<td>mvs</td>" in page and ws.stage("mesh")["outputs"]["mesh"] in page and 'id="viewer"' in page
     for stage in ("sfm", "mvs", "confidence", "train", "render", "mesh"):
         assert ws.stage(stage) is not None, stage
     mesh = out / ws.stage("mesh")["outputs"]["mesh"]
@@ -185,6 +185,15 @@ def test_run_chains_the_stages_on_photos_with_known_poses_and_resumes(small_scen
     before = mesh.stat().st_mtime_ns
     assert run_all(cfg) == 0  # every stage is done: nothing is redone
     assert mesh.stat().st_mtime_ns == before
+    # the other mesh: a rerun renders the training views and fuses them, keeping the rest
+    other = replace(cfg, mesh_from="density" if cfg.mesh_from == "renders" else "renders")
+    train_before = ws.stage("train")["seconds"]
+    assert run_all(other) == 0
+    assert ws.stage("train")["seconds"] == train_before and ws.stage("mesh")["config"]["source"] == other.mesh_from
+    if other.mesh_from == "renders":
+        assert ws.stage("mesh")["outputs"]["mesh"] == "mesh/mvg-nerf-renders.ply" and ws.stage("mesh")["views"] == len(ws.split().train)
+        assert len(list((out / "nerf" / "mvg-nerf" / "renders" / "train").glob("*_depth.bin"))) == len(ws.split().train)
+    assert (out / ws.stage("mesh")["outputs"]["mesh"]).is_file()
     with pytest.raises(MvgnerfError, match="--render-downscale"):
         run_all(replace(cfg, render_downscale=0))
 

@@ -630,6 +630,10 @@ def run_compare(config: CompareConfig) -> int:
     return 0
 
 
+# `mvgnerf run`'s mesh, the better measured (benchmarks/RESULTS.md, compare-object and compare-truck)
+RUN_MESH_FROM = "density"
+
+
 @dataclass
 class RunConfig:
     """Photos to a mesh: sfm, mvs, confidence, train, render and mesh in order, each skipped when already done."""
@@ -651,9 +655,11 @@ class RunConfig:
     steps: int = 1_000_000
     """Upper bound on the optimisation steps (the time budget usually ends training first)."""
     mesh_resolution: int = 256
-    """Marching-cubes grid along the longest side of the scene box."""
+    """Grid of the mesh along the longest side of the scene box (marching cubes or TSDF voxels)."""
+    mesh_from: Literal["density", "renders"] = RUN_MESH_FROM
+    """How the mesh is made (see `mvgnerf mesh --help`): renders, TSDF fusion of the field's depth renders of every training view (they are rendered at full size after the held-out views), or density, marching cubes at --threshold (the paper's)."""
     threshold: float | Literal["auto"] = "auto"
-    """Density level of the mesh: a number (the paper's 50) or auto (see `mvgnerf mesh --help`)."""
+    """Density level of the mesh with --mesh-from density: a number (the paper's 50) or auto (see `mvgnerf mesh --help`)."""
     render_downscale: int = 2
     """Render the held-out views at 1/N of the photos' size for the report, scored against the photos averaged down to it (1: full size, which on DTU's 800x600 takes 4x as long: about 3 minutes a view on 2 cores)."""
     clock: Literal["wall", "process"] = "wall"
@@ -705,8 +711,22 @@ def run_all(config: RunConfig) -> int:
     sfm, mvs, train = run_stage_configs(config, ws.root)
 
     def done(stage: str) -> bool:
-        stage = confidence_stage if stage == "confidence" else stage
-        return not config.overwrite and ws.exists() and ws.stage(stage) is not None
+        recorded = (not config.overwrite and ws.exists()
+                    and ws.stage(confidence_stage if stage == "confidence" else stage) is not None)
+        if recorded and stage == "render" and config.mesh_from == "renders":  # a rerun that switched --mesh-from
+            return all(ws.render_path(config.method, "train", Path(n).stem, "depth.bin").is_file()
+                       for n in ws.split().train)
+        if recorded and stage == "mesh":
+            return ws.stage("mesh").get("config", {}).get("source", "density") == config.mesh_from
+        return recorded
+
+    renders = [  # the held-out views for the report, an orbit, and the training views a --mesh-from renders fuses
+        RenderConfig(workspace=ws.root, run=config.method, views="test", downscale=config.render_downscale,
+                     device=config.device),
+        RenderConfig(workspace=ws.root, run=config.method, views="none", path_frames=ORBIT_FRAMES,
+                     downscale=ORBIT_DOWNSCALE, normals=False, device=config.device),
+    ] + ([RenderConfig(workspace=ws.root, run=config.method, views="train", normals=False, device=config.device)]
+         if config.mesh_from == "renders" else [])
 
     steps = [
         ("sfm", lambda: run_sfm(sfm)),
@@ -714,13 +734,10 @@ def run_all(config: RunConfig) -> int:
         ("confidence", lambda: _make_confidence(ws, mode, config.device, previews=True, overwrite=config.overwrite))
         if mode is not None else None,
         ("train", lambda: run_train(train)),
-        ("render", lambda: (run_render(RenderConfig(workspace=ws.root, run=config.method, views="test",
-                                                    downscale=config.render_downscale, device=config.device)),
-                            run_render(RenderConfig(workspace=ws.root, run=config.method, views="none",
-                                                    path_frames=ORBIT_FRAMES, downscale=ORBIT_DOWNSCALE,
-                                                    normals=False, device=config.device)))),
-        ("mesh", lambda: run_mesh(MeshConfig(workspace=ws.root, run=config.method, resolution=config.mesh_resolution,
-                                             threshold=config.threshold, device=config.device))),
+        ("render", lambda: [run_render(r) for r in renders]),
+        ("mesh", lambda: run_mesh(MeshConfig(workspace=ws.root, run=config.method, source=config.mesh_from,
+                                             resolution=config.mesh_resolution, threshold=config.threshold,
+                                             device=config.device))),
     ]
     steps = [s for s in steps if s is not None]
     actual: dict[str, float] = {}
@@ -735,7 +752,7 @@ def run_all(config: RunConfig) -> int:
             actual[stage] = time.perf_counter() - t
         if stage == "sfm":
             estimates = _plan(ws, [s for s, _ in steps[k:] if not done(s)], mvs, train, config.mesh_resolution,
-                              config.render_downscale)
+                              config.render_downscale, config.mesh_from)
         if stage == "train" and not done("render"):
             estimates = _replan_render(ws, config, estimates)
     report = _run_report(ws, config, estimates, actual)
@@ -754,7 +771,15 @@ ORBIT_FRAMES = 8  # renders along an orbit for the run's report, at 1/ORBIT_DOWN
 ORBIT_DOWNSCALE = 4  # colour only: the report shows the orbit's colour
 
 
-def _plan(ws: Workspace, todo: list[str], mvs, train, mesh_resolution: int, render_downscale: int) -> list:
+def _run_render_views(ws: Workspace, render_downscale: int, mesh_from: str) -> float:
+    """Views `mvgnerf run` renders, counted at the test cameras' full size (:func:`mvgnerf.plan.estimate_render`)."""
+    split = ws.split()
+    return (len(split.test) / render_downscale**2 + ORBIT_FRAMES / ORBIT_DOWNSCALE**2
+            + (len(split.train) if mesh_from == "renders" else 0))
+
+
+def _plan(ws: Workspace, todo: list[str], mvs, train, mesh_resolution: int, render_downscale: int,
+          mesh_from: str) -> list:
     """Estimate the stages in ``todo`` on this machine and print the plan."""
     from mvgnerf.plan import estimate_mvs, estimate_nerf, format_plan
 
@@ -764,7 +789,7 @@ def _plan(ws: Workspace, todo: list[str], mvs, train, mesh_resolution: int, rend
     estimates = []
     if "mvs" in todo:
         estimates += estimate_mvs(ws, mvs, "confidence" in todo)
-    views = len(ws.split().test) / render_downscale**2 + ORBIT_FRAMES / ORBIT_DOWNSCALE**2
+    views = _run_render_views(ws, render_downscale, mesh_from)
     estimates += [e for e in estimate_nerf(ws, train, views, mesh_resolution) if e.stage in todo]
     print(f"\n{format_plan(estimates)}\n  (calibrated in {time.perf_counter() - t:.0f} s)", flush=True)
     return estimates
@@ -778,7 +803,7 @@ def _replan_render(ws: Workspace, config: RunConfig, estimates: list) -> list:
 
     device = resolve_device(config.device)
     model, _ = load_model(ws.root, device, config.method)
-    views = len(ws.split().test) / config.render_downscale**2 + ORBIT_FRAMES / ORBIT_DOWNSCALE**2
+    views = _run_render_views(ws, config.render_downscale, config.mesh_from)
     new = estimate_render(ws, model.eval(), views, device, "trained field")
     if new is None:
         return estimates
