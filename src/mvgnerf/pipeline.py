@@ -630,7 +630,8 @@ def run_compare(config: CompareConfig) -> int:
     return 0
 
 
-# `mvgnerf run`'s mesh, the better measured (benchmarks/RESULTS.md, compare-object and compare-truck)
+# `mvgnerf run`'s mesh, the better measured (benchmarks/RESULTS.md, compare-object and compare-truck):
+# renders wins on object (F 0.891 vs 0.880) but loses on truck (0.891 vs 0.904, thin recall 0.28 vs 0.76)
 RUN_MESH_FROM = "density"
 
 
