@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/bench_photos.py --data ../shared/data                   # kermit, temple_ring, dtu_scan24
     .venv/bin/python benchmarks/bench_photos.py --data ../shared/data --sets kermit
+    .venv/bin/python benchmarks/bench_photos.py --sets dtu_scan24 --poses known --meshes   # every mesh's IoU
 
 Each set runs ``mvgnerf run PHOTOS -o WORK/SET --poses estimate`` in a fresh process
 with the command's defaults (extra options with ``--run-args``), and the table records
@@ -15,6 +16,12 @@ time, the held-out views' PSNR / SSIM (from the run's report), and:
   camera centres, clipped to the box of DTU's object sphere (``scale_mat``; the
   table and background are outside it), and ray-cast from the calibrated cameras of
   the held-out views (:mod:`mvgnerf.eval.silhouette`).
+
+``--meshes`` also scores, on dtu_scan24, every mesh the workspace can give beside the
+run's own (RESULTS ``photos-dtu-meshes``): marching cubes at the paper's tau = 50, TSDF
+fusion of the field's depth renders of the training views (rendered at 1/4 size:
+DTU's 44 training views at full size would take about 20 minutes on 2 cores) and COLMAP fusion + Poisson of the same MVS maps
+(``mvgnerf baseline``), each timed.
 
 The photos and everything made from them stay in the work folder (their licences
 forbid copying them into the repository).
@@ -50,7 +57,7 @@ def reference_workspace(data: Path, name: str, work: Path) -> Path | None:
     return root
 
 
-def dtu_iou(data: Path, run: Path, calibrated: Path) -> dict:
+def dtu_iou(data: Path, run: Path, calibrated: Path, mesh_path: Path | None = None) -> dict:
     import numpy as np
 
     from bench_mvs import dtu_mask
@@ -63,7 +70,7 @@ def dtu_iou(data: Path, run: Path, calibrated: Path) -> dict:
     poses = evaluate_poses(ws.views(), ref.views())
     a = poses["alignment"]
     s, R, t = a["scale"], np.array(a["rotation"]), np.array(a["translation"])
-    mesh = load_mesh(run / ws.stage("mesh")["outputs"]["mesh"])
+    mesh = load_mesh(mesh_path or run / ws.stage("mesh")["outputs"]["mesh"])
     mesh.vertices = np.asarray(mesh.vertices) @ (s * R).T + t
     cams = np.load(data / "dtu_scan24" / "cameras_sphere.npz")
     scale = cams["scale_mat_0"]  # unit sphere -> world: centre and radius of the object
@@ -75,6 +82,47 @@ def dtu_iou(data: Path, run: Path, calibrated: Path) -> dict:
     return {"iou": res["iou"], "per_view": res["per_view"], "views": len(views), "faces_in_box": res["faces_after_clip"]}
 
 
+TSDF_DOWNSCALE = 4
+
+
+def dtu_meshes(data: Path, run: Path, calibrated: Path) -> list[list]:
+    """Rows (mesh, seconds, IoU, per-view IoU range) for every mesh of the DTU workspace ``run``."""
+    from mvgnerf.data.workspace import Workspace
+    from mvgnerf.mesh import BaselineConfig, MeshConfig, run_baseline, run_mesh
+    from mvgnerf.nerf import RenderConfig, run_render
+
+    ws = Workspace(run)
+    method = None  # the workspace's latest run: `mvgnerf run` trains one
+    own = ws.stage("mesh")
+    source = own["config"].get("source", "density")
+    made = [(f"the run's mesh ({source}" + (f", threshold {own['threshold']:.1f}" if source == "density" else "") + ")",
+             own["seconds"], run / own["outputs"]["mesh"])]
+    t = time.perf_counter()
+    run_mesh(MeshConfig(workspace=run, run=method, threshold=50.0, output=run / "mesh" / "tau50.ply"))
+    made.append(("density, tau = 50 (the paper's)", time.perf_counter() - t, run / "mesh" / "tau50.ply"))
+    t = time.perf_counter()
+    run_render(RenderConfig(workspace=run, run=method, views="train", downscale=TSDF_DOWNSCALE, normals=False))
+    render_s = time.perf_counter() - t
+    t = time.perf_counter()
+    run_mesh(MeshConfig(workspace=run, run=method, source="renders", output=run / "mesh" / "renders.ply"))
+    made.append((f"TSDF of renders of {len(ws.split().train)} training views at 1/{TSDF_DOWNSCALE} size",
+                 render_s + time.perf_counter() - t, run / "mesh" / "renders.ply"))
+    t = time.perf_counter()
+    run_baseline(BaselineConfig(workspace=run))
+    made.append(("COLMAP fusion + Poisson (same maps)", time.perf_counter() - t,
+                 run / ws.stage("baseline")["outputs"]["mesh"]))
+    extra = {k: v for k, v in own.items() if k not in ("finished", "config", "outputs", "seconds")}
+    ws.record_stage("mesh", own["config"], own["outputs"], own["seconds"], **extra)  # the run's mesh stays its record
+    rows = []
+    for label, seconds, path in made:
+        r = dtu_iou(data, run, calibrated, path)
+        per_view = list(r["per_view"].values())
+        rows.append([label, f"{seconds:.0f}", f"{r['iou']:.3f}", f"{min(per_view):.3f}-{max(per_view):.3f}",
+                     r["faces_in_box"]])
+        print(label, rows[-1], flush=True)
+    return rows
+
+
 def stage_seconds(log: str) -> dict[str, float]:
     """The "time per stage (estimated -> actual)" block `mvgnerf run` prints, in seconds."""
     out = {}
@@ -84,13 +132,14 @@ def stage_seconds(log: str) -> dict[str, float]:
     return out
 
 
-def run_set(data: Path, name: str, work: Path, run_args: list[str], reuse: bool) -> dict:
+def run_set(data: Path, name: str, work: Path, run_args: list[str], reuse: bool, poses: str = "estimate") -> dict:
     from mvgnerf.data.workspace import Workspace
     from mvgnerf.eval.poses import evaluate_poses
 
     out = work / name
-    cmd = [str(Path(sys.executable).with_name("mvgnerf")), "run", str(data / SETS[name]), "-o", str(out),
-           "--poses", "estimate", "--overwrite", *run_args]
+    photos = data / (name if poses == "known" else SETS[name])  # known: the folder that holds the calibration
+    cmd = [str(Path(sys.executable).with_name("mvgnerf")), "run", str(photos), "-o", str(out),
+           "--poses", poses, "--overwrite", *run_args]
     log_path = work / f"{name}.log"
     if reuse and log_path.is_file() and "run finished in" in log_path.read_text():
         log = log_path.read_text()
@@ -129,11 +178,15 @@ def main() -> None:
     ap.add_argument("--run-args", default="", help="extra options of `mvgnerf run`, one string")
     ap.add_argument("--reuse", nargs="*", default=[], choices=list(SETS),
                     help="sets whose finished run in --work is scored again instead of rerun")
+    ap.add_argument("--poses", default="estimate", choices=["estimate", "known"],
+                    help="`mvgnerf run --poses`: estimate (SfM, the default) or known (the sets' calibration)")
+    ap.add_argument("--meshes", action="store_true",
+                    help="dtu_scan24: also score tau = 50, TSDF of renders and COLMAP fusion + Poisson (photos-dtu-meshes)")
     args = ap.parse_args()
     args.work.mkdir(parents=True, exist_ok=True)
     rows, details = [], {}
     for name in args.sets:
-        r = run_set(args.data, name, args.work, shlex.split(args.run_args), name in args.reuse)
+        r = run_set(args.data, name, args.work, shlex.split(args.run_args), name in args.reuse, args.poses)
         details[name] = r
         print(name, json.dumps(r)[:600], flush=True)
         if "error" in r:
@@ -150,6 +203,18 @@ def main() -> None:
     body = table(["set", "registered", "MVS maps", *[f"{s} s" for s in STAGES], "total min", "test PSNR / SSIM",
                   "poses: median rot / centre (of scene size)", "DTU mesh IoU (held-out masks)"], rows)
     (args.work / "results.json").write_text(json.dumps(details, indent=2))
+    if args.meshes and "dtu_scan24" in details and "error" not in details["dtu_scan24"]:
+        r = details["dtu_scan24"]
+        shown = shlex.join(["mvgnerf", *shlex.split(r["command"])[1:]]).replace(str(args.data), "DATA")
+        mesh_rows = dtu_meshes(args.data, args.work / "dtu_scan24", reference_workspace(args.data, "dtu_scan24", args.work))
+        record("DTU scan 24: every mesh's silhouette IoU", table(
+            ["mesh", "seconds", "IoU (held-out masks)", "per view", "faces in box"], mesh_rows)
+            + f"\n\n`{shown}` ({r['wall_s'] / 60:.1f} min; held-out PSNR / SSIM {r['psnr']} / {r['ssim']}), "
+            "then every other mesh of its workspace, scored as `photos-end-to-end` scores the run's (the module doc). "
+            "Seconds: the mesh's own work (for the TSDF, the renders of the training views and the fusion).",
+            id="photos-dtu-meshes")
+    if args.poses != "estimate":
+        return  # photos-end-to-end is the estimated-pose record
     record("Real photos end to end: `mvgnerf run` with estimated poses", body, id="photos-end-to-end")
 
 

@@ -631,7 +631,8 @@ def run_compare(config: CompareConfig) -> int:
 
 
 # `mvgnerf run`'s mesh, the better measured (benchmarks/RESULTS.md, compare-object and compare-truck):
-# renders wins on object (F 0.891 vs 0.880) but loses on truck (0.891 vs 0.904, thin recall 0.28 vs 0.76)
+# renders wins on object (F 0.891 vs 0.880) but loses on truck (0.891 vs 0.904, thin recall 0.28 vs 0.76); at
+# run's 5 minutes (compare-timeline-*) renders' F is 0.014 / 0.003 higher, but truck's CD and thin recall are worse
 RUN_MESH_FROM = "density"
 
 

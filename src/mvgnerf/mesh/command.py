@@ -219,6 +219,15 @@ def run_mesh(config: MeshConfig) -> int:
     run_name = metadata.get("run_name") if isinstance(metadata, dict) else None
     name = Path(config.run).name if config.run else (run_name or "nerf")
     out = config.output if config.output is not None else ws.root / "mesh" / f"{name}.ply"
+    seconds = _write_and_record(config, ws, out, vertices, faces, colors, start, run_path(ws, config.run),
+                                threshold=threshold, threshold_auto=threshold_info or None)
+    print(f"wrote {out}: {len(vertices)} vertices, {len(faces)} faces (tau = {threshold:.4g}) in {seconds:.1f} s")
+    return 0
+
+
+def _write_and_record(config: MeshConfig, ws: Workspace, out: Path, vertices, faces, colors, start: float,
+                      field_path, **extra) -> float:
+    """Write the PLY atomically and record the mesh stage (``extra``: the source's own fields); the seconds."""
     write_mesh_ply(out, vertices, faces, colors)
     seconds = time.perf_counter() - start
     try:
@@ -228,15 +237,10 @@ def run_mesh(config: MeshConfig) -> int:
     ws.record_stage(
         "mesh",
         {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(config).items()},
-        outputs={"mesh": output},
-        seconds=seconds,
-        threshold=threshold,
-        threshold_auto=threshold_info or None,
-        counts={"vertices": len(vertices), "faces": len(faces)},
-        field_path=str(run_path(ws, config.run)),
+        outputs={"mesh": output}, seconds=seconds, **extra,
+        counts={"vertices": len(vertices), "faces": len(faces)}, field_path=str(field_path),
     )
-    print(f"wrote {out}: {len(vertices)} vertices, {len(faces)} faces (tau = {threshold:.4g}) in {seconds:.1f} s")
-    return 0
+    return seconds
 
 
 def _run_mesh_from_renders(config: MeshConfig, ws: Workspace, start: float) -> int:
@@ -251,18 +255,8 @@ def _run_mesh_from_renders(config: MeshConfig, ws: Workspace, start: float) -> i
                            hint="check the renders (WS/nerf/RUN/renders/train/*_depth.png)")
     name = Path(config.run).name if config.run else run_name
     out = config.output if config.output is not None else ws.root / "mesh" / f"{name}-renders.ply"
-    write_mesh_ply(out, vertices, faces, colors if config.color else None)
-    seconds = time.perf_counter() - start
-    try:
-        output = str(out.resolve().relative_to(ws.root.resolve()))
-    except ValueError:
-        output = str(out)
-    ws.record_stage(
-        "mesh",
-        {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(config).items()},
-        outputs={"mesh": output}, seconds=seconds, views=n_views,
-        counts={"vertices": len(vertices), "faces": len(faces)}, field_path=str(path),
-    )
+    seconds = _write_and_record(config, ws, out, vertices, faces, colors if config.color else None, start, path,
+                                views=n_views)
     print(f"wrote {out}: {len(vertices)} vertices, {len(faces)} faces (TSDF of {n_views} depth renders) "
           f"in {seconds:.1f} s")
     return 0
