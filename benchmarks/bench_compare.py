@@ -286,7 +286,7 @@ def extraction(ws_root: Path) -> None:
         run = Path(m["run"]).name
         score(m["name"], f"density, tau = {m['threshold']:g}", ws_root / "compare" / m["mesh"], m["seconds"].get("mesh"))
         t = time.perf_counter()
-        run_render(RenderConfig(workspace=ws_root, run=run, views="train", normals=False))
+        run_render(RenderConfig(workspace=ws_root, run=run, views="train", normals=False, depth="median"))
         render_s = time.perf_counter() - t
         out = ws_root / "compare" / "extraction" / f"{m['name']}-renders.ply"
         t = time.perf_counter()

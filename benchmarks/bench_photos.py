@@ -17,8 +17,9 @@ time, the held-out views' PSNR / SSIM (from the run's report), and:
   table and background are outside it), and ray-cast from the calibrated cameras of
   the held-out views (:mod:`mvgnerf.eval.silhouette`).
 
-``--meshes`` also scores, on dtu_scan24, every mesh the workspace can give beside the
-run's own (RESULTS ``photos-dtu-meshes``): marching cubes at the paper's tau = 50, TSDF
+``--meshes`` scores instead, on dtu_scan24, every mesh the workspace can give beside the
+run's own (RESULTS ``photos-dtu-meshes``, ``photos-dtu-meshes-estimated-poses`` with ``--poses
+estimate``): marching cubes at the paper's tau = 50, TSDF
 fusion of the field's depth renders of the training views (rendered at 1/4 size:
 DTU's 44 training views at full size would take about 20 minutes on 2 cores) and COLMAP fusion + Poisson of the same MVS maps
 (``mvgnerf baseline``), each timed.
@@ -101,7 +102,8 @@ def dtu_meshes(data: Path, run: Path, calibrated: Path) -> list[list]:
     run_mesh(MeshConfig(workspace=run, run=method, threshold=50.0, output=run / "mesh" / "tau50.ply"))
     made.append(("density, tau = 50 (the paper's)", time.perf_counter() - t, run / "mesh" / "tau50.ply"))
     t = time.perf_counter()
-    run_render(RenderConfig(workspace=run, run=method, views="train", downscale=TSDF_DOWNSCALE, normals=False))
+    run_render(RenderConfig(workspace=run, run=method, views="train", downscale=TSDF_DOWNSCALE, normals=False,
+                            depth="median"))
     render_s = time.perf_counter() - t
     t = time.perf_counter()
     run_mesh(MeshConfig(workspace=run, run=method, source="renders", output=run / "mesh" / "renders.ply"))
@@ -181,7 +183,7 @@ def main() -> None:
     ap.add_argument("--poses", default="estimate", choices=["estimate", "known"],
                     help="`mvgnerf run --poses`: estimate (SfM, the default) or known (the sets' calibration)")
     ap.add_argument("--meshes", action="store_true",
-                    help="dtu_scan24: also score tau = 50, TSDF of renders and COLMAP fusion + Poisson (photos-dtu-meshes)")
+                    help="dtu_scan24: score tau = 50, TSDF of renders and COLMAP fusion + Poisson beside the run's mesh (photos-dtu-meshes[-estimated-poses]) instead of recording photos-end-to-end")
     args = ap.parse_args()
     args.work.mkdir(parents=True, exist_ok=True)
     rows, details = [], {}
@@ -212,9 +214,9 @@ def main() -> None:
             + f"\n\n`{shown}` ({r['wall_s'] / 60:.1f} min; held-out PSNR / SSIM {r['psnr']} / {r['ssim']}), "
             "then every other mesh of its workspace, scored as `photos-end-to-end` scores the run's (the module doc). "
             "Seconds: the mesh's own work (for the TSDF, the renders of the training views and the fusion).",
-            id="photos-dtu-meshes")
-    if args.poses != "estimate":
-        return  # photos-end-to-end is the estimated-pose record
+            id="photos-dtu-meshes" + ("" if args.poses == "known" else "-estimated-poses"))
+    if args.poses != "estimate" or args.meshes:
+        return  # photos-end-to-end is the record of the runs alone, with estimated poses
     record("Real photos end to end: `mvgnerf run` with estimated poses", body, id="photos-end-to-end")
 
 

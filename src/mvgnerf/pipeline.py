@@ -174,7 +174,7 @@ def protocol_caption(config: CompareConfig, mvs: dict | None) -> str:
                   + ", not COLMAP's" + (" (pycolmap has no CUDA here)" if config.preset == "paper" else ""))
     mesh = f"meshes by marching cubes at tau = {config.threshold} on {config.mesh_resolution}^3"
     if config.renders_rows():
-        mesh += (f" (+renders rows: TSDF fusion of the field's depth renders of the training views on "
+        mesh += (f" (+renders rows: TSDF fusion of the field's median-depth renders of the training views on "
                  f"{config.mesh_resolution}^3, beyond the paper)")
     train = train_config(Path(config.workspace), "mvg-nerf", config)
     normals = ("normals over every sample" if train.normal_points == "all"
@@ -317,6 +317,12 @@ def _run_nerf(ws: Workspace, method: str, config: CompareConfig, out: Path, gt, 
     return result
 
 
+# Depth of the training-view renders a TSDF fuses: median, not the expected D̂. On the same fields it gave the
+# higher F and lower CD on both presets at 2 and 10 minutes (object 2 min: F 0.876 -> 0.883; truck: 0.897 -> 0.909,
+# thin recall 0.39 -> 0.71): a half-transparent pole's expected depth lies behind it.
+TSDF_DEPTH = "median"
+
+
 def _run_from_renders(ws: Workspace, parent: dict, config: CompareConfig, out: Path, gt, region, classes) -> dict:
     """A trained variant's row beyond the paper: its mesh by TSDF fusion of its renders of
     the training views (``mvgnerf mesh --from renders``); image metrics are its parent's."""
@@ -326,7 +332,8 @@ def _run_from_renders(ws: Workspace, parent: dict, config: CompareConfig, out: P
     method = parent["name"]
     seconds: dict[str, float] = {}
     t = time.perf_counter()
-    run_render(RenderConfig(workspace=ws.root, run=method, views="train", normals=False, device=config.device))
+    run_render(RenderConfig(workspace=ws.root, run=method, views="train", normals=False, depth=TSDF_DEPTH,
+                            device=config.device))
     seconds["render_train"] = time.perf_counter() - t
     mesh_path = out / "meshes" / f"{method}-renders.ply"
     result: dict = {}
@@ -659,7 +666,7 @@ class RunConfig:
     mesh_resolution: int = 256
     """Grid of the mesh along the longest side of the scene box (marching cubes or TSDF voxels)."""
     mesh_from: Literal["density", "renders"] = RUN_MESH_FROM
-    """How the mesh is made (see `mvgnerf mesh --help`): renders, TSDF fusion of the field's depth renders of every training view (they are rendered at full size after the held-out views), or density, marching cubes at --threshold (the paper's)."""
+    """How the mesh is made (see `mvgnerf mesh --help`): renders, TSDF fusion of the field's median-depth renders of every training view (rendered at full size after the held-out views), or density, marching cubes at --threshold (the paper's)."""
     threshold: float | Literal["auto"] = "auto"
     """Density level of the mesh with --mesh-from density: a number (the paper's 50) or auto (see `mvgnerf mesh --help`)."""
     render_downscale: int = 2
@@ -727,7 +734,8 @@ def run_all(config: RunConfig) -> int:
                      device=config.device),
         RenderConfig(workspace=ws.root, run=config.method, views="none", path_frames=ORBIT_FRAMES,
                      downscale=ORBIT_DOWNSCALE, normals=False, device=config.device),
-    ] + ([RenderConfig(workspace=ws.root, run=config.method, views="train", normals=False, device=config.device)]
+    ] + ([RenderConfig(workspace=ws.root, run=config.method, views="train", normals=False, depth=TSDF_DEPTH,
+                       device=config.device)]
          if config.mesh_from == "renders" else [])
 
     steps = [

@@ -19,6 +19,8 @@ from mvgnerf.nerf.rendering import (
     density_gradient_autograd,
     density_gradient_fd,
     flat_density,
+    median_depth,
+    median_depth_packed,
     normals_from_gradient,
     ray_aabb,
     render_depth,
@@ -194,6 +196,44 @@ def test_composite_with_background():
     rgb = torch.tensor([[[1.0, 0, 0], [0, 1.0, 0]]])
     out = composite_rgb(w, rgb, torch.tensor([0.0, 0.0, 1.0]))
     assert torch.allclose(out, torch.tensor([[0.25, 0.25, 0.5]]))
+
+
+def test_median_depth_is_the_first_sample_past_half_the_weight_dense_and_packed():
+    """Against a per-ray loop over the running sum; rays of different lengths, one empty,
+    one that never reaches 0.5 (its median is 0) and one that crosses it exactly."""
+    g = torch.Generator().manual_seed(5)
+    lengths = [6, 0, 9, 3, 20]
+    w = [torch.rand(n, generator=g) / n * 1.6 for n in lengths]
+    w[3] = torch.tensor([0.1, 0.1, 0.1])  # never half opaque
+    w[0] = torch.tensor([0.25, 0.25, 0.2, 0.1, 0.1, 0.1])  # reaches 0.5 at its second sample
+    t = [torch.sort(torch.rand(n, generator=g) * 3)[0] for n in lengths]
+    ray = torch.cat([torch.full((n,), r, dtype=torch.long) for r, n in enumerate(lengths)])
+    packed = median_depth_packed(torch.cat(w), torch.cat(t), ray, len(lengths))
+    for r, n in enumerate(lengths):
+        ref, acc = 0.0, 0.0
+        for i in range(n):
+            acc += float(w[r][i])
+            if acc >= 0.5:
+                ref = float(t[r][i])
+                break
+        assert float(packed[r]) == pytest.approx(ref, abs=1e-6), r
+        if n:
+            assert float(median_depth(w[r][None], t[r][None])[0]) == pytest.approx(ref, abs=1e-6), r
+    assert float(packed[0]) == pytest.approx(float(t[0][1])) and packed[1] == 0 and packed[3] == 0
+
+
+def test_median_depth_keeps_a_half_transparent_thin_surface_where_the_mean_does_not():
+    """A thin sheet that takes 60 % of the light in front of a wall: the expected depth
+    lies between them, the median on the sheet (why `render --depth median` for TSDF)."""
+    d, o = torch.tensor([[0.0, 0.0, 1.0]]), torch.zeros(1, 3)
+
+    def sheet_and_wall(x):
+        sheet = (x[:, 2] > 1.0) & (x[:, 2] < 1.01)  # optical thickness 0.916: 60 % absorbed
+        return torch.where(sheet, 91.6, torch.where(x[:, 2] > 3.0, 5000.0, 0.0))
+
+    t, w, _ = _render_density(sheet_and_wall, o, d, torch.full((1,), 0.5), torch.full((1,), 4.0), n=8192)
+    assert float(median_depth(w, t)[0]) == pytest.approx(1.0, abs=0.02)
+    assert float(render_depth(w, t, normalize=True)[0]) == pytest.approx(0.6 * 1.005 + 0.4 * 3.0, abs=0.03)
 
 
 def test_density_slab_renders_its_z_depth_on_tilted_rays():

@@ -278,6 +278,12 @@ def test_load_field_and_render(scene_copy):
     assert np.array_equal(read_image(out / "test" / f"{test_name}_rgb.png"), rgb)
     assert np.allclose(read_array(out / "test" / f"{test_name}_depth.bin"), depth, atol=1e-5)
     assert not read_array(out / "test" / f"{test_name}_normal.bin").any()
+    # median depth: the same colour; a depth on exactly the pixels that are more than half opaque
+    assert run_render(RenderConfig(scene_copy, downscale=2, normals=False, depth="median")) == 0
+    assert np.array_equal(read_image(out / "test" / f"{test_name}_rgb.png"), rgb)
+    median = read_array(out / "test" / f"{test_name}_depth.bin")
+    assert np.array_equal(median > 0, depth > 0) and (depth > 0).any()
+    assert Workspace(scene_copy).stage("render")["config"]["depth"] == "median"
 
 
 @pytest.mark.device

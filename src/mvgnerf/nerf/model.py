@@ -68,6 +68,8 @@ from mvgnerf.nerf.rendering import (
     distortion_packed,
     density_gradient_autograd,
     flat_density,
+    median_depth,
+    median_depth_packed,
     normals_from_gradient,
     ray_aabb,
     render_depth,
@@ -224,6 +226,7 @@ class RadianceModel(nn.Module):
         normal_rays: torch.Tensor | None = None,  # [R] bool: rays that need normals
         R_cam: torch.Tensor | None = None,  # [R, 3, 3] or [3, 3] cam_from_nerf rotations
         distortion: bool = False,  # also return the distortion loss per ray (fast field)
+        median: bool = False,  # also return depth_median [R] (rendering.median_depth)
     ) -> dict[str, torch.Tensor]:
         cfg = self.cfg
         o, d = origins, directions
@@ -261,6 +264,8 @@ class RadianceModel(nn.Module):
             out["rgb"] = composite_rgb(weights, rgb, bg)
             out["depth"] = render_depth(weights, t)
             out["opacity"] = weights.sum(dim=-1)
+            if median:
+                out["depth_median"] = median_depth(weights, t)
             out["num_samples"] = torch.tensor(t.numel())
             if normals:
                 S = t.shape[1]
@@ -279,6 +284,8 @@ class RadianceModel(nn.Module):
             out["rgb"] = rgb + (1.0 - opacity)[:, None] * bg
             out["depth"] = depth
             out["opacity"] = opacity
+            if median:
+                out["depth_median"] = median_depth_packed(w_k, t_k, ray, R)
             out["num_samples"] = torch.tensor(idx.numel())
             if distortion:
                 out["distortion"] = distortion_packed(w_k, t_k * dnorm[ray, 0], delta_k, ray, R)
@@ -287,14 +294,16 @@ class RadianceModel(nn.Module):
         return out
 
     @torch.no_grad()
-    def render_chunked(self, origins, directions, chunk: int = 8192, normals: bool = True, R_cam=None):
+    def render_chunked(self, origins, directions, chunk: int = 8192, normals: bool = True, R_cam=None,
+                       median: bool = False):
         """Render many rays without gradients, ``chunk`` at a time (the vanilla field, with
         its 192 dense samples per ray through an 8x256 MLP, at most 1,024); tensors on the CPU."""
         if self.cfg.field == "vanilla":
             chunk = min(chunk, 1024)
         parts: dict[str, list[torch.Tensor]] = {}
         for s in range(0, origins.shape[0], chunk):
-            res = self.render_rays(origins[s : s + chunk], directions[s : s + chunk], normals=normals, R_cam=R_cam)
+            res = self.render_rays(origins[s : s + chunk], directions[s : s + chunk], normals=normals, R_cam=R_cam,
+                                   median=median)
             for k, v in res.items():
                 if v.dim() > 0:
                     parts.setdefault(k, []).append(v.cpu())

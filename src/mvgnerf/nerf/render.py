@@ -57,25 +57,27 @@ class RenderConfig:
     """Rays rendered at once."""
     normals: bool = True
     """Also render normal maps (central-difference density gradients: about a fifth of the time); without, the normal outputs are zero."""
+    depth: Literal["expected", "median"] = "expected"
+    """Depth maps: expected, Σ w t / Σ w (the rendered depth D̂ the paper's loss supervises, normalised by opacity); median, t where a ray's accumulated weight reaches 0.5 (nerfacto's depth: a half-transparent thin surface is not averaged with what lies behind it)."""
     device: str = "auto"
     """torch device: auto, cpu, cuda, ..."""
 
 
 @torch.no_grad()
 def render_view(model: RadianceModel, vr: ViewRays, device, chunk: int = 8192,
-                normals: bool = True) -> dict[str, np.ndarray]:
-    """``rgb [H, W, 3]``, ``depth [H, W]`` (NeRF z-depth, normalised by opacity),
+                normals: bool = True, depth: str = "expected") -> dict[str, np.ndarray]:
+    """``rgb [H, W, 3]``, ``depth [H, W]`` (NeRF z-depth: expected, normalised by opacity, or median),
     ``normal [H, W, 3]`` (camera frame, unit; zeros without ``normals``), ``opacity [H, W]``."""
     o, d = vr.rays(device)
     R = vr.cam_from_nerf[:, :3].to(device)
-    out = model.render_chunked(o, d, chunk=chunk, normals=normals, R_cam=R)
+    out = model.render_chunked(o, d, chunk=chunk, normals=normals, R_cam=R, median=depth == "median")
     h, w = vr.height, vr.width
     acc = out["opacity"].clamp_min(1e-6)
     normal = out["normal"] if normals else torch.zeros(h * w, 3)
     normal = normal / normal.norm(dim=-1, keepdim=True).clamp_min(1e-6)
     return {
         "rgb": out["rgb"].reshape(h, w, 3).clamp(0, 1).numpy(),
-        "depth": (out["depth"] / acc).reshape(h, w).numpy(),
+        "depth": (out["depth_median"] if depth == "median" else out["depth"] / acc).reshape(h, w).numpy(),
         "normal": normal.reshape(h, w, 3).numpy(),
         "opacity": out["opacity"].reshape(h, w).numpy(),
     }
@@ -135,7 +137,7 @@ def run_render(config: RenderConfig) -> int:
             jobs.append(("path", v.name, resize_view(view_rays(v, norm, False), config.downscale)))
     for subset, stem, vr in tqdm(jobs, desc="rendering", unit="view"):
         folder = run_dir / "renders" / subset
-        res = render_view(model, vr, device, config.chunk, config.normals)
+        res = render_view(model, vr, device, config.chunk, config.normals, config.depth)
         write_outputs(run_dir, subset, stem, res, norm)
         outputs[subset] = str(folder.relative_to(ws.root))
         if vr.rgb is not None:

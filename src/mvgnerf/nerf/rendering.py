@@ -218,6 +218,38 @@ def render_depth(
     return depth
 
 
+def median_depth(
+    weights: torch.Tensor,  # [R, S]
+    t: torch.Tensor,  # [R, S] sample parameters, ascending
+    level: float = 0.5,
+) -> torch.Tensor:
+    """``[R]``: ``t`` of each ray's first sample whose inclusive weight sum ``Σ_{j<=i} w_j``
+    reaches ``level`` (nerfacto's "median" depth), ``0`` where the ray never does. Unlike
+    ``D̂`` it lies on one sample, so a half-transparent thin surface in front of the
+    background is not averaged with it."""
+    reached = torch.cumsum(weights, dim=-1) >= level  # [R, S]
+    first = reached.int().argmax(dim=-1)  # [R]: the first True (0 where none)
+    return torch.where(reached.any(dim=-1), t.gather(-1, first[:, None])[:, 0], torch.zeros_like(first, dtype=t.dtype))
+
+
+def median_depth_packed(
+    weights: torch.Tensor,  # [N]
+    t: torch.Tensor,  # [N]
+    ray_indices: torch.Tensor,  # [N] int64, non-decreasing
+    num_rays: int,
+    level: float = 0.5,
+) -> torch.Tensor:
+    """:func:`median_depth` on packed samples, ``[R]``."""
+    reached = (exclusive_sum_packed(weights, ray_indices, num_rays) + weights) >= level  # [N]
+    n = torch.arange(weights.shape[0], device=weights.device)
+    first = torch.full((num_rays,), weights.shape[0], dtype=torch.int64, device=weights.device)
+    first = first.scatter_reduce(0, ray_indices[reached], n[reached], reduce="amin")
+    hit = first < weights.shape[0]
+    out = t.new_zeros(num_rays)
+    out[hit] = t[first[hit]]
+    return out
+
+
 def sample_pdf(
     bins: torch.Tensor,  # [R, B+1] sorted bin edges
     weights: torch.Tensor,  # [R, B] >= 0
