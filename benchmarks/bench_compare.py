@@ -11,6 +11,7 @@ scene workspace (with its MVS priors) is kept and only the comparison is redone.
     python benchmarks/bench_compare.py --record-existing WS --note "how WS was made"
     python benchmarks/bench_compare.py --extraction WS [WS ...]   # each NeRF's mesh from density and from renders
     python benchmarks/bench_compare.py --timeline WS [WS ...] --minutes 1 2 5 10   # mvg-nerf's geometry against time
+    python benchmarks/bench_compare.py --tsdf-depth WS:RUN [WS:RUN ...]   # TSDF of expected against median depth
     python benchmarks/bench_compare.py --variants old=/tmp/old/src new=src heaviest=src:train.normal_points=heaviest \
         --clock process --threads 1     # side by side in one run (each variant a process)
 
@@ -63,6 +64,9 @@ def main() -> None:
                    help="finished comparisons: train mvg-nerf again for each of --minutes and score both its meshes "
                         "(density and renders) beside the comparison's baseline")
     p.add_argument("--minutes", type=float, nargs="+", default=[1.0, 2.0, 5.0, 10.0])
+    p.add_argument("--tsdf-depth", nargs="+", default=None, metavar="WS:RUN",
+                   help="trained runs of synthetic workspaces: the TSDF of their training-view renders with expected "
+                        "and with median depth, scored like Table 1 with the hard classes' recall")
     p.add_argument("--variants", nargs="+", default=None, metavar="NAME=SRC[:key=value,...]",
                    help="compare code versions / settings side by side (see the module doc)")
     args = p.parse_args()
@@ -72,6 +76,9 @@ def main() -> None:
         return
     if args.tau_sweep is not None:
         tau_sweep(args.tau_sweep, args.taus)
+        return
+    if args.tsdf_depth is not None:
+        tsdf_depth(args.tsdf_depth)
         return
     if args.timeline is not None:
         for ws_root in args.timeline:
@@ -295,7 +302,7 @@ def extraction(ws_root: Path) -> None:
     body = (table(["method", "mesh", "CD", "F-score", "precision", "recall", "seconds"], rows)
             + f"\n\nThe NeRF runs of the comparison in `{ws_root.name}` ({results['subtitle']}), each meshed by the "
             "comparison's marching cubes on the density and by `mvgnerf mesh --from renders`: TSDF fusion (Open3D, "
-            "256 voxels along the scene box, truncation 4 voxels) of its depth renders of every training view at full "
+            "256 voxels along the scene box, truncation 4 voxels) of its median-depth renders of every training view at full "
             "size; scored like Table 1 (CD: the sum of the two mean squared distances; F-score at 1 % of the box).")
     record(f"Mesh extraction from the field's renders on '{preset}'", body, id=f"compare-extraction-{preset}")
 
@@ -344,6 +351,40 @@ def timeline(ws_root: Path, minutes: list[float], clock: str, threads: int) -> N
             "the comparison's COLMAP fusion + Poisson, whose time is the MVS priors' (with confidence) and its own. "
             "CD: the sum of the two mean squared distances; F-score and per-class recall at 1 % of the box.")
     record(f"Geometry against training time on '{preset}'", body, id=f"compare-timeline-{preset}")
+
+
+def tsdf_depth(specs: list[str]) -> None:
+    """For each ``WS:RUN``: ``mvgnerf render --views train --depth expected|median`` and
+    ``mvgnerf mesh --from renders`` of each, scored against the scene's ground truth."""
+    from mvgnerf.data.workspace import Workspace
+    from mvgnerf.eval.geometry import evaluate_geometry, load_ground_truth, load_mesh, workspace_classes
+    from mvgnerf.eval.region import BoxRegion
+    from mvgnerf.mesh import MeshConfig, run_mesh
+    from mvgnerf.nerf import RenderConfig, run_render
+
+    rows = []
+    for spec in specs:
+        root, _, run = spec.rpartition(":")
+        ws = Workspace(Path(root))
+        norm = ws.normalization()
+        gt, _ = load_ground_truth(ws.gt_dir / "points.ply")
+        preset = (ws.stage("scene") or {}).get("config", {}).get("preset", Path(root).name)
+        steps = json.loads((ws.run_dir(run) / "log.jsonl").read_text().splitlines()[-1])["step"]
+        for depth in ("expected", "median"):
+            run_render(RenderConfig(workspace=ws.root, run=run, views="train", normals=False, depth=depth))
+            out = ws.root / "mesh" / f"{run}-renders-{depth}.ply"
+            run_mesh(MeshConfig(workspace=ws.root, run=run, source="renders", output=out, color=False))
+            r = evaluate_geometry(load_mesh(out), gt, BoxRegion(norm.box_min, norm.box_max),
+                                  classes=workspace_classes(ws))
+            pc = r["per_class"]
+            rows.append([preset, run, steps, depth, f"{r['chamfer']:.3e}", round(r["fscore"], 3),
+                         *(round(pc[c]["recall"], 3) if c in pc else "-" for c in HARD_CLASSES)])
+    body = (table(["scene", "run", "steps", "depth", "CD", "F-score", *(f"{c} recall" for c in HARD_CLASSES)], rows)
+            + "\n\nEach trained run's training views rendered at full size (`mvgnerf render --views train --depth "
+            "expected|median`) and fused by `mvgnerf mesh --from renders` (Open3D TSDF, 256 voxels along the scene "
+            "box, truncation 4 voxels). Expected: Σ w t / Σ w; median: t where the accumulated weight reaches 0.5. "
+            "CD: the sum of the two mean squared distances; F-score and recall at 1 % of the box.")
+    record("TSDF of renders: expected against median depth", body, id="mesh-tsdf-depth")
 
 
 def record_results(results: dict, preset: str, scene_s: float, compare_s: float | None, note: str) -> None:

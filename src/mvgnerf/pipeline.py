@@ -637,9 +637,10 @@ def run_compare(config: CompareConfig) -> int:
     return 0
 
 
-# `mvgnerf run`'s mesh, the better measured (benchmarks/RESULTS.md, compare-object and compare-truck):
-# renders wins on object (F 0.891 vs 0.880) but loses on truck (0.891 vs 0.904, thin recall 0.28 vs 0.76); at
-# run's 5 minutes (compare-timeline-*) renders' F is 0.014 / 0.003 higher, but truck's CD and thin recall are worse
+# `mvgnerf run`'s mesh, by measurement (benchmarks/RESULTS.md): the TSDF of median-depth renders leads density by
+# 0.015 F on object but 0.003 on truck (compare-object, compare-truck; run-to-run noise is ~0.01) and loses truck's
+# thin recall (0.85 vs 0.90); on DTU's photos density's IoU is 0.02 higher (photos-dtu-meshes*), and renders would
+# add a full-size render of every training view (minutes on real photos)
 RUN_MESH_FROM = "density"
 
 
