@@ -2,7 +2,7 @@
 
 ``--from density`` (the paper's): marching cubes on the density at ``tau``.
 ``--from renders``: TSDF fusion (:mod:`mvgnerf.mesh.tsdf`) of the run's depth renders of
-the training views, ``WS/nerf/RUN/renders/train/`` (``mvgnerf render --views train``).
+the training views, ``WS/nerf/RUN/renders/train/`` (``mvgnerf render --views train --depth median``).
 
 The trained field comes from the nerf stage through one function,
 :func:`load_trained_field` (``mvgnerf.nerf.load_field``); this is the only place the
@@ -171,10 +171,9 @@ def _mesh_from_renders(config: MeshConfig, ws: Workspace, norm: Normalization, r
     views = render_depth_views(ws, run_dir)
     vertices, faces, colors = fuse_depth_maps(views, norm.box_min, norm.box_max, config.resolution)
     if config.crop and len(faces):
-        if colors is None:
-            vertices, faces = crop_to_box(vertices, faces, norm.box_min, norm.box_max)
-        else:
-            vertices, faces, colors = crop_to_box(vertices, faces, norm.box_min, norm.box_max, colors)
+        vertices, faces, *rest = crop_to_box(vertices, faces, norm.box_min, norm.box_max,
+                                             *([] if colors is None else [colors]))
+        colors = rest[0] if rest else None
     return vertices, faces, colors, len(views)
 
 
@@ -248,8 +247,8 @@ def _run_mesh_from_renders(config: MeshConfig, ws: Workspace, start: float) -> i
     path = run_path(ws, config.run)
     _, norm, metadata = load_trained_field(path, device)  # the run's normalisation and name
     run_name = (metadata.get("run_name") if isinstance(metadata, dict) else None) or Path(path).name
-    run_dir = path if (Path(path) / "renders").exists() or config.run else ws.run_dir(run_name)
-    vertices, faces, colors, n_views = _mesh_from_renders(config, ws, norm, Path(run_dir))
+    run_dir = Path(path) if config.run else ws.run_dir(run_name)  # run_path is the workspace for its latest run
+    vertices, faces, colors, n_views = _mesh_from_renders(config, ws, norm, run_dir)
     if len(faces) == 0:
         raise MvgnerfError("TSDF fusion of the depth renders gave an empty mesh",
                            hint="check the renders (WS/nerf/RUN/renders/train/*_depth.png)")

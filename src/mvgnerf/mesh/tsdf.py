@@ -3,7 +3,7 @@
 What nerfstudio's ``ns-export tsdf`` does: each view's z-depth map (world units, ``0`` =
 nothing there) is back-projected with its camera and integrated into a truncated signed
 distance volume; the mesh is its zero level set. ``mvgnerf mesh --from renders`` fuses the
-trained field's renders of the training views (``mvgnerf render --views train``), so
+trained field's renders of the training views (``mvgnerf render --views train --depth median``), so
 the surface comes from where the field's *rendered* depth puts it, which volume rendering
 trains, rather than from a density level ``tau`` it never sees.
 
