@@ -3,6 +3,8 @@
     .venv/bin/python benchmarks/bench_mvs.py                 # 320x240 scene, 4/6/8 sources, 800x600 memory
     .venv/bin/python benchmarks/bench_mvs.py --quick         # 8 views, no 800x600 run (a smoke test)
     .venv/bin/python benchmarks/bench_mvs.py --only-dtu --dtu ../shared/data/dtu_scan24   # real photos
+    .venv/bin/python benchmarks/bench_mvs.py --settings default='{}' geom1='{"geom_iterations": 1}' \\
+        --presets object truck           # settings side by side on both presets (6 sources unless set)
 
 Accuracy (see :mod:`mvgnerf.mvs.metrics`) is over every training image of the 30-view
 ``object`` scene at 320x240: textured pixels (objects not tagged textureless/shiny, the
@@ -47,11 +49,11 @@ def load() -> str:
     return " ".join(f"{x:.2f}" for x in os.getloadavg())
 
 
-def scene(out: Path, width: int, height: int, views: int) -> Path:
+def scene(out: Path, width: int, height: int, views: int, preset: str = "object") -> Path:
     if not (out / "manifest.json").exists():
         from mvgnerf.scenes.synthetic import SceneConfig, generate_scene
 
-        generate_scene(SceneConfig(output=out, width=width, height=height, num_views=views))
+        generate_scene(SceneConfig(output=out, preset=preset, width=width, height=height, num_views=views))
     return out
 
 
@@ -388,6 +390,22 @@ def _dtu_lines(d: dict) -> str:
     return "\n".join(lines)
 
 
+def settings_report(runs: list[tuple[str, str, dict]], kernel: dict) -> str:
+    """One row per (preset, setting): accuracy of the geometric maps, completeness, time per image."""
+    rows = ["| preset | setting | options | within 1 % | within 5 % | median normal (deg) | completeness (fg) "
+            "| s / image (wall) | photometric s | geometric s | CPU s / image | fused within 0.01 | load before / after |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for preset, name, r in runs:
+        m, t, f = r["geometric"], r["per_pass_s"], r["fusion"]
+        rows.append(f"| {preset} | {name} | `{json.dumps(r['options'])}` | {m['within_1pct']:.3f} | {m['within_5pct']:.3f} "
+                    f"| {m['median_normal_deg']:.2f} | {m['completeness']:.3f} | {r['s_per_image']:.2f} "
+                    f"| {t.get('photometric', 0):.2f} | {t.get('geometric', 0):.2f} | {r['cpu_s_per_image']:.2f} "
+                    f"| {f['within_0.01']:.3f} | {r['load_before']} / {r['load_after']} |")
+    return "\n".join(rows + ["", f"Cost kernel: {kernel.get('threads')} threads; the settings ran one after another, "
+                              "each in a fresh process on a fresh copy of the scene (the first run of a process "
+                              "includes loading, not the kernel's build)."])
+
+
 def report(runs: list[dict], memory: list[dict], kernel: dict, dtu: dict | None = None) -> str:
     lines = [f"Cost kernel, half a 320x240 image x 4 sources x 36 samples ({kernel['threads']} threads, load "
              f"{kernel['load']}): torch {fmt(kernel['torch_s'])} s"
@@ -436,8 +454,34 @@ def main() -> None:
     ap.add_argument("--dtu-reuse", action="store_true",
                     help="keep the DTU workspace's MVS maps when they were made with the same options "
                          "(timings are then those of that run)")
+    ap.add_argument("--settings", nargs="+", default=None, metavar="NAME=JSON",
+                    help="compare MvsConfig settings side by side (max_src 6 unless set) on --presets")
+    ap.add_argument("--presets", nargs="+", default=["object"], help="--settings: built-in scenes (320x240, 30 views)")
     args = ap.parse_args()
     sys.path.insert(0, str(REPO / "src"))
+    if args.settings:
+        kernel = worker(["--kernel-worker"])
+        runs = []
+        for preset in args.presets:
+            ws = scene(args.workdir / f"scene_{preset}_320x240_30", 320, 240, 30, preset)
+            for spec in args.settings:
+                name, opts = spec.split("=", 1)
+                opts = {"max_src": 6, **json.loads(opts)}
+                print(f"mvs on {preset}: {name} {opts} ...", flush=True)
+                runs.append((preset, name, worker(["--worker", str(ws), str(args.workdir / f"mvs_{preset}_{name}"),
+                                                   json.dumps(opts)])))
+                print(settings_report(runs[-1:], kernel).splitlines()[2], flush=True)
+        body = (f"{platform.platform()}, {os.cpu_count()} CPUs; load averages (1, 5, 15 min) per run.\n\n"
+                + settings_report(runs, kernel) + "\n\nAccuracy and completeness as in `mvs-stage` (textured "
+                "pixels with an estimate; completeness over the foreground mask), geometric maps.")
+        if args.no_append:
+            print(body)
+        else:
+            sys.path.insert(0, str(REPO / "benchmarks"))
+            from common import record
+
+            record("MVS settings side by side: accuracy against time", body, id="mvs-speed-accuracy")
+        return
     args.workdir.mkdir(parents=True, exist_ok=True)
     views = 8 if args.quick else 30
     ws = scene(args.workdir / f"scene_320x240_{views}", 320, 240, views)
