@@ -126,6 +126,8 @@ COMPARE_TRAIN_BEFORE = {
     "checkpoint_every": 1000, "checkpoint_minutes": 2.0, "log_every": 50, "seed": 0, "resume": False,
     "overwrite": True, "device": "auto", "threads": 0, "progress": True, "nproc": 1,
 }
+# options added since, whose defaults leave these methods' training as it was (off, or mvg-sdf's only)
+COMPARE_TRAIN_BEFORE |= {"occ_prior_steps": 0, "lambda_eikonal": 0.001, "sdf_beta": 0.01}
 # the same with `--preset paper` (`mvgnerf train --preset paper`'s settings)
 PAPER_TRAIN_BEFORE = {**COMPARE_TRAIN_BEFORE, "preset": "paper", "field": "vanilla", "steps": 250000, "max_minutes": 0.0,
                       "batch_rays": 1024, "lr": 0.0005, "lambda_geom": 0.1, "normal_points": "all"}

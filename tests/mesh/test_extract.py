@@ -164,3 +164,35 @@ def test_vertex_colors_seen_head_on(tmp_path):
     assert len(back.vertices) == len(v) and len(back.faces) == len(f)
     np.testing.assert_array_equal(back.visual.vertex_colors[:, :3], rgb)
     assert [p.name for p in tmp_path.iterdir()] == ["m.ply"]  # no temporary left behind
+
+
+def laplace_sphere(center, radius, beta):
+    """VolSDF's Laplace density of a sphere's signed distance s outside it, in log space as
+    mvg-sdf reads it: sigma = exp(-s / beta) / (2 beta), exponential in s inside too."""
+    c = torch.as_tensor(center, dtype=torch.float32)
+
+    def density(x: torch.Tensor) -> torch.Tensor:
+        s = (x - c.to(x)).norm(dim=-1) - radius
+        return torch.exp((-s / beta).clamp(max=15.0)) / (2 * beta)
+
+    return density
+
+
+def test_sdf_level_of_a_laplace_sphere_lies_on_the_sphere():
+    """``--from sdf``'s level function at 0 on an analytic SDF field: within a tenth of a
+    voxel of the sphere (s is linear along the edges up to the curvature), where
+    marching the density itself at 1/(2 beta) errs more (exponential along the edges)."""
+    from mvgnerf.mesh.extract import sdf_level
+
+    c, r, beta = np.array([0.05, -0.1, 0.0]), 0.55, 0.02
+    density = laplace_sphere(c, r, beta)
+    level = sdf_level(density, beta)
+    x = torch.tensor([[c[0] + r, c[1], c[2]], [c[0], c[1], c[2] + r + beta]], dtype=torch.float32)
+    assert level(x).tolist() == pytest.approx([0.0, -1.0], abs=1e-4)  # -s / beta
+    _, h = grid_shape(*BOX, 48)
+    v, f = extract_mesh(level, *BOX, resolution=48, threshold=0.0)
+    err_sdf = np.abs(np.linalg.norm(v - c, axis=1) - r)
+    assert len(f) > 0 and err_sdf.max() < 0.1 * h
+    v_d, _ = extract_mesh(density, *BOX, resolution=48, threshold=1 / (2 * beta))
+    err_density = np.abs(np.linalg.norm(v_d - c, axis=1) - r)
+    assert err_density.max() < h and err_density.mean() > 2 * err_sdf.mean()

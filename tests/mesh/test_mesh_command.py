@@ -167,3 +167,33 @@ def test_mesh_from_depth_renders_is_the_ball(ws, fake_nerf):
     r = np.linalg.norm(mesh.vertices - CENTER, axis=1)
     assert len(mesh.faces) > 1000 and np.abs(r - RADIUS).max() < voxel
     assert Workspace(ws.root).stage("mesh")["views"] == 5
+
+
+class LaplaceBallField(BallField):
+    """The ball as an mvg-sdf field: VolSDF's density exp(-s / beta) / (2 beta) of its signed distance."""
+
+    beta = 0.05
+
+    def density(self, x: torch.Tensor) -> torch.Tensor:
+        s = (x - self.c).norm(dim=-1) - self.r
+        return torch.exp((-s / self.beta).clamp(max=15.0)) / (2 * self.beta)
+
+
+def test_from_sdf_marches_the_signed_distance_at_zero(ws, monkeypatch):
+    """``--from sdf`` on an analytic SDF field: the mesh lies on the ball (world units)
+    within a tenth of a voxel, named RUN-sdf.ply, with beta in the manifest; a run whose
+    model has no beta (not mvg-sdf) is refused with a hint."""
+    meta = {"run_name": "sdf-run", "method": "mvg-sdf", "model_config": {"eikonal_beta": LaplaceBallField.beta}}
+    module = types.ModuleType("mvgnerf.nerf")
+    module.load_field = lambda path, device: (LaplaceBallField(device), NORM, dict(meta))
+    monkeypatch.setitem(sys.modules, "mvgnerf.nerf", module)
+    assert run_mesh(MeshConfig(ws.root, source="sdf", resolution=48, device="cpu", color=False)) == 0
+    mesh = trimesh.load(ws.root / "mesh" / "sdf-run-sdf.ply", process=False)
+    voxel = 4.0 / 47  # the scene box's side over the grid's intervals, world units
+    assert np.abs(np.linalg.norm(mesh.vertices - CENTER, axis=1) - RADIUS).max() < 0.1 * voxel
+    entry = ws.stage("mesh")
+    assert entry["source"] == "sdf" and entry["sdf_beta"] == 0.05 and entry["density_level"] == pytest.approx(10.0)
+    meta.update(method="mvg-nerf", model_config={"eikonal_beta": 0.0})
+    with pytest.raises(MvgnerfError, match="no signed distance") as err:
+        run_mesh(MeshConfig(ws.root, source="sdf", resolution=24, device="cpu", color=False))
+    assert "mvg-sdf" in err.value.hint

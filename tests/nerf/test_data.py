@@ -29,3 +29,17 @@ def test_orbit_stays_within_the_arc_the_cameras_span(span_deg, full):
     else:
         assert np.all((az >= 30 - 1) & (az <= 30 + span_deg + 1)), az
         assert np.ptp(az) > span_deg - 2
+
+
+def test_view_maps_puts_each_views_rays_back_in_its_pixels():
+    import torch
+
+    from mvgnerf.nerf.data import view_maps
+
+    a = torch.arange(6.0).reshape(2, 3)  # view 0: 2x3
+    b = torch.arange(4.0).reshape(2, 2) + 10  # view 1: 2x2
+    values = torch.cat([a.reshape(-1), b.reshape(-1)])
+    view = torch.tensor([0] * 6 + [1] * 4)
+    maps = view_maps(values, view, [(2, 3), (2, 2)])
+    assert maps.shape == (2, 2, 3)
+    assert torch.equal(maps[0], a) and torch.equal(maps[1, :, :2], b) and (maps[1, :, 2] == 0).all()

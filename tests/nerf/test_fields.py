@@ -121,6 +121,27 @@ def test_fused_central_differences_match_the_generic_function():
 
 
 @needs_kernel
+def test_fused_six_densities_match_the_generic_points():
+    """FastField.fd_densities (kernel) against Field.fd_densities (the field's density at
+    x ± h e_k built in torch), values and parameter gradients, near the box's faces."""
+    from mvgnerf.nerf.fields import Field
+
+    f = _small_field()
+    x, _ = _points(300)
+    x = x.clamp(-1.52, 1.52)
+    w = torch.randn(len(x), 6, generator=torch.Generator().manual_seed(4))
+    out = {}
+    for fused in (True, False):
+        f.zero_grad()
+        sig = f.fd_densities(x, 0.03) if fused else Field.fd_densities(f, x, 0.03)
+        (sig * w).sum().backward()
+        out[fused] = (sig.detach(), f.table.grad.clone())
+    for a, b in zip(out[True], out[False]):
+        assert (a - b).abs().max() <= 1e-4 * b.abs().max().clamp_min(1e-6)
+    assert (out[True][0] == 0).any() and out[True][0].max() > 0
+
+
+@needs_kernel
 def test_fused_kernel_is_deterministic():
     f = _small_field()
     x, d = _points()
@@ -262,6 +283,68 @@ def test_occupancy_update_is_a_max_ema_over_the_visited_cells():
     assert torch.allclose(grid.occs, ref, atol=1e-6)
     mean = ref[ref >= 0].mean()
     assert torch.equal(grid.binary, (ref > mean) & (ref >= 0))
+
+
+def _ball_views(eyes, radius, size=96, f=80.0):
+    """Exact z-depth maps ``[V, H, W]`` of a ball of ``radius`` at the origin (0: the ray
+    misses it) seen from ``eyes``, with ``K [V, 3, 3]`` and ``cam_from_world [V, 3, 4]``."""
+    from mvgnerf.data.camera import look_at
+
+    K = torch.tensor([[f, 0, size / 2], [0, f, size / 2], [0, 0, 1.0]], dtype=torch.float64)
+    v, u = torch.meshgrid(torch.arange(size, dtype=torch.float64) + 0.5, torch.arange(size, dtype=torch.float64) + 0.5,
+                          indexing="ij")
+    d_cam = torch.stack([u, v, torch.ones_like(u)], -1) @ torch.linalg.inv(K).T  # [H, W, 3], z = 1
+    cams, depths = [], []
+    for eye in eyes:
+        cam = torch.tensor(look_at(eye, [0.0, 0, 0], [0, 0, 1.0]))
+        R, t = cam[:, :3], cam[:, 3]
+        o = -R.T @ t
+        d = d_cam @ R  # world directions (rows: R^T d_cam)
+        a, b, c = (d * d).sum(-1), 2 * (d @ o), o @ o - radius**2
+        disc = b * b - 4 * a * c
+        hit = (-b - disc.clamp_min(0).sqrt()) / (2 * a)
+        depths.append(torch.where(disc > 0, hit, torch.zeros_like(hit)))
+        cams.append(cam)
+    V = len(eyes)
+    return K.float().expand(V, 3, 3), torch.stack(cams).float(), torch.stack(depths).float()
+
+
+def test_free_from_priors_carves_only_what_two_confident_views_see_through():
+    """A ball of radius 0.8 seen by two cameras: no free cell reaches into the ball (a
+    cell's centre farther than radius + its half-diagonal), the cells on the first
+    camera's axis between it and the ball are free, and they are not with one view of
+    the two unsure there, nor when three views must agree."""
+    grid = OccupancyGrid(torch.tensor([[-2.0] * 3, [2.0] * 3]), resolution=16)
+    K, cams, depth = _ball_views([[3.0, 0, 0], [3.0, 0.4, 0.3]], 0.8)
+    conf = torch.ones_like(depth)
+    n = grid.free_from_priors(K, cams, depth, conf, min_views=2)
+    centres = grid.cell_centers(torch.nonzero(grid.prior_free).flatten())
+    half_diag = 0.5 * 3**0.5 * 4.0 / 16
+    assert n == len(centres) > 0
+    assert (centres.norm(dim=-1) > 0.8 + half_diag).all()
+    on_axis = grid.cell_index(torch.tensor([[1.6, 0.1, 0.1], [1.9, 0.1, 0.1]]))
+    assert grid.prior_free[on_axis].all()
+    behind = grid.cell_index(torch.tensor([[-1.1, 0.1, 0.1], [0.1, 0.1, 0.1]]))
+    assert not grid.prior_free[behind].any()
+    assert grid.free_from_priors(K, cams, depth, conf, min_views=3) == 0
+    unsure = conf.clone()
+    unsure[1] = 0.2
+    grid.free_from_priors(K, cams, depth, unsure, min_views=2)
+    assert not grid.prior_free[on_axis].any()
+    assert grid.free_from_priors(K, cams, depth, unsure, min_views=1) >= n  # the sure view alone
+
+
+def test_update_holds_prior_free_cells_empty():
+    """With ``hold_free`` a prior-free cell stays unoccupied however dense; its value is
+    still updated, so without the hold it is occupied again."""
+    grid = OccupancyGrid(torch.tensor([[-1.0] * 3, [1.0] * 3]), resolution=8)
+    grid.prior_free[: 8**3 // 2] = True
+    dense = lambda x: torch.full((x.shape[0],), 100.0)  # noqa: E731
+    grid.update(dense, threshold=1.0, warmup=True, hold_free=True)
+    assert not grid.binary[: 8**3 // 2].any() and grid.binary[8**3 // 2 :].all()
+    assert (grid.occs == 100.0).all()
+    grid.update(dense, threshold=1.0, warmup=True)
+    assert grid.binary.all()
 
 
 def _random_grid(resolution: int, seed: int) -> OccupancyGrid:

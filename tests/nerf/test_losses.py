@@ -100,3 +100,14 @@ def test_geometric_gradients_reach_depth_and_normals():
     pred = {k: v.clone().requires_grad_(True) for k, v in pred.items()}
     mvg_losses(pred, batch, METHODS["mvg-nerf"])["total"].backward()
     assert pred["depth"].grad.abs().sum() > 0 and pred["normal"].grad.abs().sum() > 0
+
+
+def test_mvg_sdf_adds_the_weighted_eikonal_term_to_mvg_nerfs():
+    pred, batch = _case()
+    base = mvg_losses(pred, batch, METHODS["mvg-nerf"], lambda_geom=0.1)
+    pred["eikonal"] = torch.tensor(0.7)
+    sdf = mvg_losses(pred, batch, METHODS["mvg-sdf"], lambda_geom=0.1, lambda_eikonal=0.05)
+    assert sdf["eikonal"].item() == pytest.approx(0.7)
+    assert sdf["total"].item() == pytest.approx(base["total"].item() + 0.05 * 0.7)
+    assert "eikonal" not in mvg_losses(pred, batch, METHODS["mvg-nerf"], lambda_eikonal=0.05)
+    assert METHODS["mvg-sdf"].priors == METHODS["mvg-nerf"].priors

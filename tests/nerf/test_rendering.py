@@ -18,6 +18,8 @@ from mvgnerf.nerf.rendering import (
     distortion_packed,
     density_gradient_autograd,
     density_gradient_fd,
+    eikonal_residual,
+    fd_log_gradient,
     flat_density,
     median_depth,
     median_depth_packed,
@@ -408,3 +410,23 @@ def test_packed_rendering_on_the_device_matches_dense_compositing(device):
     assert torch.allclose(depth.cpu(), render_depth(w_ref, t).detach(), atol=1e-5)
     assert torch.allclose(opacity.cpu(), w_ref.sum(-1).detach(), atol=1e-5)
     assert torch.allclose(sig_d.grad.cpu().reshape(R, S), grad_ref, atol=1e-4)
+
+
+def test_log_gradient_is_exact_for_an_exponential_density_and_the_eikonal_is_zero_at_one_over_beta():
+    """σ = exp(a · x + b): central differences of log σ give a exactly, those of σ
+    divided by σ are off by sinh(h a_k) / (h a_k); the eikonal residual of
+    s = -β (log σ + log 2β) vanishes where |a| = 1/β and is (β|a| - 1)² elsewhere."""
+    beta, h = 0.02, 0.01
+    a = torch.tensor([30.0, -40.0, 0.0])  # |a| = 50 = 1 / beta
+    fn = lambda x: torch.exp(x @ a + 0.3)  # noqa: E731
+    x = torch.rand(64, 3, generator=torch.Generator().manual_seed(0), dtype=torch.float32) * 0.1
+    eye = torch.eye(3) * h
+    sig6 = fn((x[:, None, :] + torch.cat([eye, -eye])[None]).reshape(-1, 3)).view(-1, 6)
+    lg, valid = fd_log_gradient(sig6, h)
+    assert valid.all() and torch.allclose(lg, a.expand_as(lg), atol=2e-3)
+    naive = density_gradient_fd(fn, x, h) / fn(x)[:, None]
+    assert naive[:, 0].mean() == pytest.approx(float(torch.sinh(torch.tensor(h * 30.0)) / h), rel=1e-3)
+    assert eikonal_residual(lg, beta).max() < 1e-5
+    assert eikonal_residual(2 * lg, beta).mean().item() == pytest.approx(1.0, rel=1e-3)  # (2 - 1)^2
+    sig6[0, 4] = 0.0  # an offset outside the box
+    assert not fd_log_gradient(sig6, h)[1][0] and fd_log_gradient(sig6, h, ceiling=1e-9)[1].sum() == 0

@@ -377,3 +377,44 @@ def test_time_based_checkpoints_survive_a_kill(scene_copy):
     assert step >= 3, proc.stderr.read()[-2000:]
     cfg = tiny(scene_copy, steps=step + 2, resume=True, checkpoint_every=0)
     assert run_train(cfg) == 0 and read_checkpoint(ckpt)["step"] == step + 2
+
+
+def test_occupancy_prior_frees_cells_in_front_of_the_exact_surface_and_holds_them(scene_copy):
+    """With exact priors (the GT maps, confidence 1) the cells the prior frees hold no
+    ground-truth surface point; while the hold lasts none of them is occupied; methods
+    without priors free nothing."""
+    from mvgnerf.data.ply import read_point_ply
+
+    run = train_mod._Run(tiny(scene_copy, method="mvg-nerf", occ_prior_steps=4, steps=6))
+    run.prepare()
+    grid = run.model.occupancy
+    assert run.bank_stats["occ_prior_free_cells"] == int(grid.prior_free.sum()) > 0
+    pts = read_point_ply(scene_copy / "gt" / "points.ply")
+    x = torch.tensor(run.norm.nerf_from_world_points(np.stack([pts["x"], pts["y"], pts["z"]], 1)), dtype=torch.float32)
+    inside = ((x >= grid.aabb[0]) & (x <= grid.aabb[1])).all(-1)
+    assert inside.sum() > 100
+    assert not grid.prior_free[grid.cell_index(x[inside])].any()
+    for _ in range(4):
+        run.train_step()
+        run.step += 1
+        assert not (grid.binary & grid.prior_free).any()
+    plain = train_mod._Run(tiny(scene_copy, method="nerf", occ_prior_steps=4))
+    plain.prepare()
+    assert not plain.model.occupancy.prior_free.any() and "occ_prior_free_cells" not in plain.bank_stats
+
+
+def test_mvg_sdf_trains_with_the_eikonal_term(scene_copy):
+    """mvg-sdf: the model reads β, every logged step has the eikonal term, the total is
+    the sum of the weighted terms, and the eikonal term falls when it dominates."""
+    cfg = tiny(scene_copy, method="mvg-sdf", steps=30, lr=2e-2, lambda_eikonal=1.0, sdf_beta=0.2)
+    assert run_train(cfg) == 0
+    run_dir = scene_copy / "nerf" / "mvg-sdf-fast"
+    state = read_checkpoint(run_dir / CHECKPOINT_NAME)
+    assert state["model_config"]["eikonal_beta"] == 0.2
+    steps = [json.loads(line) for line in (run_dir / "log.jsonl").read_text().splitlines()]
+    steps = [e for e in steps if "total" in e]
+    assert all("eikonal" in e and e["eikonal"] > 0 for e in steps)
+    e = steps[-1]
+    want = e["rgb"] + 0.3 * (e["depth"] + e["normal"]) + 1.0 * e["eikonal"]
+    assert abs(e["total"] - want) < 1e-5 + 1e-3 * e["total"]
+    assert np.mean([e["eikonal"] for e in steps[-5:]]) < 0.5 * np.mean([e["eikonal"] for e in steps[:5]])

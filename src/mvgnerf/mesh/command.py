@@ -3,6 +3,8 @@
 ``--from density`` (the paper's): marching cubes on the density at ``tau``.
 ``--from renders``: TSDF fusion (:mod:`mvgnerf.mesh.tsdf`) of the run's depth renders of
 the training views, ``WS/nerf/RUN/renders/train/`` (``mvgnerf render --views train --depth median``).
+``--from sdf``: an ``mvg-sdf`` run's signed distance ``s = -β (log σ + log 2β)`` marched
+at ``s = 0`` (:func:`~mvgnerf.mesh.extract.sdf_level`), written as ``WS/mesh/RUN-sdf.ply``.
 
 The trained field comes from the nerf stage through one function,
 :func:`load_trained_field` (``mvgnerf.nerf.load_field``); this is the only place the
@@ -33,6 +35,7 @@ from mvgnerf.mesh.extract import (
     DEFAULT_CHUNK,
     crop_to_box,
     extract_mesh,
+    sdf_level,
     vertex_colors,
     vertex_normals,
     write_mesh_ply,
@@ -46,8 +49,8 @@ class MeshConfig:
 
     workspace: tyro.conf.Positional[Annotated[Path, tyro.conf.arg(metavar="WORKSPACE")]]
     """Workspace holding a trained NeRF (written by `mvgnerf train`)."""
-    source: Annotated[Literal["density", "renders"], tyro.conf.arg(name="from")] = "density"
-    """density: marching cubes on the field's density at --threshold (the paper's); renders: TSDF fusion (Open3D) of the run's depth renders of the training views (make them with `mvgnerf render WS --views train --depth median`; `run` and `compare` render them so), on the scene box at --resolution (beyond the paper)."""
+    source: Annotated[Literal["density", "renders", "sdf"], tyro.conf.arg(name="from")] = "density"
+    """density: marching cubes on the field's density at --threshold (the paper's); renders: TSDF fusion (Open3D) of the run's depth renders of the training views (make them with `mvgnerf render WS --views train --depth median`; `run` and `compare` render them so), on the scene box at --resolution (beyond the paper); sdf: an mvg-sdf run's signed distance marched at its zero level (--threshold is not used)."""
     run: str | None = None
     """Training run to mesh: a run name (WS/nerf/RUN) or a path (default: the workspace's latest run)."""
     resolution: int = 256
@@ -191,7 +194,17 @@ def run_mesh(config: MeshConfig) -> int:
     box_min, box_max = _grid_box(norm, config.grid)
 
     threshold_info: dict = {}
-    if config.threshold == "auto":
+    level_fn, suffix = field.density, ""
+    if config.source == "sdf":
+        beta = float((metadata.get("model_config") or {}).get("eikonal_beta", 0.0))
+        if not beta > 0:
+            raise MvgnerfError(
+                f"run {metadata.get('run_name')} is a {metadata.get('method')} run: its density is no signed distance",
+                hint="train with `mvgnerf train WS --method mvg-sdf`, or mesh with --from density",
+            )
+        level_fn, threshold, suffix = sdf_level(field.density, beta), 0.0, "-sdf"
+        threshold_info = {"sdf_beta": beta, "density_level": 1.0 / (2.0 * beta)}
+    elif config.threshold == "auto":
         origins, directions = camera_rays(ws, norm, config.auto_rays, seed=0, device=device)
         threshold_info = auto_threshold(field.density, origins, directions, box_min, box_max, chunk=config.chunk)
         threshold = threshold_info["threshold"]
@@ -201,9 +214,14 @@ def run_mesh(config: MeshConfig) -> int:
 
     crop = (norm.box_min, norm.box_max) if config.crop else None
     vertices, faces = extract_mesh(
-        field.density, box_min, box_max, config.resolution, threshold, config.chunk, device,
+        level_fn, box_min, box_max, config.resolution, threshold, config.chunk, device,
         normalization=norm, largest_component=config.largest_component, crop=crop,
     )
+    if len(faces) == 0 and config.source == "sdf":
+        raise MvgnerfError(
+            f"the signed distance never crosses 0 (sigma = {threshold_info['density_level']:.4g}) inside the box: "
+            "the mesh is empty", hint="train longer, or mesh with --from density --threshold auto",
+        )
     if len(faces) == 0:
         raise MvgnerfError(
             f"the density never crosses tau = {threshold:.4g} inside the box: the mesh is empty",
@@ -217,10 +235,16 @@ def run_mesh(config: MeshConfig) -> int:
         )
     run_name = metadata.get("run_name") if isinstance(metadata, dict) else None
     name = Path(config.run).name if config.run else (run_name or "nerf")
-    out = config.output if config.output is not None else ws.root / "mesh" / f"{name}.ply"
-    seconds = _write_and_record(config, ws, out, vertices, faces, colors, start, run_path(ws, config.run),
-                                threshold=threshold, threshold_auto=threshold_info or None)
-    print(f"wrote {out}: {len(vertices)} vertices, {len(faces)} faces (tau = {threshold:.4g}) in {seconds:.1f} s")
+    out = config.output if config.output is not None else ws.root / "mesh" / f"{name}{suffix}.ply"
+    if config.source == "sdf":
+        seconds = _write_and_record(config, ws, out, vertices, faces, colors, start, run_path(ws, config.run),
+                                    source="sdf", **threshold_info)
+        level = f"s = 0, sigma = {threshold_info['density_level']:.4g}"
+    else:
+        seconds = _write_and_record(config, ws, out, vertices, faces, colors, start, run_path(ws, config.run),
+                                    threshold=threshold, threshold_auto=threshold_info or None)
+        level = f"tau = {threshold:.4g}"
+    print(f"wrote {out}: {len(vertices)} vertices, {len(faces)} faces ({level}) in {seconds:.1f} s")
     return 0
 
 

@@ -290,6 +290,20 @@ def vertex_colors(
     return np.round(rgb * 255.0).astype(np.uint8).reshape(-1, 3)
 
 
+def sdf_level(density_fn: DensityFn, beta: float, floor: float = 1e-30) -> DensityFn:
+    """``-s / β = log σ + log 2β`` of an mvg-sdf field (``s = -β (log σ + log 2β)``, VolSDF's
+    Laplace density outside a surface), positive inside: its level 0 is the surface
+    ``s = 0``. Marching it interpolates ``s`` linearly along the grid edges, exact for a
+    planar surface, where interpolating ``σ`` (exponential in ``s``) would bias the
+    vertices outwards."""
+    shift = math.log(2.0 * beta)
+
+    def level(x: torch.Tensor) -> torch.Tensor:
+        return torch.log(density_fn(x).clamp_min(floor)) + shift
+
+    return level
+
+
 def extract_mesh(
     density_fn: DensityFn,
     box_min: np.ndarray,

@@ -90,6 +90,17 @@ class RayBank:
         return RayBank(*(getattr(self, f).to(device) for f in self.__dataclass_fields__))
 
 
+def view_maps(
+    values: torch.Tensor,  # [M] per ray of a RayBank, its views' pixels in row-major order
+    view: torch.Tensor,  # [M] long
+    sizes: list[tuple[int, int]],  # (height, width) per view
+) -> torch.Tensor:  # [V, H, W], H, W the largest; zero outside a smaller view
+    out = torch.zeros(len(sizes), max(h for h, _ in sizes), max(w for _, w in sizes), dtype=values.dtype)
+    for v, (h, w) in enumerate(sizes):
+        out[v, :h, :w] = values[view == v].reshape(h, w)
+    return out
+
+
 def build_ray_bank(ws: Workspace, views: list[View], norm: Normalization, priors: bool,
                    confidence_mode: str = "reprojection") -> tuple[RayBank, dict]:
     """Rays of ``views`` with colours and (if ``priors``) MVS priors, the confidence maps of

@@ -120,6 +120,11 @@ class Field(nn.Module):
         (:func:`~mvgnerf.nerf.rendering.density_gradient_fd`); fields may fuse it."""
         return density_gradient_fd(self.density, x, h, return_density=True)
 
+    def fd_densities(self, x: torch.Tensor, h: float) -> torch.Tensor:  # [N, 3] -> [N, 6]
+        """``σ`` at the six points ``x ± h e_k``, point-major: columns ``+x, +y, +z, -x, -y, -z``."""
+        eye = torch.eye(3, device=x.device, dtype=x.dtype) * h
+        return self.density((x[:, None, :] + torch.cat([eye, -eye])[None]).reshape(-1, 3)).view(-1, 6)
+
 
 class VanillaField(Field):
     """NeRF's MLP (Mildenhall et al. 2020), as used by MVG-NeRF."""
@@ -240,10 +245,17 @@ class FastField(Field):
         one fused call, point-major; else the generic function."""
         if x.shape[0] == 0 or not self.kernel_active(x):
             return super().density_gradient_fd(x, h)
+        sig = self.fd_densities(x, h)  # [P, 6]: +x, +y, +z, -x, -y, -z
+        return (sig[:, :3] - sig[:, 3:]) / (2.0 * h), sig.mean(dim=1)
+
+    def fd_densities(self, x: torch.Tensor, h: float) -> torch.Tensor:  # [P, 3] -> [P, 6]
+        """The six densities of :meth:`Field.fd_densities`, made and evaluated in one fused
+        call by the kernel on the CPU."""
+        if x.shape[0] == 0 or not self.kernel_active(x):
+            return super().fd_densities(x, h)
         x01, inside = fd_points(x, h, self.aabb)
         sigma, _ = self._eval(x01, None, False, kernel=True)
-        sig = (sigma * inside).view(-1, 6)  # [P, 6]: +x, +y, +z, -x, -y, -z
-        return (sig[:, :3] - sig[:, 3:]) / (2.0 * h), sig.mean(dim=1)
+        return (sigma * inside).view(-1, 6)
 
     def density(self, x: torch.Tensor) -> torch.Tensor:
         if x.shape[0] == 0:
@@ -325,6 +337,8 @@ class OccupancyGrid(nn.Module):
         self.register_buffer("aabb", aabb.clone())
         self.register_buffer("occs", torch.zeros(resolution**3))
         self.register_buffer("binary", torch.ones(resolution**3, dtype=torch.bool))
+        # cells the MVS priors see through (free_from_priors); recomputed by every run, not saved
+        self.register_buffer("prior_free", torch.zeros(resolution**3, dtype=torch.bool), persistent=False)
 
     def cell_centers(self, idx: torch.Tensor, jitter: torch.Tensor | None = None) -> torch.Tensor:
         return cell_points(idx, self.resolution, self.aabb, jitter)
@@ -365,6 +379,59 @@ class OccupancyGrid(nn.Module):
             self.occs[idx[~seen]] = -1.0
         self.binary &= self.occs >= 0
 
+    @torch.no_grad()
+    def free_from_priors(
+        self,
+        K: torch.Tensor,  # [V, 3, 3]
+        cams_from_nerf: torch.Tensor,  # [V, 3, 4]
+        depth: torch.Tensor,  # [V, H, W] NeRF-frame z-depth, 0 = no prior
+        confidence: torch.Tensor,  # [V, H, W] in [0, 1]
+        min_confidence: float = 0.5,
+        min_views: int = 2,
+        margin: float = 0.02,
+        window: int = 5,
+        chunk: int = 1 << 18,
+    ) -> int:
+        """Set ``prior_free``: the cells that confident MVS depth sees through; returns their number.
+
+        View ``v`` *carves* a cell when its centre projects into the image at camera
+        depth ``z > 0`` and ``z + m < D_min``, where ``D_min`` is the smallest depth in a
+        ``window`` x ``window`` pixel neighbourhood whose pixels all have a depth and
+        confidence ``>= min_confidence`` (one unsure pixel: no carving there), and
+        ``m = margin D_min`` plus the cell's diagonal. A cell is free when at least
+        ``min_views`` views carve it, so one view's confidently wrong depth removes
+        nothing. Cells seen by no view (``occs < 0``) are left alone.
+        """
+        V, H, W = depth.shape
+        ok = (depth > 0) & (confidence >= min_confidence)
+        pad = window // 2
+        big = torch.finfo(depth.dtype).max
+        # min-pool of the depth with unsure pixels as 0 (-max-pool of the negation), then 0 -> no carving
+        masked = torch.where(ok, depth, torch.zeros_like(depth))
+        d_min = -torch.nn.functional.max_pool2d(-masked[:, None], window, 1, pad)[:, 0]  # [V, H, W]
+        all_ok = -torch.nn.functional.max_pool2d(-ok[:, None].to(depth.dtype), window, 1, pad)[:, 0] > 0.5
+        d_min = torch.where(all_ok, d_min, torch.full_like(d_min, -big))
+        diag = float(((self.aabb[1] - self.aabb[0]) / self.resolution).norm())
+        n = self.resolution**3
+        free = torch.zeros(n, dtype=torch.bool, device=self.occs.device)
+        for start in range(0, n, chunk):
+            idx = torch.arange(start, min(start + chunk, n), device=self.occs.device)
+            x = self.cell_centers(idx)  # [C, 3]
+            count = torch.zeros(len(idx), dtype=torch.int32, device=x.device)
+            for v in range(V):
+                xc = x @ cams_from_nerf[v, :, :3].T + cams_from_nerf[v, :, 3]
+                uvw = xc @ K[v].T
+                z = uvw[:, 2]
+                u = torch.floor(uvw[:, 0] / z.clamp_min(1e-9)).long()
+                w = torch.floor(uvw[:, 1] / z.clamp_min(1e-9)).long()
+                inside = (z > 0) & (u >= 0) & (u < W) & (w >= 0) & (w < H)
+                dm = d_min[v][w.clamp(0, H - 1), u.clamp(0, W - 1)]
+                count += (inside & (z + margin * dm + diag < dm)).to(torch.int32)
+            free[idx] = count >= min_views
+        free &= self.occs >= 0
+        self.prior_free = free
+        return int(free.sum())
+
     def visit_thresholds(self, fraction: float, warmup: bool) -> tuple[int, int]:
         """24-bit thresholds of the per-cell draws that pick the visited cells: all
         during warm-up (grids up to 64^3); else each cell with the probability of being
@@ -382,7 +449,7 @@ class OccupancyGrid(nn.Module):
     @torch.no_grad()
     def update(self, density_fn, threshold: float, decay: float = 0.95, warmup: bool = False,
                generator: torch.Generator | None = None, chunk: int = 1 << 18, fraction: float = 0.25,
-               skip_above: float = 16.0) -> None:
+               skip_above: float = 16.0, hold_free: bool = False) -> None:
         """One EMA update ``occ <- max(decay * occ, σ(x))`` of the visited cells
         (:meth:`visit_thresholds`), each at a random point inside the cell; then a cell is
         occupied when its value exceeds ``min(mean over seen cells, threshold)``.
@@ -395,10 +462,14 @@ class OccupancyGrid(nn.Module):
         pruned cells that hold density in a small part of their volume on a single
         unlucky point.) Mid-training this skips the unseen insides of things, a large
         share of the occupied cells. The draws are :mod:`~mvgnerf.nerf.draws` of the cell
-        index, so the C++ kernel (CPU) and the torch path pick the same cells."""
+        index, so the C++ kernel (CPU) and the torch path pick the same cells. With
+        ``hold_free`` the cells of ``prior_free`` stay unoccupied whatever their value
+        (their values are still updated)."""
         p_uniform, p_occupied = self.visit_thresholds(fraction, warmup)
         seed = new_seed(generator, self.occs.device)
         idx, x = occupancy_select(self.occs, self.binary, self.aabb, p_uniform, p_occupied, seed, decay,
                                   skip_above * threshold)
         new = torch.cat([density_fn(x[s : s + chunk]) for s in range(0, len(idx), chunk)]) if len(idx) else x[:, 0]
         self.binary = occupancy_finish(self.occs, idx, new, threshold)
+        if hold_free:
+            self.binary &= ~self.prior_free

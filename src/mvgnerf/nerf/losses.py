@@ -37,7 +37,17 @@ method                    depth term   normal term    confidence c
 ``mvg-nerf``              yes          yes            MVS confidence map
 ``mvg-nerf-noconf``       yes          yes            1 wherever a depth prior exists
 ``mvg-nerf-binary``       yes          yes            the confidence map, expected binary
+``mvg-sdf``               yes          yes            MVS confidence map, + eikonal term
 ========================  ===========  =============  ===================================
+
+``mvg-sdf`` (beyond the paper) reads the fast field's log-density as a signed distance,
+VolSDF's Laplace density written in log space: outside a surface VolSDF has
+``σ = (1/2β) exp(-s/β)``, so ``s = -β (log σ + log 2β)``, and the loss adds
+``λ_eik L_eik``, ``L_eik = mean (|∇s| - 1)² = mean (β |∇ log σ| - 1)²`` over the points
+where the normals are taken (the heaviest samples of the rays with priors, central
+differences of ``log σ`` from the same six densities, so it costs no evaluations). The
+surface ``s = 0`` is the density level ``1/(2β)`` (50 at ``β = 0.01``, the paper's τ).
+Inside, ``σ`` keeps growing as ``exp`` (VolSDF's saturates), which only opaque points see.
 
 Each method declares the priors it reads (:attr:`Method.priors`,
 :attr:`Method.confidence_mode`): ``mvg-nerf`` and ``nerf-depth`` the reprojection
@@ -60,6 +70,7 @@ class Method:
     depth: bool  # use L_depth
     normal: bool  # use L_norm
     confidence: str  # "map", "ones" or "binary"; unused without geometric terms
+    eikonal: bool = False  # add L_eik on the log-density read as a signed distance (mvg-sdf)
 
     @property
     def geometric(self) -> bool:
@@ -87,6 +98,7 @@ METHODS: dict[str, Method] = {
         Method("mvg-nerf", True, True, "map"),
         Method("mvg-nerf-noconf", True, True, "ones"),
         Method("mvg-nerf-binary", True, True, "binary"),
+        Method("mvg-sdf", True, True, "map", eikonal=True),
     )
 }
 
@@ -130,6 +142,7 @@ def mvg_losses(
     delta_depth: float = 0.05,
     delta_normal: float = 0.1,
     lambda_dist: float = 0.0,
+    lambda_eikonal: float = 0.0,
 ) -> dict[str, torch.Tensor]:
     """The named loss terms, their weighted ``total`` (see the module docstring) and
     ``mse`` (detached, ``L_rgb / 3``: the colour error per channel, for the PSNR).
@@ -159,6 +172,9 @@ def mvg_losses(
             losses["normal"] = (cn * huber(err, delta_normal).sum(dim=-1)).mean()
             geom = geom + losses["normal"]
         total = total + lambda_geom * geom
+    if method.eikonal and "eikonal" in pred:
+        losses["eikonal"] = pred["eikonal"]
+        total = total + lambda_eikonal * losses["eikonal"]
     if lambda_dist > 0 and "distortion" in pred:
         losses["distortion"] = pred["distortion"].mean()
         total = total + lambda_dist * losses["distortion"]

@@ -52,6 +52,7 @@ loss gradient grew without bound and made long runs diverge.
 from __future__ import annotations
 
 import inspect
+import math
 from dataclasses import dataclass
 
 import torch
@@ -60,6 +61,7 @@ from torch import nn
 from mvgnerf.nerf.draws import new_seed
 from mvgnerf.nerf.fields import Background, FastField, OccupancyGrid, VanillaField, spherical_harmonics
 from mvgnerf.nerf.ops.composite import composite_packed
+from mvgnerf.nerf.ops.hash_mlp import MAX_LOG_SIGMA
 from mvgnerf.nerf.ops.march import march
 from mvgnerf.nerf.ops.normals import top_weights
 from mvgnerf.nerf.ops.sampling import stratified
@@ -67,6 +69,8 @@ from mvgnerf.nerf.rendering import (
     composite_rgb,
     distortion_packed,
     density_gradient_autograd,
+    eikonal_residual,
+    fd_log_gradient,
     flat_density,
     median_depth,
     median_depth_packed,
@@ -119,6 +123,9 @@ class ModelConfig:
     normal_weight_min: float = 1e-2
     render_normal_weight_min: float = 1e-4  # without gradients only (rendering)
     normal_min_log_gradient: float = 0.01
+    # > 0 (mvg-sdf): the log-density read as a signed distance of VolSDF's Laplace density
+    # with this beta; render_rays then returns the eikonal term at the normal points
+    eikonal_beta: float = 0.0
 
 
 NORMAL_BLOCK = 1 << 16  # normal points per block when rendering without gradients
@@ -176,11 +183,13 @@ class RadianceModel(nn.Module):
         return march(o, d, t, near, far, self.occupancy.binary, self.aabb, self.field.density_evaluator(),
                      self.cfg.early_stop, self.cfg.early_stop_round, save)
 
-    def _normals(self, field, o, d, ray, t, weights, num_rays, normal_rays, R_cam):
+    def _normals(self, field, o, d, ray, t, weights, num_rays, normal_rays, R_cam, out=None):
         """``N̂ = R Σ w n`` ``[R, 3]`` over the packed samples (``ray``, ``t``, ``weights``,
         ``[N]`` each) of the rays with ``normal_rays``: all of them, or each ray's
         ``normal_samples`` heaviest (module doc), leaving out points of flat or
-        saturated density, where ``n`` is undefined."""
+        saturated density, where ``n`` is undefined. With ``eikonal_beta > 0`` and
+        gradients on, ``out["eikonal"]`` is the mean eikonal residual of the implied
+        signed distance at the same points (:func:`~mvgnerf.nerf.rendering.eikonal_residual`)."""
         cfg = self.cfg
         if cfg.normal_samples > 0:
             idx = top_weights(weights.detach(), ray, num_rays, cfg.normal_samples, cfg.normal_weight_min,
@@ -198,14 +207,33 @@ class RadianceModel(nn.Module):
         # vanilla MLP would not fit in memory at once
         n = max(pts.shape[0], 1)  # one call even without points
         block = n if torch.is_grad_enabled() else NORMAL_BLOCK
-        parts = [self._density_gradient(field, pts[s : s + block]) for s in range(0, n, block)]
-        grad = torch.cat([g for g, _ in parts]) if len(parts) > 1 else parts[0][0]
-        dens = torch.cat([v for _, v in parts]) if len(parts) > 1 else parts[0][1]
+        eikonal = cfg.eikonal_beta > 0 and torch.is_grad_enabled() and out is not None
+        if eikonal:  # one block: training
+            grad, dens, log_grad, valid = self._log_density_gradient(field, pts)
+            res = eikonal_residual(log_grad[valid], cfg.eikonal_beta)
+            out["eikonal"] = res.mean() if res.numel() else res.sum()
+        else:
+            parts = [self._density_gradient(field, pts[s : s + block]) for s in range(0, n, block)]
+            grad = torch.cat([g for g, _ in parts]) if len(parts) > 1 else parts[0][0]
+            dens = torch.cat([v for _, v in parts]) if len(parts) > 1 else parts[0][1]
         ok = ~flat_density(grad, dens, cfg.normal_min_log_gradient)
         idx, r, grad = idx[ok], r[ok], grad[ok]
         n = normals_from_gradient(grad)  # [M, 3]
         normal = torch.zeros(num_rays, 3, device=t.device, dtype=t.dtype).index_add(0, r, weights[idx, None] * n)
         return rotate_to_camera(normal, R_cam) if R_cam is not None else normal
+
+    def _log_density_gradient(self, field, pts):
+        """``∇σ``, ``σ``, ``∇ log σ`` and where the last is valid, at ``pts [M, 3]``, from one
+        set of six densities (central differences) or by autograd (``∇σ / σ``)."""
+        ceiling = math.exp(MAX_LOG_SIGMA) * (1.0 - 1e-3)  # on the clamp the gradient is 0
+        if self.cfg.normals == "autograd":
+            grad, dens = density_gradient_autograd(field.density, pts, create_graph=True, return_density=True)
+            valid = (dens > 1e-10) & (dens < ceiling)
+            return grad, dens, grad / dens.clamp_min(1e-10)[:, None], valid
+        h = self.cfg.normal_step
+        sig = field.fd_densities(pts, h)  # [M, 6]
+        log_grad, valid = fd_log_gradient(sig, h, ceiling=ceiling)
+        return (sig[:, :3] - sig[:, 3:]) / (2.0 * h), sig.mean(dim=1), log_grad, valid
 
     def _density_gradient(self, field, pts):
         """``∇σ [M, 3]`` and ``σ [M]`` at ``pts [M, 3]`` (central differences or autograd)."""
@@ -290,7 +318,7 @@ class RadianceModel(nn.Module):
             if distortion:
                 out["distortion"] = distortion_packed(w_k, t_k * dnorm[ray, 0], delta_k, ray, R)
         if normals:
-            out["normal"] = self._normals(field, o, d, ray, t_k, w_k, R, normal_rays, R_cam)
+            out["normal"] = self._normals(field, o, d, ray, t_k, w_k, R, normal_rays, R_cam, out)
         return out
 
     @torch.no_grad()

@@ -302,6 +302,31 @@ def density_gradient_fd(
     return (grad, sig.mean(dim=0)) if return_density else grad
 
 
+def fd_log_gradient(
+    sig6: torch.Tensor,  # [N, 6] σ at x + h e_k (columns 0..2), x - h e_k (3..5)
+    h: float,
+    floor: float = 1e-10,
+    ceiling: float = float("inf"),
+) -> tuple[torch.Tensor, torch.Tensor]:  # ∇ log σ [N, 3], valid [N] bool
+    """``∇ log σ ≈ (log σ(x + h e_k) - log σ(x - h e_k)) / 2h``: exact for a log-density
+    that is linear along each axis (an exponential density, as VolSDF's outside a
+    surface), where ``∇σ / σ`` from differences of ``σ`` is off by ``sinh(hg) / (hg)``
+    (1.18 at ``hg = 1``). Valid where all six densities lie in ``(floor, ceiling)``
+    (not outside the box, not on a clamp)."""
+    valid = ((sig6 > floor) & (sig6 < ceiling)).all(dim=1)
+    ls = torch.log(sig6.clamp_min(floor))
+    return (ls[:, :3] - ls[:, 3:]) / (2.0 * h), valid
+
+
+def eikonal_residual(
+    log_grad: torch.Tensor,  # [N, 3] ∇ log σ
+    beta: float,
+) -> torch.Tensor:  # [N]
+    """``(|∇s| - 1)²`` of the signed distance ``s = -β (log σ + log 2β)`` (VolSDF's Laplace
+    density outside a surface, ``σ = exp(-s/β) / 2β``): ``∇s = -β ∇ log σ``."""
+    return (beta * torch.sqrt((log_grad * log_grad).sum(dim=-1) + 1e-12) - 1.0) ** 2
+
+
 def density_gradient_autograd(
     density_fn: DensityFn,
     x: torch.Tensor,  # [N, 3]

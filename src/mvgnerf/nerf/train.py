@@ -39,7 +39,7 @@ from mvgnerf.nerf.checkpoint import (
     read_checkpoint,
     save_checkpoint,
 )
-from mvgnerf.nerf.data import RayBank, build_ray_bank, resize_view, view_rays
+from mvgnerf.nerf.data import RayBank, build_ray_bank, resize_view, view_maps, view_rays
 from mvgnerf.nerf.losses import METHODS, MethodName, mvg_losses, psnr, ray_confidence
 from mvgnerf.nerf.model import ModelConfig, RadianceModel
 from mvgnerf.nerf.priors import check_priors
@@ -100,6 +100,10 @@ class TrainOptions:
     """λ_geom: weight of L_depth + L_norm against L_rgb (which sums the three colour channels, as the paper writes it). The paper's value is 0.1 (--preset paper); 0.3, the default, weighs geometry 3x more, which measured better at a CPU budget (benchmarks/RESULTS.md, `compare-loss-balance-object`, `compare-loss-balance-truck`: mvg-nerf F-score 0.80 against 0.66 on object, 0.77 against 0.31 on truck, at 2 minutes)."""
     lambda_dist: float = 0.0
     """Weight of mip-NeRF 360's distortion loss (beyond the paper; the fast field only), 0: the paper's loss exactly. Measured only with the earlier cube-shaped field box: on the object scene 0.002 stopped mvg-nerf's floaters there (the scene-shaped box now does that without it) but made rgb-only nerf collapse (16.3 dB, F-score 0.006), so it is not the default (benchmarks/log/2026-12-17-results-history.md, "NeRF time to quality" of 2026-12-14 04:35 UTC; benchmarks/RESULTS.md, `compare-object-lambda-dist`)."""
+    lambda_eikonal: float = 0.001
+    """mvg-sdf: weight of the eikonal term mean (|∇s| - 1)² of the signed distance s that the log-density stands for (beyond the paper). On object at 2 minutes 0.01 lowered F-score and PSNR against mvg-nerf, 0.001 left them level (benchmarks/RESULTS.md, `nerf-options-demo-budget`)."""
+    sdf_beta: float = 0.01
+    """mvg-sdf: β of VolSDF's Laplace density, in NeRF units: s = -β (log σ + log 2β), so the surface s = 0 is the density 1/(2β) (50 at 0.01, the paper's τ) and the density falls by e every β outside it."""
     huber_delta_depth: float = 0.05
     """Huber δ of the depth term, in NeRF units (the scene box has half-size 1)."""
     huber_delta_normal: float = 0.1
@@ -122,6 +126,8 @@ class TrainOptions:
     """Fast field: steps between occupancy-grid updates."""
     occ_update_fraction: float = 0.25
     """Fast field: fraction of the grid's cells re-evaluated per update (as many at random, plus as many occupied ones)."""
+    occ_prior_steps: int = 0
+    """Fast field, methods with MVS priors (beyond the paper): for this many steps the occupancy grid holds empty the cells that at least two views' confident MVS depth sees through (0: off), so early steps sample near the surfaces instead of the whole box (released earlier, those cells fill again; 100000000 holds them for the run). Off by default, as the measurements disagree: held for the run it cut samples per ray at step 100 from about 200 to 70 (object) and 150 (truck) and raised rays/s 1.2-1.8x; at one thread it raised test PSNR by 0.8-0.9 dB and F-score on both presets (benchmarks/RESULTS.md, `nerf-options-demo-budget`), at the demo's two threads it lowered PSNR (`nerf-occupancy-prior-demo`)."""
     eval_every: int = 1000
     """Steps between evaluations on the test views (0: only at the end)."""
     eval_views: int = 2
@@ -150,6 +156,7 @@ class TrainOptions:
             field=self.field, bound=self.bound, extent=extent, background=self.background, samples=self.samples,
             log2_table=self.log2_table,
             normals=self.normals, normal_step=self.normal_step,
+            eikonal_beta=self.sdf_beta if METHODS.get(getattr(self, "method", ""), METHODS["nerf"]).eikonal else 0.0,
             # heaviest: ModelConfig's own selection of the points (its k heaviest above its weight floor)
             **({"normal_samples": ModelConfig.normal_samples, "normal_weight_min": ModelConfig.normal_weight_min}
                if self.normal_points == "heaviest" else {"normal_samples": 0, "normal_weight_min": 0.0}),
@@ -222,6 +229,13 @@ def lr_at(base: float, final: float, progress: float) -> float:
     return base * final ** min(max(progress, 0.0), 1.0)
 
 
+def prior_maps(bank: RayBank, method, views) -> tuple[torch.Tensor, torch.Tensor]:
+    """The training views' prior depth and the confidence ``method`` gives it, ``[V, H, W]`` each."""
+    sizes = [(v.camera.height, v.camera.width) for v in views]
+    depth, conf = bank.depth.cpu(), ray_confidence(method, bank.depth, bank.confidence).cpu()
+    return view_maps(depth, bank.view.cpu(), sizes), view_maps(conf, bank.view.cpu(), sizes)
+
+
 def require_priors(ws: Workspace, config: TrainConfig) -> None:
     """A clear error when the method's MVS priors are missing from ``ws``."""
     method = METHODS[config.method]
@@ -290,6 +304,10 @@ class _Run:
             cams = torch.stack([view_rays(v, self.norm, False).cam_from_nerf for v in self.train_views]).to(self.device)
             sizes = torch.tensor([[v.camera.width, v.camera.height] for v in self.train_views], device=self.device)
             self.model.occupancy.mark_unseen(K, cams, sizes)
+            if self.method.geometric and cfg.occ_prior_steps > 0:
+                depth, conf = prior_maps(self.bank, self.method, self.train_views)
+                self.bank_stats["occ_prior_free_cells"] = self.model.occupancy.free_from_priors(
+                    K, cams, depth.to(self.device), conf.to(self.device))
         if state is not None:
             self._restore(state)
         self.eval_views = [view_rays(v, self.norm, True, self.ws) for v in self.test_views[: cfg.eval_views]]
@@ -389,20 +407,22 @@ class _Run:
             group["lr"] = lr_at(self.lr, cfg.lr_final, self.progress())
         if model.occupancy is not None and self.step % cfg.occ_update_every == 0:
             model.occupancy.update(model.field.density, model.occupancy_threshold(), warmup=self.step < 256,
-                                   generator=self.generator, fraction=cfg.occ_update_fraction)
+                                   generator=self.generator, fraction=cfg.occ_update_fraction,
+                                   hold_free=self.step < cfg.occ_prior_steps)
         idx = torch.randint(0, len(self.bank), (self.batch_rays,), device=self.device, generator=self.ray_generator)
         batch = self.bank.batch(idx)
         conf = None
         if method.geometric:
             conf = ray_confidence(method, batch["depth"], batch["confidence"])
             batch["confidence"] = conf
+        # mvg-sdf's eikonal term is taken at the same points as the normals
         normal_rays = (conf > 0) & (batch["normal"].norm(dim=-1) > 0.5) if method.normal else None
         out = model.render_rays(
             batch["origins"], batch["directions"], train=True, generator=self.ray_generator,
             normals=method.normal, normal_rays=normal_rays, R_cam=batch["R_cam"], distortion=cfg.lambda_dist > 0,
         )
         losses = mvg_losses(out, batch, method, cfg.lambda_geom, cfg.huber_delta_depth, cfg.huber_delta_normal,
-                            cfg.lambda_dist)
+                            cfg.lambda_dist, cfg.lambda_eikonal)
         total = losses["total"]
         bad = not bool(torch.isfinite(total))
         if self.group.active:  # every rank stops together
