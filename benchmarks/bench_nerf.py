@@ -5,8 +5,17 @@ Modes (``--mode``):
 * ``throughput``: rays/s and samples/s of full training steps (sampling, field forward
   + backward, volume rendering, loss, Adam) for both fields, after a warm-up; peak
   memory (max RSS of a child process per field).
-* ``quality``: mvg-nerf with the fast field for ``--minutes`` (30 for the reference)
-  and for ``--short-minutes`` (5); test PSNR of each at the end, on all test views.
+* ``quality``: time to quality, code versions side by side: mvg-nerf with the fast
+  field for each of ``--budgets`` minutes (1, 2.5, 5, 10), each its own run, for each
+  ``--variants NAME=SRC[:key=value,...]`` (a ``src/`` folder and training options) on
+  each of ``--workspaces`` (with MVS priors); test PSNR on every test view at full
+  resolution, samples per ray at steps 100, 300 and 1,000, rays/s. A budget's
+  variants run at once, one thread each, so a drift of the shared machine falls on
+  all of them::
+
+      git worktree add /tmp/old COMMIT
+      python benchmarks/bench_nerf.py --mode quality --workspaces WS_OBJECT WS_TRUCK \\
+          --variants old=/tmp/old/src new=src
 * ``batch``: mvg-nerf for ``--minutes`` at each ``--targets`` samples per step (the
   adaptive ray batch aims at it); test PSNR, depth and normal errors of each.
 * ``floaters``: test-view PSNR and geometry across training seeds for background
@@ -195,8 +204,9 @@ def evaluate_run(ws_root: Path, run: str, downscale: int = 2) -> dict:
 def train(ws_root: Path, run: str, minutes: float, threads: int, **kw) -> None:
     from mvgnerf.nerf import TrainConfig, run_train
 
+    kw.setdefault("clock", CLOCK)
     cfg = TrainConfig(ws_root, run_name=run, max_minutes=minutes, steps=10**7, eval_every=kw.pop("eval_every", 400),
-                      eval_downscale=4, overwrite=True, progress=False, threads=threads, clock=CLOCK, **kw)
+                      eval_downscale=4, overwrite=True, progress=False, threads=threads, **kw)
     run_train(cfg)
 
 
@@ -280,40 +290,135 @@ def mode_throughput(args) -> None:
     record("NeRF training throughput", body, id="nerf-throughput")
 
 
+def mesh_scores(ws_root: Path, run: str) -> dict:
+    """F-score, CD and per-class recall of the run's density mesh at the paper's tau = 50
+    and, for an mvg-sdf run, of its zero level (``mvgnerf mesh --from sdf``)."""
+    from mvgnerf.eval.geometry import EvalMeshConfig, run_eval_mesh
+    from mvgnerf.mesh import MeshConfig, run_mesh
+    from mvgnerf.nerf.checkpoint import read_checkpoint
+
+    state = read_checkpoint(ws_root / "nerf" / run / "checkpoint.pt")
+    sources = ["density"] + (["sdf"] if state["model_config"].get("eikonal_beta", 0) > 0 else [])
+    out = {}
+    for source in sources:
+        mesh = ws_root / "mesh" / f"{run}{'' if source == 'density' else '-' + source}.ply"
+        run_mesh(MeshConfig(ws_root, run=run, source=source, color=False, output=mesh))
+        report = mesh.with_suffix(".eval.json")
+        run_eval_mesh(EvalMeshConfig(mesh, gt=ws_root / "gt" / "points.ply", workspace=ws_root, output=report))
+        e = json.loads(report.read_text())
+        out[source] = {"fscore": e["fscore"], "chamfer": e["chamfer"],
+                       "recall": {k: v["recall"] for k, v in (e.get("per_class") or {}).items()}}
+    return out
+
+
+def quality_child(ws_root: Path, run: str, minutes: float, threads: int, options: dict,
+                  meshes: bool = False) -> dict:
+    """Train ``run`` (mvg-nerf, fast field) for ``minutes`` with the ``mvgnerf`` on the path
+    (a variant's code), then score every test view at full resolution (the time per view
+    includes rgb, depth and normals and reading the ground truth); plus samples per ray
+    and throughput from the run's log."""
+    from mvgnerf.data.workspace import Workspace
+
+    train(ws_root, run, minutes, threads, eval_every=0, **options)
+    t0 = time.perf_counter()
+    res = evaluate_run(ws_root, run, downscale=1)
+    res["render_s_per_view"] = (time.perf_counter() - t0) / len(Workspace(ws_root).split().test)
+    if meshes:
+        res["meshes"] = mesh_scores(ws_root, run)
+    log = [json.loads(line) for line in (ws_root / "nerf" / run / "log.jsonl").read_text().splitlines()]
+    steps = [e for e in log if "rays" in e]
+    spr = {e["step"]: e["samples"] / max(e["rays"], 1) for e in steps}
+    timed = [e for e in steps if e["step"] >= 50]  # after the first logged step: the kernel is warm
+    dt = timed[-1]["time"] - timed[0]["time"] if len(timed) > 1 else 0.0
+    n = timed[-1]["step"] - timed[0]["step"] if len(timed) > 1 else 0
+    mean = lambda k: sum(e[k] for e in timed[1:]) / max(len(timed) - 1, 1)  # noqa: E731
+    return {**res, "samples_per_ray": {str(k): round(spr[k], 1) for k in (100, 300, 1000) if k in spr},
+            "samples_per_ray_end": round(spr[steps[-1]["step"]], 1),
+            "rays_per_s": mean("rays") * n / dt if dt > 0 else None,
+            "samples_per_s": mean("samples") * n / dt if dt > 0 else None}
+
+
+def _variant(spec: str) -> tuple[str, Path, dict]:
+    """``NAME=SRC[:key=value,...]``: a ``src/`` folder and training options (JSON values)."""
+    name, rest = spec.split("=", 1)
+    src, _, opts = rest.partition(":")
+    options = {}
+    for kv in filter(None, opts.split(",")):
+        k, v = kv.split("=", 1)
+        try:
+            options[k] = json.loads(v)
+        except json.JSONDecodeError:
+            options[k] = v
+    return name, Path(src).resolve(), options
+
+
 def mode_quality(args) -> None:
-    """One long run (the reference) and one short run, each with its learning-rate
-    schedule over its own budget; periodic test PSNR of the long run (2 test views at
-    1/4 resolution) against training time, and the full evaluation of both at the end."""
-    run = f"ttq-{args.minutes:g}min"
-    train(args.ws, run, args.minutes, args.threads, eval_every=args.eval_every)
-    final = evaluate_run(args.ws, run)
-    short_run = f"ttq-{args.short_minutes:g}min"
-    train(args.ws, short_run, args.short_minutes, args.threads, eval_every=args.eval_every)
-    short = evaluate_run(args.ws, short_run)
-    log = [json.loads(line) for line in (args.ws / "nerf" / run / "log.jsonl").read_text().splitlines()]
-    evals = [e for e in log if "test_psnr" in e]
-    best_end = evals[-1]["test_psnr"]
-    rows = [[e["step"], round(e["time"] / 60, 2), round(e["test_psnr"], 2), round(best_end - e["test_psnr"], 2)] for e in evals]
-    within = [e for e in evals if best_end - e["test_psnr"] <= 1.0]
-    first = f"{within[0]['time'] / 60:.2f} min (step {within[0]['step']})" if within else "never"
-    gap = final["psnr"] - short["psnr"]
-    summary = table(
-        ["run", "train min", "steps", "test PSNR (all test views, full res)", "depth MAE", "normal mean deg"],
-        [[name, round(r["train_minutes"], 2), r["steps"], round(r["psnr"], 2), round(r["depth_mae"], 4),
-          round(r["normal_mean_deg"], 1)] for name, r in ((run, final), (short_run, short))],
-    )
-    if gap < -0.5:
-        verdict = (f"the {args.short_minutes:g}-min run is {-gap:.2f} dB ABOVE the {args.minutes:g}-min reference: the "
-                   f"reference got worse with longer training, so the 1 dB target says nothing here")
-    else:
-        verdict = (f"the {args.short_minutes:g}-min run is {gap:.2f} dB below the {args.minutes:g}-min reference "
-                   f"(target: within 1 dB: {'met' if gap <= 1.0 else 'MISSED'})")
-    body = (summary + f"\n\n{verdict[0].upper() + verdict[1:]}.\n\nPeriodic evaluation of the reference run:\n\n"
-            + table(["step", "train min", "test PSNR (2 views, 1/4 res)", "gap to end (dB)"], rows)
-            + f"\n\nmvg-nerf, fast field, object scene 320x240, {args.threads} thread(s), budgets in {CLOCK} time "
-            f"(lr schedule over each budget). The reference run is within 1 dB of its end-of-run PSNR (2 views, 1/4 res) "
-            f"first at {first}. {PRIOR_LABEL}")
-    record("NeRF time to quality", body, id="nerf-time-to-quality")
+    """Test PSNR after each of ``--budgets`` minutes of training (each its own run, with
+    the learning-rate schedule over its budget), for each ``--variants`` code version,
+    on each workspace of ``--workspaces``; a budget's variants run at once, one process
+    and one thread each (``--together``, the default) or one after another."""
+    variants = [_variant(v) for v in args.variants]
+    rows, results = [], {}
+    for ws in args.workspaces:
+        for minutes in args.budgets:
+            procs = []
+            for name, src, options in variants:
+                run = f"ttq-{name}-{minutes:g}min"
+                cmd = [sys.executable, __file__, "--mode", "_quality_child", "--ws", str(ws), "--run", run,
+                       "--minutes", str(minutes), "--threads", str(args.threads or 1),
+                       "--options", json.dumps({"clock": args.clock, **options})] + (["--meshes"] if args.meshes else [])
+                env = {**os.environ, "PYTHONPATH": str(src)}
+                proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                if not args.together:
+                    proc.wait()
+                procs.append((name, proc))
+            for name, proc in procs:
+                out, err = proc.communicate()
+                if proc.returncode != 0:
+                    raise SystemExit(f"{name} on {ws} at {minutes:g} min failed:\n{err[-3000:]}")
+                r = json.loads(out.strip().splitlines()[-1])
+                results[(str(ws), minutes, name)] = r
+                spr = r["samples_per_ray"]
+                rows.append([Path(ws).name, minutes, name, r["steps"], round(r["psnr"], 2),
+                             round(r["depth_mae"], 4), round(r["normal_mean_deg"], 1),
+                             *(spr.get(k, "-") for k in ("100", "300", "1000")), r["samples_per_ray_end"],
+                             round(r["rays_per_s"]) if r["rays_per_s"] else "-",
+                             round(r["samples_per_s"]) if r["samples_per_s"] else "-",
+                             round(r["render_s_per_view"], 2)])
+                print(rows[-1], flush=True)
+    mesh_rows = []
+    for (ws, minutes, name), r in results.items():
+        for source, m in (r.get("meshes") or {}).items():
+            rec = m["recall"]
+            mesh_rows.append([Path(ws).name, minutes, name, source, round(m["fscore"], 4), f"{m['chamfer']:.3e}",
+                              *(round(rec[k], 3) if rec.get(k) is not None else "-"
+                                for k in ("textured", "textureless", "shiny", "thin"))])
+    ratios = []
+    base = variants[0][0]
+    for ws in args.workspaces:
+        for name, *_ in variants[1:]:
+            for minutes in args.budgets:
+                a, b = results[(str(ws), minutes, base)], results[(str(ws), minutes, name)]
+                ratios.append([Path(ws).name, minutes, f"{name} / {base}", round(b["psnr"] - a["psnr"], 2),
+                               round(b["steps"] / a["steps"], 2),
+                               round(b["rays_per_s"] / a["rays_per_s"], 2) if a["rays_per_s"] and b["rays_per_s"] else "-"])
+    legend = "\n".join(f"- `{n}`: code in `{s}`" + (f", training options {o}" if o else "") for n, s, o in variants)
+    together = "at once, one process each" if args.together else "one after another"
+    body = (table(["workspace", "budget (min)", "variant", "steps", "test PSNR (all test views, full res)",
+                   "depth MAE", "normal mean deg", "samples/ray @100", "@300", "@1000", "at the end", "rays/s",
+                   "samples/s", "render s / view"], rows)
+            + "\n\n" + table(["workspace", "budget (min)", "variants", "PSNR difference (dB)", "steps ratio",
+                              "rays/s ratio"], ratios)
+            + ("\n\nMeshes (density: marching cubes at tau = 50 on 256^3; sdf: an mvg-sdf run's zero level), "
+               "F-score at 1 % of the box, CD the sum of the two mean squared distances, recall per object class:\n\n"
+               + table(["workspace", "budget (min)", "variant", "mesh", "F-score", "CD", "textured R",
+                        "textureless R", "shiny R", "thin R"], mesh_rows) if mesh_rows else "")
+            + f"\n\n{legend}\n\nmvg-nerf (unless a variant sets `method`), fast field, each budget its own run (learning rate decayed over it), "
+            f"{args.threads or 1} thread(s) per run, budgets in {args.clock} time; a budget's variants ran {together}, on "
+            f"the same workspace (same MVS priors and confidence). rays/s and samples/s: means over the logged steps "
+            f"from step 50 on, per second of the training clock. " + MVS_LABEL + (f"\n\n{args.note}" if args.note else ""))
+    record(args.title or "NeRF time to quality, code versions side by side", body,
+           id=args.record_id or "nerf-time-to-quality-versions")
 
 
 def mode_batch(args) -> None:
@@ -532,10 +637,10 @@ def mode_longrun(args) -> None:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--mode", choices=["throughput", "quality", "batch", "geometry", "normals", "floaters", "occupancy", "longrun", "_child"], required=True)
+    p.add_argument("--mode", choices=["throughput", "quality", "batch", "geometry", "normals", "floaters", "occupancy",
+                                      "longrun", "_child", "_quality_child"], required=True)
     p.add_argument("--ws", type=Path, default=Path("/tmp/nerf_bench_ws"), help="workspace (created if missing)")
     p.add_argument("--minutes", type=float, default=30.0)
-    p.add_argument("--short-minutes", type=float, default=5.0)
     p.add_argument("--threads", type=int, default=0)
     p.add_argument("--threads-list", type=int, nargs="+", default=[1, 2])
     p.add_argument("--methods", nargs="+", default=["nerf", "nerf-depth", "mvg-nerf"])
@@ -555,6 +660,23 @@ def main() -> None:
     p.add_argument("--every", type=int, default=1000, help="longrun: steps between measurements")
     p.add_argument("--fractions", type=float, nargs="+", default=[0.25, 0.0625],
                    help="occupancy: update fractions compared")
+    p.add_argument("--variants", nargs="+", default=["new=" + str(Path(__file__).resolve().parents[1] / "src")],
+                   metavar="NAME=SRC[:key=value,...]",
+                   help="quality: code versions (a src/ folder, e.g. of a git worktree) and training options; the first "
+                        "is the one the others are compared with")
+    p.add_argument("--workspaces", type=Path, nargs="+", default=None,
+                   help="quality: workspaces with MVS priors (default: --ws)")
+    p.add_argument("--budgets", type=float, nargs="+", default=[1.0, 2.5, 5.0, 10.0], help="quality: minutes per run")
+    p.add_argument("--together", action=argparse.BooleanOptionalAction, default=True,
+                   help="quality: run a budget's variants at once (one thread each)")
+    p.add_argument("--clock", choices=["process", "wall"], default=CLOCK,
+                   help="quality: training clock of the budgets (process: CPU time, for runs at once)")
+    p.add_argument("--record-id", default="", help="quality: RESULTS.md id (default nerf-time-to-quality-versions)")
+    p.add_argument("--title", default="", help="quality: RESULTS.md title")
+    p.add_argument("--meshes", action="store_true",
+                   help="quality: also mesh each run (density at tau 50; an mvg-sdf run's zero level too) and score it")
+    p.add_argument("--run", default="", help=argparse.SUPPRESS)
+    p.add_argument("--options", default="{}", help=argparse.SUPPRESS)
     p.add_argument("--priors", choices=["mvs", "corrupted-gt"], default="mvs",
                    help="depth/normal/confidence priors of the geometric methods")
     args = p.parse_args()
@@ -562,6 +684,14 @@ def main() -> None:
         print(json.dumps(throughput_child(args.ws, args.field, "mvg-nerf", args.warmup, args.steps, args.threads_list,
                                           args.repeats)))
         return
+    if args.mode == "_quality_child":
+        print(json.dumps(quality_child(args.ws, args.run, args.minutes, args.threads, json.loads(args.options),
+                                       args.meshes)))
+        return
+    if args.mode == "quality" and args.workspaces:
+        mode_quality(args)
+        return
+    args.workspaces = [args.ws]
     ensure_scene(args.ws, args.priors)
     {"throughput": mode_throughput, "quality": mode_quality, "batch": mode_batch, "geometry": mode_geometry,
      "normals": mode_normals, "floaters": mode_floaters, "occupancy": mode_occupancy,
