@@ -68,6 +68,7 @@ LABELS = {
     "mvg-nerf": "MVG-NeRF",
     "mvg-nerf-noconf": "MVG-NeRF, c = 1",
     "mvg-nerf-binary": "MVG-NeRF, binary c",
+    "mvg-sdf": "MVG-NeRF as an SDF (beyond the paper)",
     "colmap-poisson": "COLMAP fusion + Poisson",
 }
 
