@@ -39,7 +39,7 @@ from dataclasses import replace
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import record, table  # noqa: E402
+from common import record, table, training_throughput  # noqa: E402
 
 
 def main() -> None:
@@ -163,19 +163,6 @@ run_compare(cfg)
 """
 
 
-def _throughput(run_dir: Path) -> tuple[float | None, float | None]:
-    """Mean rays/s and samples/s of a training run, from its log (every logged step)."""
-    log = [json.loads(line) for line in (run_dir / "log.jsonl").read_text().splitlines()]
-    steps = [e for e in log if "rays" in e]
-    if len(steps) < 2:
-        return None, None
-    dt = steps[-1]["time"] - steps[0]["time"]
-    n = steps[-1]["step"] - steps[0]["step"]
-    per_step_rays = sum(e["rays"] for e in steps[1:]) / (len(steps) - 1)
-    per_step_samples = sum(e["samples"] for e in steps[1:]) / (len(steps) - 1)
-    return per_step_rays * n / dt, per_step_samples * n / dt
-
-
 def variants_side_by_side(args, preset: str) -> None:
     import os
     import subprocess
@@ -217,7 +204,7 @@ def variants_side_by_side(args, preset: str) -> None:
             cd = (m["chamfer_gt_to_mesh"] + m["chamfer_mesh_to_gt"]) if m.get("chamfer_gt_to_mesh") is not None else None
             rays = samples = None
             if m["kind"] == "nerf":
-                rays, samples = _throughput(dst / m["run"])
+                rays, samples = training_throughput(dst / m["run"])
             rows.append([name, m["name"], *(None if m.get(k) is None else round(m[k], 4) for k in
                                            ("psnr", "ssim", "fscore", "depth_mae", "normal_deg")),
                          None if cd is None else f"{cd:.3e}", m.get("steps"),

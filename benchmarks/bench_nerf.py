@@ -51,7 +51,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import record, table  # noqa: E402
+from common import record, table, training_throughput  # noqa: E402
 
 CLOCK = "process"  # budgets in CPU time of the (single-threaded) training process: the machine is shared
 MVS_LABEL = ("Priors: the project's builtin PatchMatch MVS (default settings) with reprojection confidence, "
@@ -328,14 +328,9 @@ def quality_child(ws_root: Path, run: str, minutes: float, threads: int, options
     log = [json.loads(line) for line in (ws_root / "nerf" / run / "log.jsonl").read_text().splitlines()]
     steps = [e for e in log if "rays" in e]
     spr = {e["step"]: e["samples"] / max(e["rays"], 1) for e in steps}
-    timed = [e for e in steps if e["step"] >= 50]  # after the first logged step: the kernel is warm
-    dt = timed[-1]["time"] - timed[0]["time"] if len(timed) > 1 else 0.0
-    n = timed[-1]["step"] - timed[0]["step"] if len(timed) > 1 else 0
-    mean = lambda k: sum(e[k] for e in timed[1:]) / max(len(timed) - 1, 1)  # noqa: E731
+    rays, samples = training_throughput(ws_root / "nerf" / run, from_step=50)  # from step 50: the kernel is warm
     return {**res, "samples_per_ray": {str(k): round(spr[k], 1) for k in (100, 300, 1000) if k in spr},
-            "samples_per_ray_end": round(spr[steps[-1]["step"]], 1),
-            "rays_per_s": mean("rays") * n / dt if dt > 0 else None,
-            "samples_per_s": mean("samples") * n / dt if dt > 0 else None}
+            "samples_per_ray_end": round(spr[steps[-1]["step"]], 1), "rays_per_s": rays, "samples_per_s": samples}
 
 
 def _variant(spec: str) -> tuple[str, Path, dict]:

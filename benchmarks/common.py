@@ -54,6 +54,23 @@ def machine() -> str:
     ).replace("  ", " ")
 
 
+def training_throughput(run_dir: Path, from_step: int = 0) -> tuple[float | None, float | None]:
+    """Mean rays/s and samples/s of a training run, per second of its clock, from its log:
+    the mean logged batch times the steps between the first logged step at or after
+    ``from_step`` and the last, over the time between them."""
+    import json
+
+    log = [json.loads(line) for line in (Path(run_dir) / "log.jsonl").read_text().splitlines()]
+    steps = [e for e in log if "rays" in e and e["step"] >= from_step]
+    if len(steps) < 2 or steps[-1]["time"] <= steps[0]["time"]:
+        return None, None
+    dt = steps[-1]["time"] - steps[0]["time"]
+    n = steps[-1]["step"] - steps[0]["step"]
+    per_step_rays = sum(e["rays"] for e in steps[1:]) / (len(steps) - 1)
+    per_step_samples = sum(e["samples"] for e in steps[1:]) / (len(steps) - 1)
+    return per_step_rays * n / dt, per_step_samples * n / dt
+
+
 def table(header: list[str], rows: list[list]) -> str:
     def fmt(v) -> str:
         return f"{v:.4g}" if isinstance(v, float) else str(v)

@@ -193,7 +193,7 @@ def run_mesh(config: MeshConfig) -> int:
     field, norm, metadata = load_trained_field(run_path(ws, config.run), device)
     box_min, box_max = _grid_box(norm, config.grid)
 
-    threshold_info: dict = {}
+    # what is marched, at which level, and what the manifest and messages say of it
     level_fn, suffix = field.density, ""
     if config.source == "sdf":
         beta = float((metadata.get("model_config") or {}).get("eikonal_beta", 0.0))
@@ -203,30 +203,29 @@ def run_mesh(config: MeshConfig) -> int:
                 hint="train with `mvgnerf train WS --method mvg-sdf`, or mesh with --from density",
             )
         level_fn, threshold, suffix = sdf_level(field.density, beta), 0.0, "-sdf"
-        threshold_info = {"sdf_beta": beta, "density_level": 1.0 / (2.0 * beta)}
-    elif config.threshold == "auto":
-        origins, directions = camera_rays(ws, norm, config.auto_rays, seed=0, device=device)
-        threshold_info = auto_threshold(field.density, origins, directions, box_min, box_max, chunk=config.chunk)
-        threshold = threshold_info["threshold"]
-        print(f"auto threshold: tau = {threshold:.4g} ({threshold_info['rays_crossing']} of {threshold_info['rays']} rays)")
+        record = {"source": "sdf", "sdf_beta": beta, "density_level": 1.0 / (2.0 * beta)}
+        level = f"s = 0, sigma = {record['density_level']:.4g}"
+        empty_hint = "train longer, or mesh with --from density --threshold auto"
     else:
-        threshold = float(config.threshold)
+        threshold_info: dict = {}
+        if config.threshold == "auto":
+            origins, directions = camera_rays(ws, norm, config.auto_rays, seed=0, device=device)
+            threshold_info = auto_threshold(field.density, origins, directions, box_min, box_max, chunk=config.chunk)
+            threshold = threshold_info["threshold"]
+            print(f"auto threshold: tau = {threshold:.4g} ({threshold_info['rays_crossing']} of {threshold_info['rays']} rays)")
+        else:
+            threshold = float(config.threshold)
+        record = {"threshold": threshold, "threshold_auto": threshold_info or None}
+        level = f"tau = {threshold:.4g}"
+        empty_hint = "lower --threshold, or use --threshold auto"
 
     crop = (norm.box_min, norm.box_max) if config.crop else None
     vertices, faces = extract_mesh(
         level_fn, box_min, box_max, config.resolution, threshold, config.chunk, device,
         normalization=norm, largest_component=config.largest_component, crop=crop,
     )
-    if len(faces) == 0 and config.source == "sdf":
-        raise MvgnerfError(
-            f"the signed distance never crosses 0 (sigma = {threshold_info['density_level']:.4g}) inside the box: "
-            "the mesh is empty", hint="train longer, or mesh with --from density --threshold auto",
-        )
     if len(faces) == 0:
-        raise MvgnerfError(
-            f"the density never crosses tau = {threshold:.4g} inside the box: the mesh is empty",
-            hint="lower --threshold, or use --threshold auto",
-        )
+        raise MvgnerfError(f"the field never crosses {level} inside the box: the mesh is empty", hint=empty_hint)
     colors = None
     if config.color and callable(getattr(field, "forward", None)):
         colors = vertex_colors(
@@ -236,14 +235,7 @@ def run_mesh(config: MeshConfig) -> int:
     run_name = metadata.get("run_name") if isinstance(metadata, dict) else None
     name = Path(config.run).name if config.run else (run_name or "nerf")
     out = config.output if config.output is not None else ws.root / "mesh" / f"{name}{suffix}.ply"
-    if config.source == "sdf":
-        seconds = _write_and_record(config, ws, out, vertices, faces, colors, start, run_path(ws, config.run),
-                                    source="sdf", **threshold_info)
-        level = f"s = 0, sigma = {threshold_info['density_level']:.4g}"
-    else:
-        seconds = _write_and_record(config, ws, out, vertices, faces, colors, start, run_path(ws, config.run),
-                                    threshold=threshold, threshold_auto=threshold_info or None)
-        level = f"tau = {threshold:.4g}"
+    seconds = _write_and_record(config, ws, out, vertices, faces, colors, start, run_path(ws, config.run), **record)
     print(f"wrote {out}: {len(vertices)} vertices, {len(faces)} faces ({level}) in {seconds:.1f} s")
     return 0
 

@@ -43,7 +43,7 @@ from mvgnerf.nerf.ops.occupancy import (
     occupancy_query_torch,
     occupancy_select,
 )
-from mvgnerf.nerf.rendering import density_gradient_fd
+from mvgnerf.nerf.rendering import density_gradient_fd, fd_gradient
 
 
 # ------------------------------------------------------------------- encodings
@@ -245,8 +245,7 @@ class FastField(Field):
         one fused call, point-major; else the generic function."""
         if x.shape[0] == 0 or not self.kernel_active(x):
             return super().density_gradient_fd(x, h)
-        sig = self.fd_densities(x, h)  # [P, 6]: +x, +y, +z, -x, -y, -z
-        return (sig[:, :3] - sig[:, 3:]) / (2.0 * h), sig.mean(dim=1)
+        return fd_gradient(self.fd_densities(x, h), h)
 
     def fd_densities(self, x: torch.Tensor, h: float) -> torch.Tensor:  # [P, 3] -> [P, 6]
         """The six densities of :meth:`Field.fd_densities`, made and evaluated in one fused
@@ -323,6 +322,22 @@ class Background(nn.Module):
         return torch.full_like(d, value)
 
 
+def project_cells(
+    x: torch.Tensor,  # [C, 3] NeRF-frame points
+    K: torch.Tensor,  # [3, 3]
+    cam_from_nerf: torch.Tensor,  # [3, 4]
+    width: int,
+    height: int,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:  # inside [C], z [C], u [C], w [C]
+    """Camera z-depth and pixel coordinates (COLMAP's: pixel ``i`` covers ``[i, i + 1)``) of
+    ``x``, and whether it lies in front of the camera and inside the image."""
+    xc = x @ cam_from_nerf[:, :3].T + cam_from_nerf[:, 3]
+    uvw = xc @ K.T
+    z = uvw[:, 2]
+    u, w = uvw[:, 0] / z.clamp_min(1e-9), uvw[:, 1] / z.clamp_min(1e-9)
+    return (z > 0) & (u >= 0) & (u < width) & (w >= 0) & (w < height), z, u, w
+
+
 class OccupancyGrid(nn.Module):
     """Cells of the field's box that may hold density (nerfacc's ``OccGridEstimator``).
 
@@ -371,11 +386,7 @@ class OccupancyGrid(nn.Module):
             x = self.cell_centers(idx)  # [C, 3]
             seen = torch.zeros(len(idx), dtype=torch.bool, device=x.device)
             for v in range(cams_from_nerf.shape[0]):
-                xc = x @ cams_from_nerf[v, :, :3].T + cams_from_nerf[v, :, 3]
-                uvw = xc @ K[v].T
-                z = uvw[:, 2]
-                u, w = uvw[:, 0] / z.clamp_min(1e-9), uvw[:, 1] / z.clamp_min(1e-9)
-                seen |= (z > 0) & (u >= 0) & (u < sizes[v, 0]) & (w >= 0) & (w < sizes[v, 1])
+                seen |= project_cells(x, K[v], cams_from_nerf[v], int(sizes[v, 0]), int(sizes[v, 1]))[0]
             self.occs[idx[~seen]] = -1.0
         self.binary &= self.occs >= 0
 
@@ -419,13 +430,8 @@ class OccupancyGrid(nn.Module):
             x = self.cell_centers(idx)  # [C, 3]
             count = torch.zeros(len(idx), dtype=torch.int32, device=x.device)
             for v in range(V):
-                xc = x @ cams_from_nerf[v, :, :3].T + cams_from_nerf[v, :, 3]
-                uvw = xc @ K[v].T
-                z = uvw[:, 2]
-                u = torch.floor(uvw[:, 0] / z.clamp_min(1e-9)).long()
-                w = torch.floor(uvw[:, 1] / z.clamp_min(1e-9)).long()
-                inside = (z > 0) & (u >= 0) & (u < W) & (w >= 0) & (w < H)
-                dm = d_min[v][w.clamp(0, H - 1), u.clamp(0, W - 1)]
+                inside, z, u, w = project_cells(x, K[v], cams_from_nerf[v], W, H)
+                dm = d_min[v][w.long().clamp(0, H - 1), u.long().clamp(0, W - 1)]
                 count += (inside & (z + margin * dm + diag < dm)).to(torch.int32)
             free[idx] = count >= min_views
         free &= self.occs >= 0

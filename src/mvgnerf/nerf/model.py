@@ -70,6 +70,7 @@ from mvgnerf.nerf.rendering import (
     distortion_packed,
     density_gradient_autograd,
     eikonal_residual,
+    fd_gradient,
     fd_log_gradient,
     flat_density,
     median_depth,
@@ -232,8 +233,7 @@ class RadianceModel(nn.Module):
             return grad, dens, grad / dens.clamp_min(1e-10)[:, None], valid
         h = self.cfg.normal_step
         sig = field.fd_densities(pts, h)  # [M, 6]
-        log_grad, valid = fd_log_gradient(sig, h, ceiling=ceiling)
-        return (sig[:, :3] - sig[:, 3:]) / (2.0 * h), sig.mean(dim=1), log_grad, valid
+        return (*fd_gradient(sig, h), *fd_log_gradient(sig, h, ceiling=ceiling))
 
     def _density_gradient(self, field, pts):
         """``∇σ [M, 3]`` and ``σ [M]`` at ``pts [M, 3]`` (central differences or autograd)."""

@@ -302,6 +302,14 @@ def density_gradient_fd(
     return (grad, sig.mean(dim=0)) if return_density else grad
 
 
+def fd_gradient(
+    sig6: torch.Tensor,  # [N, 6] σ at x + h e_k (columns 0..2), x - h e_k (3..5)
+    h: float,
+) -> tuple[torch.Tensor, torch.Tensor]:  # ∇σ [N, 3], mean of the six [N]
+    """:func:`density_gradient_fd` with ``return_density`` from the six densities, point-major."""
+    return (sig6[:, :3] - sig6[:, 3:]) / (2.0 * h), sig6.mean(dim=1)
+
+
 def fd_log_gradient(
     sig6: torch.Tensor,  # [N, 6] σ at x + h e_k (columns 0..2), x - h e_k (3..5)
     h: float,

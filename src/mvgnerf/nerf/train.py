@@ -156,7 +156,6 @@ class TrainOptions:
             field=self.field, bound=self.bound, extent=extent, background=self.background, samples=self.samples,
             log2_table=self.log2_table,
             normals=self.normals, normal_step=self.normal_step,
-            eikonal_beta=self.sdf_beta if METHODS.get(getattr(self, "method", ""), METHODS["nerf"]).eikonal else 0.0,
             # heaviest: ModelConfig's own selection of the points (its k heaviest above its weight floor)
             **({"normal_samples": ModelConfig.normal_samples, "normal_weight_min": ModelConfig.normal_weight_min}
                if self.normal_points == "heaviest" else {"normal_samples": 0, "normal_weight_min": 0.0}),
@@ -187,6 +186,11 @@ class TrainConfig(TrainOptions, TrainTarget):
     def from_options(cls, options: TrainOptions, **fields) -> "TrainConfig":
         """The run of ``options`` with ``fields`` (``workspace``, ``method``, ...) on top of them."""
         return cls(**{**{f.name: getattr(options, f.name) for f in dataclasses.fields(TrainOptions)}, **fields})
+
+    def model_config(self, extent: tuple[float, float, float]) -> ModelConfig:
+        """The options' model, with mvg-sdf's β (the method is the run's, not an option)."""
+        cfg = super().model_config(extent)
+        return dataclasses.replace(cfg, eikonal_beta=self.sdf_beta) if METHODS[self.method].eikonal else cfg
 
     def resolved_run_name(self) -> str:
         return self.run_name or f"{self.method}-{self.field}"
