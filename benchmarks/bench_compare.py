@@ -205,13 +205,15 @@ def variants_side_by_side(args, preset: str) -> None:
             rays = samples = None
             if m["kind"] == "nerf":
                 rays, samples = training_throughput(dst / m["run"])
+            per_class = m.get("per_class") or {}
+            recall = [None if c not in per_class else round(per_class[c]["recall"], 3) for c in HARD_CLASSES]
             rows.append([name, m["name"], *(None if m.get(k) is None else round(m[k], 4) for k in
                                            ("psnr", "ssim", "fscore", "depth_mae", "normal_deg")),
-                         None if cd is None else f"{cd:.3e}", m.get("steps"),
+                         None if cd is None else f"{cd:.3e}", *recall, m.get("steps"),
                          None if rays is None else round(rays), None if samples is None else round(samples)])
     legend = "\n".join(f"- `{n}`: code in `{s}`" + (f", {o}" if o else "") for n, s, o, *_ in procs)
     body = (table(["variant", "method", "PSNR", "SSIM", "F-score", "depth MAE", "normal err (deg)", "CD (sum)",
-                   "steps", "rays/s", "samples/s"], [[("-" if v is None else v) for v in r] for r in rows])
+                   *(f"{c} R" for c in HARD_CLASSES), "steps", "rays/s", "samples/s"], [[("-" if v is None else v) for v in r] for r in rows])
             + f"\n\n{legend}\n\nThe demo's comparison on the built-in '{preset}' scene, every variant on a copy of "
             f"one workspace (same MVS priors and confidence), run at once, one process each; training clock "
             f"{args.clock}, {args.threads or 'default'} torch thread(s), "
