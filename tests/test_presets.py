@@ -109,6 +109,9 @@ def test_compare_paper_preset_and_its_caption():
     assert default.startswith("Protocol: mvgnerf's defaults, beyond the paper") and "2.5 min" in default
     assert "COLMAP's PatchMatch (as in the paper)" in default
     assert "lambda_geom 0.3, the paper: 0.1; normals at each ray's 8 heaviest samples (beyond the paper)" in default
+    assert ("background by method: nerf an MLP of the direction, nerf-depth learned equirectangular textures, "
+            "mvg-nerf learned equirectangular textures") in default
+    assert "background: an MLP of the direction" in text  # the paper's preset keeps the MLP for every method
     explicit = protocol_caption(CompareConfig(workspace=Path("ws")).with_train(lambda_geom=0.1, normal_points="all"), None)
     assert "lambda_geom 0.1, as in the paper; normals over every sample" in explicit
 
@@ -127,10 +130,14 @@ COMPARE_TRAIN_BEFORE = {
     "overwrite": True, "device": "auto", "threads": 0, "progress": True, "nproc": 1,
 }
 # options added since, whose defaults leave these methods' training as it was (off, or mvg-sdf's only)
-COMPARE_TRAIN_BEFORE |= {"occ_prior_steps": 0, "lambda_eikonal": 0.001, "sdf_beta": 0.01}
+COMPARE_TRAIN_BEFORE |= {"occ_prior_steps": 0, "lambda_eikonal": 0.001, "sdf_beta": 0.01, "lambda_free": 0.0,
+                         "free_margin": 0.03}
 # the same with `--preset paper` (`mvgnerf train --preset paper`'s settings)
 PAPER_TRAIN_BEFORE = {**COMPARE_TRAIN_BEFORE, "preset": "paper", "field": "vanilla", "steps": 250000, "max_minutes": 0.0,
                       "batch_rays": 1024, "lr": 0.0005, "lambda_geom": 0.1, "normal_points": "all"}
+# changed on purpose since: the background is the method's (`auto`: envmap with an MVS depth
+# term, the MLP for rgb-only nerf); the paper's preset keeps the MLP
+COMPARE_TRAIN_BEFORE["background"] = "auto"
 
 
 @pytest.mark.parametrize("method", ["nerf", "nerf-depth", "mvg-nerf"])

@@ -185,6 +185,14 @@ def protocol_caption(config: CompareConfig, mvs: dict | None) -> str:
     nerf = ("fast field (hash grid, occupancy grid; the paper's is the vanilla 8x256 MLP), an adaptive batch of "
             f"{train.target_samples:,} samples per step (the paper: 1,024 rays)" if train.field == "fast"
             else f"vanilla NeRF (8x256 MLP, 64 + 128 samples), {train.batch_rays:,} rays per step")
+    backgrounds = {m: train_config(Path(config.workspace), m, config).model_config((1.0, 1.0, 1.0)).background
+                   for m in config.methods}
+    names = {"learned": "an MLP of the direction", "envmap": "learned equirectangular textures"}
+    if len(set(backgrounds.values())) == 1:
+        b = next(iter(backgrounds.values()), "learned")
+        nerf += f"; background: {names.get(b, b)}"
+    else:
+        nerf += "; background by method: " + ", ".join(f"{m} {names.get(b, b)}" for m, b in backgrounds.items())
     if config.preset == "paper":
         budget = f"{train.steps:,} steps" + (f" or {train.max_minutes:g} min" if train.max_minutes > 0 else "")
         return f"Protocol: the paper's (--preset paper): {nerf}, lr 5e-4 to 5e-5, {budget}; {loss}; {mesh}; {priors}."

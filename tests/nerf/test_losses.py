@@ -111,3 +111,17 @@ def test_mvg_sdf_adds_the_weighted_eikonal_term_to_mvg_nerfs():
     assert sdf["total"].item() == pytest.approx(base["total"].item() + 0.05 * 0.7)
     assert "eikonal" not in mvg_losses(pred, batch, METHODS["mvg-nerf"], lambda_eikonal=0.05)
     assert METHODS["mvg-sdf"].priors == METHODS["mvg-nerf"].priors
+
+
+def test_free_space_term_weighs_the_mass_in_front_by_confidence():
+    pred, batch = _case()
+    base = mvg_losses(pred, batch, METHODS["mvg-nerf"], lambda_geom=0.1)
+    pred["free_mass"] = torch.tensor([0.4, 0.2])
+    out = mvg_losses(pred, batch, METHODS["mvg-nerf"], lambda_geom=0.1, lambda_free=0.5)
+    free = (1.0 * 0.4 + 0.5 * 0.2) / 2  # c = 1 and 0.5
+    assert out["free"].item() == pytest.approx(free)
+    assert out["total"].item() == pytest.approx(base["total"].item() + 0.5 * free)
+    assert "free" not in mvg_losses(pred, batch, METHODS["nerf"], lambda_free=0.5)  # no depth prior
+    assert "free" not in mvg_losses(pred, batch, METHODS["mvg-nerf"])  # off
+    batch["depth"] = torch.tensor([0.0, 1.5])  # no prior on the first ray: no weight
+    assert mvg_losses(pred, batch, METHODS["mvg-nerf"], lambda_free=0.5)["free"].item() == pytest.approx(0.5 * 0.2 / 2)

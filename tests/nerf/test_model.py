@@ -111,6 +111,29 @@ def test_packed_fast_path_renders_like_dense_compositing():
         assert torch.allclose(out["depth"], render_depth(w, t), atol=1e-4)
         assert torch.allclose(out["opacity"], w.sum(-1), atol=1e-5)
         assert abs(int(out["num_samples"]) - int(mask.sum())) <= 2  # ties at the threshold may differ
+    # the weight in front of a depth: all of it beyond far, none before near, the dense sum between
+    z = torch.where(torch.arange(100) % 3 == 0, far + 1.0, torch.where(torch.arange(100) % 3 == 1, near * 0.5,
+                                                                       0.5 * (near + far)))
+    out = model.render_rays(o, d, free_depth=z)
+    ref = (w * (t < z[:, None])).sum(-1)
+    assert torch.allclose(out["free_mass"], ref, atol=1e-5)
+    assert torch.allclose(out["free_mass"][::3], out["opacity"][::3], atol=1e-6)
+    assert (out["free_mass"][1::3] == 0).all() and ref[2::3].sum() > 0
+
+
+def test_free_mass_of_the_vanilla_field_is_the_dense_sum():
+    cfg = ModelConfig(field="vanilla", coarse_samples=16, fine_samples=16)
+    torch.manual_seed(0)
+    model = RadianceModel(cfg)
+    o, d = _rays(20, torch.Generator().manual_seed(2))
+    near, far, _ = ray_aabb(o, d, model.aabb, cfg.near_min)
+    with torch.no_grad():
+        for f in (model.coarse, model.field):
+            f.sigma_head.bias.fill_(2.0)  # some density everywhere
+        full = model.render_rays(o, d, free_depth=far + 1.0)
+        none = model.render_rays(o, d, free_depth=torch.zeros(20))
+    assert full["opacity"].min() > 0.01  # something to count
+    assert torch.allclose(full["free_mass"], full["opacity"], atol=1e-6) and (none["free_mass"] == 0).all()
 
 
 def test_normals_leave_out_saturated_points_and_keep_their_gradient_bounded():

@@ -21,6 +21,7 @@ from mvgnerf.nerf.rendering import (
     eikonal_residual,
     fd_log_gradient,
     flat_density,
+    free_mass,
     median_depth,
     median_depth_packed,
     normals_from_gradient,
@@ -384,6 +385,34 @@ def test_packed_distortion_matches_the_double_sum_and_prefers_one_surface():
     one = distortion_packed(torch.tensor([0.0, 0.9]), s2, torch.full((2,), 0.05), torch.zeros(2, dtype=torch.long), 1)
     two = distortion_packed(torch.tensor([0.45, 0.45]), s2, torch.full((2,), 0.05), torch.zeros(2, dtype=torch.long), 1)
     assert two > 10 * one
+
+
+def test_free_mass_is_one_minus_the_transmittance_in_front_of_the_depth():
+    """Dense samples of a slab from z = 2: the weight in front of z sums to 1 - T(z) (to
+    the sample in which z falls), packed as a per-ray loop, and 0 in front of the slab."""
+    o = torch.zeros(3, 3)
+    d = torch.tensor([[0.0, 0.0, 1.0], [0.3, 0.0, 1.0], [0.0, -0.2, 1.0]])
+    near, far = torch.full((3,), 0.5), torch.full((3,), 4.0)
+    t, w, trans = _render_density(lambda x: 3.0 * (x[:, 2] > 2.0), o, d, near, far, n=4096)
+    R, S = t.shape
+    ray = torch.arange(R).repeat_interleave(S)
+    z = torch.tensor([1.5, 2.5, 3.0])
+    m = free_mass(w.reshape(-1), t.reshape(-1), ray, z)
+    sigma_len = 3.0 * (z - 2.0).clamp_min(0) * d.norm(dim=-1)  # optical depth to z
+    assert torch.allclose(m, 1 - torch.exp(-sigma_len), atol=5e-3), (m, 1 - torch.exp(-sigma_len))
+    assert m[0].item() == 0.0
+    g = torch.Generator().manual_seed(3)
+    lengths = [4, 0, 7]
+    ray = torch.cat([torch.full((n,), r, dtype=torch.long) for r, n in enumerate(lengths)])
+    wp = torch.rand(ray.numel(), generator=g) * 0.2
+    tp = torch.cat([torch.sort(torch.rand(n, generator=g) * 3)[0] for n in lengths])
+    z = torch.tensor([1.0, 2.0, 1.7])
+    got = free_mass(wp, tp, ray, z)
+    start = 0
+    for r, n in enumerate(lengths):
+        ref = sum(float(wp[i]) for i in range(start, start + n) if float(tp[i]) < float(z[r]))
+        assert got[r].item() == pytest.approx(ref, abs=1e-6)
+        start += n
 
 
 @pytest.mark.device

@@ -248,6 +248,15 @@ def test_distortion_option_adds_its_weighted_term(scene_copy):
         assert abs(e["total"] - (e["rgb"] + 0.002 * e["distortion"])) < 1e-6 + 1e-4 * e["total"]
 
 
+def test_free_space_option_adds_its_weighted_term(scene_copy):
+    assert run_train(tiny(scene_copy, method="nerf-depth", steps=3, lambda_free=0.5)) == 0
+    log = [json.loads(line) for line in (scene_copy / "nerf" / "nerf-depth-fast" / "log.jsonl").read_text().splitlines()]
+    steps = [e for e in log if "total" in e]
+    assert len(steps) == 3 and all(e["free"] > 0 for e in steps)
+    for e in steps:
+        assert abs(e["total"] - (e["rgb"] + 0.3 * e["depth"] + 0.5 * e["free"])) < 1e-6 + 1e-4 * e["total"]
+
+
 def test_vanilla_field_trains_a_few_steps(scene_copy):
     cfg = tiny(scene_copy, field="vanilla", method="nerf-depth", steps=2, batch_rays=8, lambda_dist=0.002)
     assert run_train(cfg) == 0
@@ -349,6 +358,13 @@ def test_train_config_splits_into_shared_options_and_the_run():
     assert cfg.workspace == Path("ws") and cfg.steps == 3
     # one place for every default: the model's come from ModelConfig
     assert cfg.model_config((1.0, 1.0, 1.0)) == ModelConfig()
+    # auto background: the textures with an MVS depth term, the MLP for rgb-only nerf; an explicit choice stays
+    assert ModelConfig().background == "envmap"
+    box = (1.0, 1.0, 1.0)
+    for method, want in (("nerf", "learned"), ("nerf-depth", "envmap"), ("mvg-nerf", "envmap"), ("mvg-sdf", "envmap")):
+        assert TrainConfig(Path("ws"), method=method).model_config(box).background == want, method
+        assert TrainConfig(Path("ws"), method=method, background="white").model_config(box).background == "white"
+    assert TrainConfig.from_preset("paper", workspace=Path("ws"), method="mvg-nerf").model_config(box).background == "learned"
     opts = TrainOptions(steps=9, lambda_geom=0.1)
     run = TrainConfig.from_options(opts, workspace=Path("ws"), method="nerf", steps=10)
     assert (run.method, run.lambda_geom, run.steps) == ("nerf", 0.1, 10)  # the fields given win over the options

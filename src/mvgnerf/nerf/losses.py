@@ -12,6 +12,14 @@
 * ``L_norm = mean_r c(r) Σ_k Huber_δn(N_k(r) - N̂_k(r))``: per-component error of the
   camera-frame normal (unitless), ``N`` the MVS normal, ``N̂ = R Σ w n``.
 * ``Huber_δ(x) = x²/2`` for ``|x| ≤ δ``, ``δ(|x| - δ/2)`` beyond (torch's convention).
+* Beyond the paper, for methods with a depth term: ``λ_free L_free``,
+  ``L_free = mean_r c(r) Σ_{i: t_i < (1 - m) D(r)} w_i``, the weight a ray puts in front
+  of its MVS depth less a margin ``m`` (``--free-margin``), i.e. ``1 - T`` there: the
+  line of sight to a confident depth is empty (Urban Radiance Fields' empty-space
+  term, with the weights' sum instead of their squares). ``L_depth`` on ``D̂ = Σ w t``
+  alone is met by weight spread evenly around ``D``, the haze of short runs; this
+  term takes the part in front away. Bounded by ``c`` per ray, so a wrong prior
+  competes with the colour term instead of overruling it.
 * Beyond the paper, off by default, for the fast field only: ``λ_dist L_dist`` with
   ``L_dist`` mip-NeRF 360's distortion loss averaged over rays (NeRF units of length),
   against floaters (:func:`~mvgnerf.nerf.rendering.distortion_packed`). With the
@@ -143,6 +151,7 @@ def mvg_losses(
     delta_normal: float = 0.1,
     lambda_dist: float = 0.0,
     lambda_eikonal: float = 0.0,
+    lambda_free: float = 0.0,
 ) -> dict[str, torch.Tensor]:
     """The named loss terms, their weighted ``total`` (see the module docstring) and
     ``mse`` (detached, ``L_rgb / 3``: the colour error per channel, for the PSNR).
@@ -172,6 +181,9 @@ def mvg_losses(
             losses["normal"] = (cn * huber(err, delta_normal).sum(dim=-1)).mean()
             geom = geom + losses["normal"]
         total = total + lambda_geom * geom
+        if lambda_free > 0 and method.depth and "free_mass" in pred:
+            losses["free"] = (c * pred["free_mass"]).mean()
+            total = total + lambda_free * losses["free"]
     if method.eikonal and "eikonal" in pred:
         losses["eikonal"] = pred["eikonal"]
         total = total + lambda_eikonal * losses["eikonal"]

@@ -73,6 +73,7 @@ from mvgnerf.nerf.rendering import (
     fd_gradient,
     fd_log_gradient,
     flat_density,
+    free_mass,
     median_depth,
     median_depth_packed,
     normals_from_gradient,
@@ -98,7 +99,7 @@ class ModelConfig:
     # the scene box's half-extents (NeRF units, the largest 1): the field's box is
     # bound x extent on each axis; (1, 1, 1) in checkpoints from before it was stored
     extent: tuple[float, float, float] = (1.0, 1.0, 1.0)
-    background: str = "learned"
+    background: str = "envmap"
     near_min: float = 0.05
     # vanilla
     coarse_samples: int = 64
@@ -255,6 +256,7 @@ class RadianceModel(nn.Module):
         R_cam: torch.Tensor | None = None,  # [R, 3, 3] or [3, 3] cam_from_nerf rotations
         distortion: bool = False,  # also return the distortion loss per ray (fast field)
         median: bool = False,  # also return depth_median [R] (rendering.median_depth)
+        free_depth: torch.Tensor | None = None,  # [R] z-depth: also return free_mass [R] in front of it
     ) -> dict[str, torch.Tensor]:
         cfg = self.cfg
         o, d = origins, directions
@@ -295,7 +297,7 @@ class RadianceModel(nn.Module):
             if median:
                 out["depth_median"] = median_depth(weights, t)
             out["num_samples"] = torch.tensor(t.numel())
-            if normals:
+            if normals or free_depth is not None:
                 S = t.shape[1]
                 ray = torch.arange(R, device=o.device).repeat_interleave(S)
                 t_k, w_k = t.reshape(-1), weights.reshape(-1)
@@ -317,6 +319,8 @@ class RadianceModel(nn.Module):
             out["num_samples"] = torch.tensor(idx.numel())
             if distortion:
                 out["distortion"] = distortion_packed(w_k, t_k * dnorm[ray, 0], delta_k, ray, R)
+        if free_depth is not None:
+            out["free_mass"] = free_mass(w_k, t_k, ray, free_depth)
         if normals:
             out["normal"] = self._normals(field, o, d, ray, t_k, w_k, R, normal_rays, R_cam, out)
         return out

@@ -178,6 +178,19 @@ def distortion_packed(
     return weights.new_zeros(num_rays).index_add(0, ray_indices, per_sample)
 
 
+def free_mass(
+    weights: torch.Tensor,  # [N]
+    t: torch.Tensor,  # [N] z-depth of each sample
+    ray_indices: torch.Tensor,  # [N] int64
+    free_depth: torch.Tensor,  # [R] z-depth in front of which a ray should be empty
+) -> torch.Tensor:  # [R]
+    """The weight a ray puts in front of ``free_depth``: ``Σ_{i: t_i < z} w_i = 1 - T(z)``
+    up to the sample in which ``z`` falls (packed or, with ``ray_indices`` from a dense
+    layout, dense samples). In ``[0, 1]``; 0 for rays with ``free_depth <= near``."""
+    front = (t < free_depth[ray_indices]).to(weights.dtype)
+    return weights.new_zeros(free_depth.shape[0]).index_add(0, ray_indices, weights * front)
+
+
 def accumulate(
     weights: torch.Tensor,  # [R, S]
     values: torch.Tensor | None = None,  # [R, S, C] or [R, S]; None = opacity

@@ -51,7 +51,7 @@ from mvgnerf.presets import parse as parse_config
 # vanilla field's own), 1,024 rays per step, lr 5e-4 decaying to 5e-5 over 250k steps,
 # the loss as written (normals over every sample); every field is one of TrainOptions'
 PAPER_TRAIN = {"field": "vanilla", "batch_rays": 1024, "steps": 250_000, "max_minutes": 0.0, "lr": 5e-4,
-               "lr_final": 0.1, "lambda_geom": 0.1, "lambda_dist": 0.0, "normal_points": "all"}
+               "lr_final": 0.1, "lambda_geom": 0.1, "lambda_dist": 0.0, "normal_points": "all", "background": "learned"}
 
 
 # `mvgnerf train`'s options are split in three dataclasses so that `mvgnerf compare` can
@@ -100,6 +100,10 @@ class TrainOptions:
     """λ_geom: weight of L_depth + L_norm against L_rgb (which sums the three colour channels, as the paper writes it). The paper's value is 0.1 (--preset paper); 0.3, the default, weighs geometry 3x more, which measured better at a CPU budget (benchmarks/RESULTS.md, `compare-loss-balance-object`, `compare-loss-balance-truck`: mvg-nerf F-score 0.80 against 0.66 on object, 0.77 against 0.31 on truck, at 2 minutes)."""
     lambda_dist: float = 0.0
     """Weight of mip-NeRF 360's distortion loss (beyond the paper; the fast field only), 0: the paper's loss exactly. Measured only with the earlier cube-shaped field box: on the object scene 0.002 stopped mvg-nerf's floaters there (the scene-shaped box now does that without it) but made rgb-only nerf collapse (16.3 dB, F-score 0.006), so it is not the default (benchmarks/log/2026-12-17-results-history.md, "NeRF time to quality" of 2026-12-14 04:35 UTC; benchmarks/RESULTS.md, `compare-object-lambda-dist`)."""
+    lambda_free: float = 0.0
+    """Weight of the free-space term (beyond the paper; methods with a depth term): the weight each ray with a confident MVS depth D puts in front of (1 - --free-margin) D, times its confidence, averaged over rays (losses module doc). 0: off. Off by default: at 0.03 it cut samples per ray at step 300 from 176 to 49 (object) and from 134 to 39 (truck), but it also empties what the MVS maps see through with confidence, thin poles (the maps hold the background's depth there) and the shiny sphere (a reflection's depth, behind it): on object thin recall fell from 0.92 to 0.29 and test PSNR by 1.1 dB; on truck PSNR rose 0.45 dB with 1.35x the rays/s (benchmarks/RESULTS.md, `nerf-background-demo`)."""
+    free_margin: float = 0.03
+    """Free-space term: the fraction of the MVS depth in front of the prior that is not counted as free (the priors' error, and the surface's own thickness)."""
     lambda_eikonal: float = 0.001
     """mvg-sdf: weight of the eikonal term mean (|∇s| - 1)² of the signed distance s that the log-density stands for (beyond the paper). On object at 2 minutes 0.01 lowered F-score and PSNR against mvg-nerf, 0.001 left them level (benchmarks/RESULTS.md, `nerf-options-demo-budget`)."""
     sdf_beta: float = 0.01
@@ -116,8 +120,8 @@ class TrainOptions:
     """Samples whose normals enter N̂ = Σ w n: all: every sample the renderer keeps (the paper's integral, --preset paper); heaviest (the default, beyond the paper): each ray's 8 heaviest samples with w > 0.01, which measured far better at a CPU budget (mvg-nerf F-score 0.66 against 0.06 with all on object, 0.31 against 0.12 on truck, with 2.4x the steps in 2 minutes; benchmarks/RESULTS.md, `compare-loss-balance-object`, `compare-loss-balance-truck`). Both leave out points where the density is flat or saturated (∇σ = 0: the normal is undefined there, and its loss gradient made long runs diverge). Rendered normal maps skip samples of weight below 1e-4 either way."""
     bound: float = ModelConfig.bound
     """Half-size of the field's box as a multiple of the scene box's on each axis (the scene box, from the SfM points, has largest half-size 1 NeRF unit; the rest holds surroundings). Following the scene box's shape keeps empty air out of the box, where floaters grew in front of the test views."""
-    background: Literal["learned", "envmap", "white", "black"] = ModelConfig.background
-    """Colour of rays leaving the box by direction: a small MLP (learned), learned equirectangular textures (envmap), or fixed."""
+    background: Literal["auto", "learned", "envmap", "white", "black"] = "auto"
+    """Colour of rays leaving the box by direction: a small MLP on the direction's spherical harmonics (learned), learned equirectangular textures (envmap), or fixed. auto: envmap for methods with an MVS depth term, learned for rgb-only nerf. Surroundings sharper than the MLP's degree-3 harmonics (the built-in scenes' banded horizon) were painted as density into the box's far side: at the demo's setting envmap raised mvg-nerf's test PSNR from 19.6 to 23.8 dB on truck and from 27.9 to 28.5 on object, and rays/s 2.0x and 1.4x (the grid no longer holds the painting); at half that compute mvg-nerf gained 2.5 dB and 0.21 F-score on truck and nerf-depth 2.1 dB and 0.21 F, and on object mvg-nerf stayed level. Rgb-only nerf lost F-score with it on both scenes (0.17 to 0.09 on object, 0.32 to 0.13 on truck: with no depth to hold the geometry, the textures absorb the scene), so it keeps the MLP (benchmarks/RESULTS.md, `nerf-background-demo`, `compare-variants-object`, `compare-variants-truck`)."""
     samples: int = ModelConfig.samples
     """Fast field: stratified candidate samples per ray before occupancy filtering."""
     log2_table: int = ModelConfig.log2_table
@@ -127,7 +131,7 @@ class TrainOptions:
     occ_update_fraction: float = 0.25
     """Fast field: fraction of the grid's cells re-evaluated per update (as many at random, plus as many occupied ones)."""
     occ_prior_steps: int = 0
-    """Fast field, methods with MVS priors (beyond the paper): for this many steps the occupancy grid holds empty the cells that at least two views' confident MVS depth sees through (0: off), so early steps sample near the surfaces instead of the whole box (released earlier, those cells fill again; 100000000 holds them for the run). Off by default because truck's held-out views lose PSNR with it: held for the run, it cut samples per ray at step 100 from about 200 to 70 (object) and 150 (truck), raised rays/s 1.6-2.1x and F-score on both presets, and test PSNR by 0.6-0.9 dB on object, but at the demo's setting truck's test PSNR fell by 1.5 dB, with haze in front of the objects (benchmarks/RESULTS.md, `nerf-occupancy-prior-demo`, `nerf-options-demo-budget`)."""
+    """Fast field, methods with MVS priors (beyond the paper): for this many steps the occupancy grid holds empty the cells that at least two views' confident MVS depth sees through (0: off), so early steps sample near the surfaces instead of the whole box (released earlier, those cells fill again; 100000000 holds them for the run). Off by default because it does not hold on both presets: with the MLP background, held for the run, it cut samples per ray at step 100 from about 200 to 70 (object) and 150 (truck), raised rays/s 1.6-2.1x and F-score on both presets, and test PSNR by 0.6-0.9 dB on object, but at the demo's setting truck's test PSNR fell by 1.5 dB, with haze in front of the objects; with the textures background (the default since) it raised truck's PSNR by 1.1 dB and F-score by 0.015 and lowered object's by 1.0 dB and 0.025 (benchmarks/RESULTS.md, `nerf-occupancy-prior-demo`, `nerf-options-demo-budget`, `nerf-background-demo`)."""
     eval_every: int = 1000
     """Steps between evaluations on the test views (0: only at the end)."""
     eval_views: int = 2
@@ -153,7 +157,8 @@ class TrainOptions:
     def model_config(self, extent: tuple[float, float, float]) -> ModelConfig:
         """``extent``: the scene box's half-extents in NeRF units (:func:`scene_extent`)."""
         return ModelConfig(
-            field=self.field, bound=self.bound, extent=extent, background=self.background, samples=self.samples,
+            field=self.field, bound=self.bound, extent=extent,
+            background=ModelConfig.background if self.background == "auto" else self.background, samples=self.samples,
             log2_table=self.log2_table,
             normals=self.normals, normal_step=self.normal_step,
             # heaviest: ModelConfig's own selection of the points (its k heaviest above its weight floor)
@@ -188,9 +193,13 @@ class TrainConfig(TrainOptions, TrainTarget):
         return cls(**{**{f.name: getattr(options, f.name) for f in dataclasses.fields(TrainOptions)}, **fields})
 
     def model_config(self, extent: tuple[float, float, float]) -> ModelConfig:
-        """The options' model, with mvg-sdf's β (the method is the run's, not an option)."""
+        """The options' model, with the method's background (``auto``) and mvg-sdf's β
+    (the method is the run's, not an option)."""
         cfg = super().model_config(extent)
-        return dataclasses.replace(cfg, eikonal_beta=self.sdf_beta) if METHODS[self.method].eikonal else cfg
+        method = METHODS[self.method]
+        if self.background == "auto" and not method.depth:
+            cfg = dataclasses.replace(cfg, background="learned")  # the option's doc says why
+        return dataclasses.replace(cfg, eikonal_beta=self.sdf_beta) if method.eikonal else cfg
 
     def resolved_run_name(self) -> str:
         return self.run_name or f"{self.method}-{self.field}"
@@ -421,12 +430,16 @@ class _Run:
             batch["confidence"] = conf
         # mvg-sdf's eikonal term is taken at the same points as the normals
         normal_rays = (conf > 0) & (batch["normal"].norm(dim=-1) > 0.5) if method.normal else None
+        free_depth = None
+        if cfg.lambda_free > 0 and method.depth:
+            free_depth = torch.where(conf > 0, batch["depth"] * (1.0 - cfg.free_margin), torch.zeros_like(conf))
         out = model.render_rays(
             batch["origins"], batch["directions"], train=True, generator=self.ray_generator,
             normals=method.normal, normal_rays=normal_rays, R_cam=batch["R_cam"], distortion=cfg.lambda_dist > 0,
+            free_depth=free_depth,
         )
         losses = mvg_losses(out, batch, method, cfg.lambda_geom, cfg.huber_delta_depth, cfg.huber_delta_normal,
-                            cfg.lambda_dist, cfg.lambda_eikonal)
+                            cfg.lambda_dist, cfg.lambda_eikonal, cfg.lambda_free)
         total = losses["total"]
         bad = not bool(torch.isfinite(total))
         if self.group.active:  # every rank stops together
