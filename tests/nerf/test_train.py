@@ -239,22 +239,18 @@ def test_ctrl_c_saves_a_checkpoint(scene_copy, monkeypatch):
     assert read_checkpoint(scene_copy / "nerf" / "mvg-nerf-fast" / CHECKPOINT_NAME)["step"] == 2
 
 
-def test_distortion_option_adds_its_weighted_term(scene_copy):
-    assert run_train(tiny(scene_copy, method="nerf", steps=3, lambda_dist=0.002)) == 0
-    log = [json.loads(line) for line in (scene_copy / "nerf" / "nerf-fast" / "log.jsonl").read_text().splitlines()]
+@pytest.mark.parametrize("method, option, term, rest", [
+    ("nerf", {"lambda_dist": 0.002}, "distortion", lambda e: e["rgb"]),
+    ("nerf-depth", {"lambda_free": 0.5}, "free", lambda e: e["rgb"] + 0.3 * e["depth"]),
+])
+def test_loss_options_add_their_weighted_term(scene_copy, method, option, term, rest):
+    assert run_train(tiny(scene_copy, method=method, steps=3, **option)) == 0
+    log = [json.loads(line) for line in (scene_copy / "nerf" / f"{method}-fast" / "log.jsonl").read_text().splitlines()]
     steps = [e for e in log if "total" in e]
-    assert len(steps) == 3 and all(e["distortion"] > 0 for e in steps)
+    assert len(steps) == 3 and all(e[term] > 0 for e in steps)
+    weight = next(iter(option.values()))
     for e in steps:
-        assert abs(e["total"] - (e["rgb"] + 0.002 * e["distortion"])) < 1e-6 + 1e-4 * e["total"]
-
-
-def test_free_space_option_adds_its_weighted_term(scene_copy):
-    assert run_train(tiny(scene_copy, method="nerf-depth", steps=3, lambda_free=0.5)) == 0
-    log = [json.loads(line) for line in (scene_copy / "nerf" / "nerf-depth-fast" / "log.jsonl").read_text().splitlines()]
-    steps = [e for e in log if "total" in e]
-    assert len(steps) == 3 and all(e["free"] > 0 for e in steps)
-    for e in steps:
-        assert abs(e["total"] - (e["rgb"] + 0.3 * e["depth"] + 0.5 * e["free"])) < 1e-6 + 1e-4 * e["total"]
+        assert abs(e["total"] - (rest(e) + weight * e[term])) < 1e-6 + 1e-4 * e["total"]
 
 
 def test_vanilla_field_trains_a_few_steps(scene_copy):
