@@ -149,7 +149,7 @@ def test_run_chains_the_stages_on_photos_with_known_poses_and_resumes(small_scen
 
     scene_ws, _ = small_scene
     out = tmp_path / "run"
-    cfg = RunConfig(images=scene_ws.root, output=out, train_minutes=0.0, steps=80, mesh_resolution=32,
+    cfg = RunConfig(images=scene_ws.root, output=out, train_minutes=0.0, steps=160, mesh_resolution=32,
                     max_image_size=64, render_downscale=2)
     assert run_all(cfg) == 0
     ws = Workspace(out)
@@ -159,7 +159,7 @@ def test_run_chains_the_stages_on_photos_with_known_poses_and_resumes(small_scen
     for stage in ("mvs", "confidence", "render", "mesh"):
         line = next(ln for ln in plan.splitlines() if ln.strip().startswith(stage))
         assert " s " in line or " min " in line, line
-    assert "no time budget: 80 steps" in plan and "time per stage (estimated -> actual):" in text
+    assert "no time budget: 160 steps" in plan and "time per stage (estimated -> actual):" in text
     recorded = ws.stage("run")
     assert set(recorded["stage_seconds"]) == {"sfm", "mvs", "confidence", "train", "render", "mesh"}
     assert {e["stage"] for e in recorded["estimates"]} >= {"mvs", "confidence", "render", "mesh"}
@@ -204,7 +204,7 @@ def test_run_makes_the_confidence_maps_its_method_reads(small_scene, tmp_path):
 
     scene_ws, _ = small_scene
     out = tmp_path / "run"
-    cfg = RunConfig(images=scene_ws.root, output=out, method="mvg-nerf-binary", train_minutes=0.0, steps=10,
+    cfg = RunConfig(images=scene_ws.root, output=out, method="mvg-nerf-binary", train_minutes=0.0, steps=160,
                     mesh_resolution=16, max_image_size=48)
     assert run_all(cfg) == 0
     ws = Workspace(out)
