@@ -194,7 +194,7 @@ class TrainConfig(TrainOptions, TrainTarget):
 
     def model_config(self, extent: tuple[float, float, float]) -> ModelConfig:
         """The options' model, with the method's background (``auto``) and mvg-sdf's β
-    (the method is the run's, not an option)."""
+        (the method is the run's, not an option)."""
         cfg = super().model_config(extent)
         method = METHODS[self.method]
         if self.background == "auto" and not method.depth:
