@@ -5,6 +5,7 @@
     .venv/bin/python benchmarks/bench_mvs.py --only-dtu --dtu ../shared/data/dtu_scan24   # real photos
     .venv/bin/python benchmarks/bench_mvs.py --settings default='{}' geom1='{"geom_iterations": 1}' \\
         --presets object truck           # settings side by side on both presets (6 sources unless set)
+    .venv/bin/python benchmarks/bench_mvs.py --settings before@/tmp/old/src='{}' after='{}'   # code versions
 
 Accuracy (see :mod:`mvgnerf.mvs.metrics`) is over every training image of the 30-view
 ``object`` scene at 320x240: textured pixels (objects not tagged textureless/shiny, the
@@ -57,8 +58,10 @@ def scene(out: Path, width: int, height: int, views: int, preset: str = "object"
     return out
 
 
-def worker(args: list[str]) -> dict:
-    out = subprocess.run([sys.executable, __file__, *args], capture_output=True, text=True)
+def worker(args: list[str], src: str | None = None) -> dict:
+    """``args`` in a fresh process; ``src``: import mvgnerf from that source tree (a code version)."""
+    env = {**os.environ, "PYTHONPATH": src} if src else None
+    out = subprocess.run([sys.executable, __file__, *args], capture_output=True, text=True, env=env)
     if out.returncode != 0:
         raise RuntimeError(out.stderr[-3000:])
     return json.loads(out.stdout.strip().splitlines()[-1])
@@ -454,8 +457,9 @@ def main() -> None:
     ap.add_argument("--dtu-reuse", action="store_true",
                     help="keep the DTU workspace's MVS maps when they were made with the same options "
                          "(timings are then those of that run)")
-    ap.add_argument("--settings", nargs="+", default=None, metavar="NAME=JSON",
-                    help="compare MvsConfig settings side by side (max_src 6 unless set) on --presets")
+    ap.add_argument("--settings", nargs="+", default=None, metavar="NAME[@SRC]=JSON",
+                    help="compare MvsConfig settings side by side (max_src 6 unless set) on --presets; "
+                         "NAME@SRC runs the code under SRC (e.g. an older checkout's src/)")
     ap.add_argument("--presets", nargs="+", default=["object"], help="--settings: built-in scenes (320x240, 30 views)")
     args = ap.parse_args()
     sys.path.insert(0, str(REPO / "src"))
@@ -466,10 +470,11 @@ def main() -> None:
             ws = scene(args.workdir / f"scene_{preset}_320x240_30", 320, 240, 30, preset)
             for spec in args.settings:
                 name, opts = spec.split("=", 1)
+                name, _, src = name.partition("@")
                 opts = {"max_src": 6, **json.loads(opts)}
-                print(f"mvs on {preset}: {name} {opts} ...", flush=True)
+                print(f"mvs on {preset}: {name} {opts} {src or ''}...", flush=True)
                 runs.append((preset, name, worker(["--worker", str(ws), str(args.workdir / f"mvs_{preset}_{name}"),
-                                                   json.dumps(opts)])))
+                                                   json.dumps(opts)], src or None)))
                 print(settings_report(runs[-1:], kernel).splitlines()[2], flush=True)
         body = (f"{platform.platform()}, {os.cpu_count()} CPUs; load averages (1, 5, 15 min) per run.\n\n"
                 + settings_report(runs, kernel) + "\n\nAccuracy and completeness as in `mvs-stage` (textured "

@@ -26,7 +26,7 @@ NAME = "patchmatch"
 NAMESPACE = "mvgnerf_mvs"
 SOURCE = Path(__file__).resolve().parent / "csrc" / f"{NAME}.cpp"
 # No -mavx2/-mfma: FMA contraction would change the costs' rounding.
-EXTRA_FLAGS = ("-fopenmp", "-fno-math-errno")
+EXTRA_FLAGS = ("-fopenmp", "-fno-math-errno", "-ffp-contract=off")
 
 
 def load_kernel():

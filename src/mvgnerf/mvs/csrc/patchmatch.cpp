@@ -3,8 +3,8 @@
 // plane_costs computes the numbers of mvgnerf/mvs/cost.py:plane_costs_torch,
 // reprojection_errors those of mvgnerf/mvs/geometry.py:reprojection_error, each window
 // in registers instead of [N, V, S] temporaries. Parallel over hypotheses with OpenMP.
-// Built by mvgnerf/ext.py with -O3 -fopenmp -fno-math-errno and no -mfma: on x86-64 the
-// compiler then contracts no a*b+c, so the costs do not depend on the CPU having FMA.
+// Built by mvgnerf/ext.py with -O3 -fopenmp -fno-math-errno -ffp-contract=off and no -mfma:
+// the compiler contracts no a*b+c, so the costs do not depend on the CPU having FMA.
 #include <ATen/core/Tensor.h>
 #include <ATen/ops/full.h>
 #include <torch/library.h>
@@ -13,7 +13,17 @@
 #include <cmath>
 #include <cstdint>
 
+// An AVX2 build of the cost beside the baseline one, picked at load time by the CPU
+// (GCC/clang function multi-versioning): the same operations without FMA, so the same
+// costs on every CPU.
+#if defined(__x86_64__) && defined(__GNUC__) && !defined(MVGNERF_NO_CLONES)
+#define KERNEL_CLONES __attribute__((target_clones("avx2", "default")))
+#else
+#define KERNEL_CLONES
+#endif
+
 // Costs [V, N] of N plane hypotheses; see mvgnerf/mvs/cost.py for the definition.
+KERNEL_CLONES
 at::Tensor plane_costs(
     at::Tensor src,        // [V, Hm, Wm] float32 grey sources
     at::Tensor src_sizes,  // [V, 2] int64 (W, H)
@@ -50,6 +60,10 @@ at::Tensor plane_costs(
   const float* np_ = normal.data_ptr<float>();
   float* outp = out.data_ptr<float>();
   const float minv = (float)min_var, maxc = (float)max_cost, min_hz = 1e-6f;
+  constexpr int64_t kMaxS = 1024;  // radius 15 at step 1
+  TORCH_CHECK(S <= kMaxS, "plane_costs: at most 1024 window samples ((2 window_radius / window_step + 1)^2)");
+  float offx[kMaxS], offy[kMaxS];
+  for (int64_t s = 0; s < S; ++s) { offx[s] = off[2 * s]; offy[s] = off[2 * s + 1]; }
 
   // Dynamic scheduling: on a shared machine a descheduled thread must not hold up the others.
 #pragma omp parallel for schedule(dynamic, 256) num_threads((int)std::max<int64_t>(num_threads, 1))
@@ -88,32 +102,43 @@ at::Tensor plane_costs(
         if (!(uc >= 0.f && uc < (float)Wv && vc >= 0.f && vc < (float)Hv)) continue;
         const float* img = srcp + vi * Hm * Wm;
         const float xmax = (float)(Wv - 1), ymax = (float)(Hv - 1);
-        float sw = 0.f, sww = 0.f, swr = 0.f;
-        bool bad = false;
+        // Coordinates of every sample first (a loop the compiler vectorises), then the
+        // gathers; the same operations in the same order as the one-pass loop.
+        float fxs[kMaxS], fys[kMaxS];
+        int32_t i00[kMaxS], sx[kMaxS], sy[kMaxS];
+        int bad = 0;
+        const int32_t wm = (int32_t)Wm, wv1 = (int32_t)Wv - 1, hv1 = (int32_t)Hv - 1;
         for (int64_t s = 0; s < S; ++s) {
-          const float dx = off[2 * s], dy = off[2 * s + 1];
+          const float dx = offx[s], dy = offy[s];
           const float hz = h0z + dx * Hm_[6] + dy * Hm_[7];
-          if (!(hz > min_hz)) { bad = true; break; }
+          bad |= !(hz > min_hz);
           const float hx = h0x + dx * Hm_[0] + dy * Hm_[1];
           const float hy = h0y + dx * Hm_[3] + dy * Hm_[4];
           const float inv = 1.f / hz;
           float x = hx * inv - 0.5f, y = hy * inv - 0.5f;
           x = std::min(std::max(x, 0.f), xmax);
           y = std::min(std::max(y, 0.f), ymax);
-          const int64_t x0 = (int64_t)x, y0 = (int64_t)y;  // x, y >= 0: truncation = floor
-          const int64_t x1 = std::min(x0 + 1, Wv - 1), y1 = std::min(y0 + 1, Hv - 1);
-          const float fx = x - (float)x0, fy = y - (float)y0;
-          const float* r0 = img + y0 * Wm;
-          const float* r1 = img + y1 * Wm;
-          const float top = r0[x0] + fx * (r0[x1] - r0[x0]);
-          const float bot = r1[x0] + fx * (r1[x1] - r1[x0]);
+          const int32_t x0 = (int32_t)x, y0 = (int32_t)y;
+          fxs[s] = x - (float)x0;
+          fys[s] = y - (float)y0;
+          i00[s] = y0 * wm + x0;
+          sx[s] = (x0 < wv1) ? 1 : 0;
+          sy[s] = (y0 < hv1) ? wm : 0;
+        }
+        if (bad) continue;
+        float sw = 0.f, sww = 0.f, swr = 0.f;
+        for (int64_t s = 0; s < S; ++s) {
+          const float* r0 = img + i00[s];
+          const float* r1 = r0 + sy[s];
+          const float fx = fxs[s], fy = fys[s];
+          const float top = r0[0] + fx * (r0[sx[s]] - r0[0]);
+          const float bot = r1[0] + fx * (r1[sx[s]] - r1[0]);
           const float val = top + fy * (bot - top);
           const float wv = wk[s] * val;
           sw += wv;
           sww += wv * val;
           swr += ck[s] * val;
         }
-        if (bad) continue;
         const float vs = sww - sw * sw;
         if (!(vs >= minv)) continue;
         float cost = 1.f - swr / std::sqrt(vr * vs);
