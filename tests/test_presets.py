@@ -138,6 +138,8 @@ PAPER_TRAIN_BEFORE = {**COMPARE_TRAIN_BEFORE, "preset": "paper", "field": "vanil
 # changed on purpose since: the background is the method's (`auto`: envmap with an MVS depth
 # term, the MLP for rgb-only nerf); the paper's preset keeps the MLP
 COMPARE_TRAIN_BEFORE["background"] = "auto"
+# and the trainer evaluates no test view: the comparison renders them itself at full resolution
+COMPARE_TRAIN_BEFORE["eval_views"] = PAPER_TRAIN_BEFORE["eval_views"] = 0
 
 
 @pytest.mark.parametrize("method", ["nerf", "nerf-depth", "mvg-nerf"])
@@ -181,7 +183,7 @@ def test_compare_preset_paper_with_nested_train_options(monkeypatch, tmp_path):
     assert (c.train.field, c.train.max_minutes, c.train.steps, c.train.lambda_geom) == ("fast", 2.5, 1_000_000, 0.3)
     assert (c.train.batch_rays, c.train.lr, c.train.normal_points) == (1024, 5e-4, "all")  # the rest: the paper's
     assert cli.main(["compare", str(tmp_path), "--train.steps", "7"]) == 0
-    assert seen["config"].train == TrainOptions(steps=7, max_minutes=2.5)  # the comparison's own defaults
+    assert seen["config"].train == TrainOptions(steps=7, max_minutes=2.5, eval_views=0)  # the comparison's own defaults
     assert cli.main(["compare", "--preset", "paper"]) == 2  # the workspace is still required
     # library code: a dict of training options merges with the preset's too
     lib = CompareConfig.from_preset("paper", workspace=tmp_path, train={"steps": 7})

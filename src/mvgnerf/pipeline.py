@@ -76,7 +76,9 @@ LABELS = {
 # The comparison's training where it differs from `mvgnerf train`'s defaults: a budget in
 # minutes that ends every variant's training (the steps only bound it), so that the
 # variants get the same time
-COMPARE_TRAIN = {"max_minutes": 2.5, "steps": 1_000_000}
+# eval_views 0: the comparison renders the test views itself, at full resolution; the
+# trainer's own half-resolution evaluations ran outside the time budget (3-4 s per method)
+COMPARE_TRAIN = {"max_minutes": 2.5, "steps": 1_000_000, "eval_views": 0}
 
 # `--preset paper`: the paper's protocol (each NeRF at `mvgnerf train --preset paper`, on
 # top of the comparison's training defaults)
