@@ -384,10 +384,13 @@ class OccupancyGrid(nn.Module):
         for start in range(0, n, chunk):
             idx = torch.arange(start, min(start + chunk, n), device=self.occs.device)
             x = self.cell_centers(idx)  # [C, 3]
-            seen = torch.zeros(len(idx), dtype=torch.bool, device=x.device)
+            unseen = torch.arange(len(idx), device=x.device)  # each view projects only the cells none saw yet
             for v in range(cams_from_nerf.shape[0]):
-                seen |= project_cells(x, K[v], cams_from_nerf[v], int(sizes[v, 0]), int(sizes[v, 1]))[0]
-            self.occs[idx[~seen]] = -1.0
+                if unseen.numel() == 0:
+                    break
+                hit = project_cells(x[unseen], K[v], cams_from_nerf[v], int(sizes[v, 0]), int(sizes[v, 1]))[0]
+                unseen = unseen[~hit]
+            self.occs[idx[unseen]] = -1.0
         self.binary &= self.occs >= 0
 
     @torch.no_grad()
