@@ -116,8 +116,10 @@ at::Tensor plane_costs(
           const float hy = h0y + dx * Hm_[3] + dy * Hm_[4];
           const float inv = 1.f / hz;
           float x = hx * inv - 0.5f, y = hy * inv - 0.5f;
-          x = std::min(std::max(x, 0.f), xmax);
-          y = std::min(std::max(y, 0.f), ymax);
+          // x > 0 ? x : 0 also maps NaN (hz = 0 of a bad window, whose values are not used)
+          // to 0: the conversion below must see a finite value
+          x = std::min(x > 0.f ? x : 0.f, xmax);
+          y = std::min(y > 0.f ? y : 0.f, ymax);
           const int32_t x0 = (int32_t)x, y0 = (int32_t)y;
           fxs[s] = x - (float)x0;
           fys[s] = y - (float)y0;
