@@ -61,6 +61,17 @@ def test_user_errors_print_message_and_hint_without_traceback(tmp_path):
     assert out.returncode == 2 and "unknown command" in out.stderr
 
 
+def test_help_into_a_closed_pipe_exits_quietly():
+    # `mvgnerf train --help | head -1`: the reader goes away after one line
+    proc = subprocess.Popen([sys.executable, "-m", "mvgnerf.cli", "train", "--help"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, env={**os.environ, "COLUMNS": "80"})
+    first = proc.stdout.readline()
+    proc.stdout.close()
+    err = proc.stderr.read().decode()
+    assert proc.wait(timeout=120) in (0, 141), err
+    assert first.startswith(b"usage: mvgnerf train") and "Traceback" not in err and "BrokenPipe" not in err
+
+
 def test_scene_command_writes_a_workspace(tmp_path):
     out = mvgnerf("scene", "-o", str(tmp_path / "ws"), "--num-views", "3", "--width", "32", "--height", "24",
                   "--num-gt-points", "2000", "--supersample", "1")

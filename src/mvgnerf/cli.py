@@ -22,6 +22,7 @@ from mvgnerf.errors import MvgnerfError
 
 EXIT_USER_ERROR = 2
 EXIT_INTERRUPTED = 130
+EXIT_BROKEN_PIPE = 141  # 128 + SIGPIPE, what a shell reports for a reader that went away
 
 
 @dataclass(frozen=True)
@@ -151,6 +152,17 @@ def _written_folder(config) -> Path | None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    try:
+        return _main(argv)
+    except BrokenPipeError:
+        # `mvgnerf train --help | head`: the reader closed the pipe; Python would print
+        # a traceback on the next flush, so point stdout at nothing and leave quietly
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return EXIT_BROKEN_PIPE
+
+
+def _main(argv: list[str] | None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not sys.stderr.isatty():
         # progress bars redirected to a file or a pipe: a line every 15 s, not every step
