@@ -149,7 +149,29 @@ def test_march_keeps_the_references_samples(round_width):
     if round_width == 4:  # more evaluated samples than the store's first capacity (2 rounds' worth)
         assert state.stores[0].shape[0] > 2 * 300 * round_width
     _, _, _, _, unsaved, _ = _march(round_width, save=False)
-    assert torch.equal(unsaved.idx, got.idx) and torch.equal(unsaved.delta, got.delta) and unsaved.state is None
+    assert torch.equal(unsaved.idx, got.idx) and torch.equal(unsaved.delta, got.delta)
+    assert torch.equal(unsaved.state.x01, state.x01) and torch.equal(unsaved.state.inside, state.inside)
+    assert unsaved.state.stores == [] and unsaved.state.rows.numel() == 0
+    _, _, _, _, last, _ = _march(round_width, save=march.SAVE_LAST)  # rendering's: the last layer's input only
+    assert torch.equal(last.idx, got.idx) and torch.equal(last.state.rows, state.rows)
+    assert torch.equal(last.state.stores[-1], state.stores[-1])
+    assert all(a.shape == (0, b.shape[1]) for a, b in zip(last.state.stores[:-1], state.stores[:-1]))
+
+
+@needs_kernel
+def test_head_forward_after_saving_only_the_last_layer_is_the_same():
+    """Rendering's march (``SAVE_LAST``) gives head_forward what training's does: the same
+    colour and density at the kept points, bit for bit."""
+    model, _, d, t, got, _ = _march(16)
+    _, _, _, _, last, _ = _march(16, save=march.SAVE_LAST)
+    f = model.field
+    ray = got.idx // t.shape[1]
+    sh = spherical_harmonics(d)
+    with torch.no_grad():
+        full = hash_mlp.head_forward(got.state, sh, ray, f.grid(), f._mlp(f.density_mlp), f._mlp(f.color_mlp))
+        part = hash_mlp.head_forward(last.state, sh, ray, f.grid(), f._mlp(f.density_mlp), f._mlp(f.color_mlp))
+    assert got.idx.numel() > 1000
+    assert torch.equal(full[0], part[0]) and torch.equal(full[1], part[1])
 
 
 @case

@@ -62,7 +62,7 @@ from mvgnerf.nerf.draws import new_seed
 from mvgnerf.nerf.fields import Background, FastField, OccupancyGrid, VanillaField, spherical_harmonics
 from mvgnerf.nerf.ops.composite import composite_packed
 from mvgnerf.nerf.ops.hash_mlp import MAX_LOG_SIGMA
-from mvgnerf.nerf.ops.march import march
+from mvgnerf.nerf.ops.march import SAVE_ALL, SAVE_LAST, march
 from mvgnerf.nerf.ops.normals import top_weights
 from mvgnerf.nerf.ops.sampling import stratified
 from mvgnerf.nerf.rendering import (
@@ -179,7 +179,7 @@ class RadianceModel(nn.Module):
         s, c = field(x.reshape(-1, 3), d[:, None, :].expand(R, S, 3).reshape(-1, 3))
         return s.reshape(R, S), c.reshape(R, S, 3)
 
-    def _march(self, o, d, t, near, far, save: bool):
+    def _march(self, o, d, t, near, far, save: bool | int):
         """The fast sampler after the candidates ``t [R, S]``
         (:func:`~mvgnerf.nerf.ops.march.march` on the field's density)."""
         return march(o, d, t, near, far, self.occupancy.binary, self.aabb, self.field.density_evaluator(),
@@ -303,7 +303,9 @@ class RadianceModel(nn.Module):
                 t_k, w_k = t.reshape(-1), weights.reshape(-1)
         else:  # fast: packed samples, only the kept ones
             S = t.shape[1]
-            idx, delta_k, state = self._march(o, d, t, near, far, save=torch.is_grad_enabled())
+            # training keeps every layer's activations for the backward, rendering the last's
+            idx, delta_k, state = self._march(o, d, t, near, far,
+                                              save=SAVE_ALL if torch.is_grad_enabled() else SAVE_LAST)
             ray = idx // S
             t_k = t.reshape(-1)[idx]
             if state is not None:  # the march's density pass, reused

@@ -73,9 +73,9 @@ def stratified_samples(
     (deterministic rendering), ``u ~ U[0, 1)`` the stratified training samples.
     """
     k = torch.arange(num, device=near.device, dtype=near.dtype)  # [S]
-    if u is None:
-        u = torch.full((near.shape[0], num), 0.5, device=near.device, dtype=near.dtype)
-    return near[:, None] + (k + u) * ((far - near) / num)[:, None]  # [R, S]
+    # without u, k + 0.5 once for all rays: the same values, half the passes over [R, S]
+    ku = k + 0.5 if u is None else k + u  # [S] or [R, S]
+    return near[:, None] + ku * ((far - near) / num)[:, None]  # [R, S]
 
 
 def sample_intervals(

@@ -23,7 +23,7 @@ void field_forward_into(const Grid& grid, const MLP& dens, const MLP* col, const
       std::vector<float*> din(nd), cin(nc);
       float* s = scratch.data();
       for (size_t l = 0; l < nd; ++l) {
-        din[l] = save ? save_ptrs[l] + n0 * dens.in[l] : s;
+        din[l] = save && save_ptrs[l] ? save_ptrs[l] + n0 * dens.in[l] : s;  // null: not saved
         s += static_cast<int64_t>(kBlock) * W;
       }
       for (size_t l = 0; l < nc; ++l) {

@@ -472,10 +472,8 @@ inline int max_width(const MLP& a, const MLP* b) {
 
 // field_forward's work on N points x01 (xp [N, 3]) into sigma sp [N] and (with col)
 // rgb rp [N, 3]; with save_ptrs (one base pointer per density, then colour, layer) the
-
-// field_forward's work on N points x01 (xp [N, 3]) into sigma sp [N] and (with col)
-// rgb rp [N, 3]; with save_ptrs (one base pointer per density, then colour, layer) the
-// inputs of every layer are kept there, row-major [N, in_l], else only in scratch.
+// inputs of every layer are kept there, row-major [N, in_l], else only in scratch (a
+// null density pointer: that layer's only in scratch).
 void field_forward_into(const Grid& grid, const MLP& dens, const MLP* col, const float* xp, int64_t N,
                         const float* shp, int64_t SH, float* sp, float* rp, const std::vector<float*>& save_ptrs);
 

@@ -8,7 +8,9 @@
 // T_i = exp(-sum_{j<i} sigma_j delta_j) > eps. Occupancy is only tested up to each ray's
 // last round, so candidates behind opaque surfaces cost nothing. The density comes from
 // a DensityField; with save, the march keeps what it returns to save for every
-// evaluated sample (the field's activations), so the kept samples need not repeat it.
+// evaluated sample (the field's activations), so the kept samples need not repeat it:
+// save 2 every layer's input (training's backward), 1 the last layer's only (what
+// head_forward reads, at a fraction of the memory traffic: rendering), 0 nothing.
 // Mirrors ops/march.py's march_torch (tested against it).
 #include "occupancy.h"
 #include "ops.h"
@@ -23,7 +25,7 @@ struct March {
   const bool* bp;
   float ext[3], rf, log_eps;
   const DensityField& density;
-  bool save;
+  int64_t save;
   at::TensorOptions opts;
   // per candidate: sigma, dl and the locations are only read where evaluated (uninitialised)
   std::unique_ptr<float[]> sigma, dl;
@@ -36,9 +38,12 @@ struct March {
   std::vector<int64_t> round_base;
   // with save, every round's saved activations go to one store per entry, grown as
   // needed: the kept samples then point at their rows instead of being copied out
+  // (save 1: the earlier entries stay undefined and the field uses scratch for them)
   std::vector<int64_t> widths;
   std::vector<at::Tensor> store;
   int64_t used = 0, cap = 0;
+
+  bool saved(size_t layer) const { return save == 2 || (save == 1 && layer + 1 == widths.size()); }
 
   bool occupied(int64_t ray, int64_t i) const {
     return fp[ray] > np[ray] && cell_occupied(op + ray * 3, dp + ray * 3, tp[ray * S + i], ab, ext, rf, r, bp);
@@ -58,6 +63,7 @@ struct March {
     if (need <= cap) return;
     const int64_t grown = std::max({need, 2 * cap, R * std::min(w, S) * 2});
     for (size_t l = 0; l < store.size(); ++l) {
+      if (!saved(l)) continue;
       at::Tensor bigger = at::empty({grown, widths[l]}, opts);
       if (used > 0) bigger.narrow(0, 0, used).copy_(store[l].narrow(0, 0, used));
       store[l] = bigger;
@@ -127,7 +133,8 @@ struct March {
     std::vector<float*> ptrs;
     if (save) {
       reserve(used + M);
-      for (size_t l = 0; l < store.size(); ++l) ptrs.push_back(store[l].data_ptr<float>() + used * widths[l]);
+      for (size_t l = 0; l < store.size(); ++l)
+        ptrs.push_back(saved(l) ? store[l].data_ptr<float>() + used * widths[l] : nullptr);
     }
     density.evaluate(xp, M, sigma_r.data_ptr<float>(), ptrs);
     const float* sp = sigma_r.data_ptr<float>();
@@ -198,7 +205,8 @@ struct March {
       }
     });
     std::vector<at::Tensor> result{idx, dk, x01, inside, rows};
-    for (auto& a : store) result.push_back(a.narrow(0, 0, used));
+    for (size_t l = 0; l < store.size(); ++l)
+      result.push_back(saved(l) ? store[l].narrow(0, 0, used) : at::empty({0, widths[l]}, opts));
     return result;
   }
 };
@@ -207,17 +215,19 @@ struct March {
 
 // Returns the kept samples in flat [R, S] order: [idx [N] int64, delta [N], x01 [N, 3],
 // inside [N] bool, rows [N] int64 (with save; else empty), and with save one store per
-// entry of density->saved_widths() [E, width]...]: kept sample n's in row rows[n].
+// entry of density->saved_widths() [E, width]... (save 1: all but the last [0, width]):
+// kept sample n's in row rows[n].
 std::vector<at::Tensor> march(const at::Tensor& origins, const at::Tensor& dirs, const at::Tensor& t,
                               const at::Tensor& near, const at::Tensor& far, const at::Tensor& dnorm,
                               const at::Tensor& binary, const at::Tensor& aabb,
-                              const c10::intrusive_ptr<DensityField>& density, double eps, int64_t width, bool save) {
+                              const c10::intrusive_ptr<DensityField>& density, double eps, int64_t width, int64_t save) {
   check_rays(origins, dirs, t, aabb);
   const int64_t R = t.size(0), S = t.size(1);
   for (const at::Tensor* a : {&near, &far, &dnorm})
     TORCH_CHECK(a->is_contiguous() && a->scalar_type() == at::kFloat && a->numel() == R, "near, far, dnorm must be float32 [R]");
   TORCH_CHECK(binary.scalar_type() == at::kBool && binary.is_contiguous(), "binary must be a contiguous bool grid");
   TORCH_CHECK(width > 0, "round width must be positive");
+  TORCH_CHECK(save >= 0 && save <= 2, "save must be 0 (nothing), 1 (the last layer's input) or 2 (every layer's)");
   const int64_t ncell = binary.numel();
   const int64_t r = std::llround(std::cbrt(static_cast<double>(ncell)));
   TORCH_CHECK(r * r * r == ncell, "binary must hold resolution^3 cells");

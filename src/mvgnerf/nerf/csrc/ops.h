@@ -28,7 +28,7 @@ at::Tensor hash_encode(const at::Tensor& x01, const at::Tensor& table, const at:
 std::vector<at::Tensor> march(const at::Tensor& origins, const at::Tensor& dirs, const at::Tensor& t,
                               const at::Tensor& near, const at::Tensor& far, const at::Tensor& dnorm,
                               const at::Tensor& binary, const at::Tensor& aabb,
-                              const c10::intrusive_ptr<DensityField>& density, double eps, int64_t width, bool save);
+                              const c10::intrusive_ptr<DensityField>& density, double eps, int64_t width, int64_t save);
 
 // occupancy.cpp
 at::Tensor occupancy_mask(const at::Tensor& origins, const at::Tensor& dirs, const at::Tensor& t,

@@ -16,7 +16,7 @@ TORCH_LIBRARY(mvgnerf_nerf, m) {
   m.def("field_backward(Tensor x01, Tensor grad_sigma, Tensor grad_rgb, Tensor sigma, Tensor rgb, Tensor[] saved, Tensor rows, Tensor table, Tensor res, int T, Tensor[] dens_w, Tensor[] dens_b, Tensor[] col_w, Tensor[] col_b, bool color) -> Tensor[]");
   m.def("hash_encode(Tensor x01, Tensor table, Tensor res, int T) -> Tensor");
   m.def("head_forward(Tensor h, Tensor sh, Tensor ray, Tensor rows, Tensor w_last, Tensor b_last, Tensor[] col_w, Tensor[] col_b) -> Tensor[]");
-  m.def("march(Tensor origins, Tensor dirs, Tensor t, Tensor near, Tensor far, Tensor dnorm, Tensor binary, Tensor aabb, __torch__.torch.classes.mvgnerf_nerf.DensityField density, float eps, int width, bool save) -> Tensor[]");
+  m.def("march(Tensor origins, Tensor dirs, Tensor t, Tensor near, Tensor far, Tensor dnorm, Tensor binary, Tensor aabb, __torch__.torch.classes.mvgnerf_nerf.DensityField density, float eps, int width, int save) -> Tensor[]");
   m.def("occupancy_mask(Tensor origins, Tensor dirs, Tensor t, Tensor binary, Tensor aabb) -> Tensor");
   m.def("occupancy_select(Tensor(a!) occs, Tensor binary, Tensor aabb, int p_uniform, int p_occupied, int seed, float decay, float skip_level) -> Tensor[]");
   m.def("occupancy_finish(Tensor(a!) occs, Tensor idx, Tensor sigma, float threshold) -> Tensor");

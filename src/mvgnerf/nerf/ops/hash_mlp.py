@@ -200,10 +200,10 @@ def field_forward(
 
 @dataclass(frozen=True)
 class MarchState:
-    """What the march's density pass leaves for :func:`head_forward`: the kept points
-    ``x01 [N, 3]``, ``inside [N]`` (in the box), and the pass's saved activations
-    ``stores`` (one ``[E, width]`` per density layer, every evaluated sample) with kept
-    sample ``n``'s in row ``rows[n]``."""
+    """What the march's density pass leaves: the kept points ``x01 [N, 3]``, ``inside
+    [N]`` (in the box), and with ``save`` (for :func:`head_forward`) the pass's saved
+    activations ``stores`` (one ``[E, width]`` per density layer, every evaluated
+    sample) with kept sample ``n``'s in row ``rows[n]`` (without: both empty)."""
 
     x01: torch.Tensor
     inside: torch.Tensor

@@ -30,10 +30,13 @@ from mvgnerf.nerf.ops.occupancy import occupancy_query_torch
 from mvgnerf.nerf.rendering import render_weights, sample_intervals
 
 
+SAVE_NONE, SAVE_LAST, SAVE_ALL = 0, 1, 2  # what the march keeps of the density pass
+
+
 class Marched(NamedTuple):
     idx: torch.Tensor  # [N] flat indices into [R, S], ascending
     delta: torch.Tensor  # [N] the kept samples' intervals
-    state: MarchState | None  # with save, from the kernel: for head_forward
+    state: MarchState | None  # from the kernel: the kept points, and with save its activations
 
 
 @torch.no_grad()
@@ -89,17 +92,22 @@ def march(
     density: DensityEvaluator,
     eps: float,
     width: int,
-    save: bool = False,
+    save: bool | int = False,
 ) -> Marched:
     """The kept samples of ``t``, by the kernel where the evaluator's tensors allow it
-    (with ``save`` also its :class:`MarchState`), else :func:`march_torch`."""
+    (with its :class:`MarchState`: the kept points, and with ``save`` the activations),
+    else :func:`march_torch` (no state). ``save``: False / :data:`SAVE_NONE`; True /
+    :data:`SAVE_ALL`, every density layer's input (the fused backward needs them);
+    :data:`SAVE_LAST`, the last layer's only, all that :func:`head_forward` reads
+    (rendering: a third of the bytes written)."""
     if not density.use_kernel(origins, directions, t, near, far):
         return march_torch(origins, directions, t, near, far, binary, aabb, density, eps, width)
     from mvgnerf.nerf.ops import load_kernel
 
+    level = SAVE_ALL if save is True else SAVE_NONE if save is False else int(save)
     dnorm = directions.norm(dim=-1)
     idx, delta, x01, inside, rows, *stores = load_kernel().march(
         origins.contiguous(), directions.contiguous(), t.contiguous(), near.contiguous(), far.contiguous(),
         dnorm.contiguous(), binary.contiguous(), aabb.contiguous(), density.kernel_object(), float(eps), int(width),
-        save)
-    return Marched(idx, delta, MarchState(x01, inside, rows, stores) if save else None)
+        level)
+    return Marched(idx, delta, MarchState(x01, inside, rows, stores if level else []))
