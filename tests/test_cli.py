@@ -102,7 +102,8 @@ TRAIN_FLAGS = {
     "--eval-views", "--eval-downscale", "--checkpoint-every", "--checkpoint-minutes", "--log-every", "--seed",
     "--resume", "--no-resume", "--overwrite", "--no-overwrite", "--device", "--threads", "--progress",
     "--no-progress", "--nproc",
-} | {"--occ-prior-steps", "--lambda-eikonal", "--sdf-beta", "--lambda-free", "--free-margin"}  # added since, nested in compare like the rest
+} | {"--occ-prior-steps", "--lambda-eikonal", "--sdf-beta", "--lambda-free", "--free-margin",
+     "--occ-hold-steps"}  # added since, nested in compare like the rest
 # those a comparison sets per method (or for all its stages) itself, which it does not nest
 TRAIN_ONLY = {"-h", "--help", "--preset", "--method", "--run-name", "--resume", "--no-resume", "--overwrite",
               "--no-overwrite", "--device", "--nproc"}

@@ -140,6 +140,8 @@ PAPER_TRAIN_BEFORE = {**COMPARE_TRAIN_BEFORE, "preset": "paper", "field": "vanil
 COMPARE_TRAIN_BEFORE["background"] = "auto"
 # and the trainer evaluates no test view: the comparison renders them itself at full resolution
 COMPARE_TRAIN_BEFORE["eval_views"] = PAPER_TRAIN_BEFORE["eval_views"] = 0
+# and the occupancy grid holds the cells of confident MVS points occupied (methods with priors only)
+COMPARE_TRAIN_BEFORE["occ_hold_steps"] = PAPER_TRAIN_BEFORE["occ_hold_steps"] = 100_000_000
 
 
 @pytest.mark.parametrize("method", ["nerf", "nerf-depth", "mvg-nerf"])

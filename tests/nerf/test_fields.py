@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -345,6 +346,55 @@ def test_update_holds_prior_free_cells_empty():
     assert (grid.occs == 100.0).all()
     grid.update(dense, threshold=1.0, warmup=True)
     assert grid.binary.all()
+
+
+def test_hold_from_priors_holds_the_cells_of_the_surface_two_confident_views_see():
+    """A ball of radius 0.8 seen by two cameras: every held cell lies on the sphere (its
+    centre within half a diagonal of radius 0.8), each cell a brute-force back-projection
+    of both views' pixels puts a point in is held, one view alone holds nothing at
+    min_views 2, and an unsure view holds nothing."""
+    grid = OccupancyGrid(torch.tensor([[-2.0] * 3, [2.0] * 3]), resolution=16)
+    eyes = [[3.0, 0, 0], [3.0, 0.4, 0.3]]
+    K, cams, depth = _ball_views(eyes, 0.8)
+    conf = torch.ones_like(depth)
+    n = grid.hold_from_priors(K, cams, depth, conf, min_views=2)
+    held = torch.nonzero(grid.prior_held).flatten()
+    half_diag = 0.5 * 3**0.5 * 4.0 / 16
+    assert n == len(held) > 10
+    assert ((grid.cell_centers(held).norm(dim=-1) - 0.8).abs() <= half_diag + 1e-5).all()
+    # brute force: every pixel with a depth, one at a time, through the inverse pose
+    counts = {}
+    for v in range(2):
+        seen = set()
+        Kv, cam = K[v].double().numpy(), cams[v].double().numpy()
+        world_from_cam = np.linalg.inv(np.vstack([cam, [0, 0, 0, 1]]))
+        for j, i in zip(*np.nonzero(depth[v].numpy() > 0)):
+            z = float(depth[v, j, i])
+            x_cam = z * np.linalg.solve(Kv, [i + 0.5, j + 0.5, 1.0])
+            x = (world_from_cam @ np.append(x_cam, 1.0))[:3]
+            seen.add(int(grid.cell_index(torch.tensor(x, dtype=torch.float32))))
+        for c in seen:
+            counts[c] = counts.get(c, 0) + 1
+    both = sorted(c for c, k in counts.items() if k == 2)
+    assert len(both) > 0.9 * n  # the float32 path may put a point on the other side of a face
+    assert grid.prior_held[torch.tensor(both)].float().mean() > 0.98
+    assert grid.hold_from_priors(K[:1], cams[:1], depth[:1], conf[:1], min_views=2) == 0
+    assert grid.hold_from_priors(K[:1], cams[:1], depth[:1], conf[:1], min_views=1) > 0
+    unsure = conf.clone()
+    unsure[1] = 0.2
+    assert grid.hold_from_priors(K, cams, depth, unsure, min_views=2) == 0
+
+
+def test_update_holds_prior_held_cells_occupied():
+    """With ``hold_occupied`` a held cell stays occupied where the density is zero;
+    without the hold the same update empties it."""
+    grid = OccupancyGrid(torch.tensor([[-1.0] * 3, [1.0] * 3]), resolution=8)
+    grid.prior_held[:10] = True
+    empty = lambda x: torch.zeros(x.shape[0])  # noqa: E731
+    grid.update(empty, threshold=1.0, warmup=True, hold_occupied=True)
+    assert grid.binary[:10].all() and not grid.binary[10:].any()
+    grid.update(empty, threshold=1.0, warmup=True)
+    assert not grid.binary.any()
 
 
 def _random_grid(resolution: int, seed: int) -> OccupancyGrid:

@@ -415,6 +415,31 @@ def test_occupancy_prior_frees_cells_in_front_of_the_exact_surface_and_holds_the
     assert not plain.model.occupancy.prior_free.any() and "occ_prior_free_cells" not in plain.bank_stats
 
 
+def test_occupancy_hold_keeps_the_cells_of_the_exact_surface_occupied(scene_copy):
+    """With exact priors (the GT maps, confidence 1) every held cell touches the scene's
+    exact surface (its centre within half a cell diagonal of the GT mesh), they stay
+    occupied while the hold lasts, and methods without priors hold nothing."""
+    import trimesh
+
+    run = train_mod._Run(tiny(scene_copy, method="mvg-nerf", occ_hold_steps=4, steps=6))
+    run.prepare()
+    grid = run.model.occupancy
+    held = torch.nonzero(grid.prior_held).flatten()
+    assert run.bank_stats["occ_held_cells"] == len(held) > 100
+    mesh = trimesh.load(scene_copy / "gt" / "mesh.ply", force="mesh")
+    centres = run.norm.world_from_nerf_points(grid.cell_centers(held).double().numpy())
+    _, dist, _ = trimesh.proximity.closest_point(mesh, centres)
+    half_diag = 0.5 * float(((grid.aabb[1] - grid.aabb[0]) / grid.resolution).norm()) / run.norm.scale
+    assert (dist <= half_diag * 1.01).all()
+    for _ in range(4):
+        run.train_step()
+        run.step += 1
+        assert grid.binary[held].all()
+    plain = train_mod._Run(tiny(scene_copy, method="nerf", occ_hold_steps=4))
+    plain.prepare()
+    assert not plain.model.occupancy.prior_held.any() and "occ_held_cells" not in plain.bank_stats
+
+
 def test_mvg_sdf_trains_with_the_eikonal_term(scene_copy):
     """mvg-sdf: the model reads β, every logged step has the eikonal term, the total is
     the sum of the weighted terms, and the eikonal term falls when it dominates."""

@@ -354,6 +354,8 @@ class OccupancyGrid(nn.Module):
         self.register_buffer("binary", torch.ones(resolution**3, dtype=torch.bool))
         # cells the MVS priors see through (free_from_priors); recomputed by every run, not saved
         self.register_buffer("prior_free", torch.zeros(resolution**3, dtype=torch.bool), persistent=False)
+        # cells confident MVS points of several views fall in (hold_from_priors); the same
+        self.register_buffer("prior_held", torch.zeros(resolution**3, dtype=torch.bool), persistent=False)
 
     def cell_centers(self, idx: torch.Tensor, jitter: torch.Tensor | None = None) -> torch.Tensor:
         return cell_points(idx, self.resolution, self.aabb, jitter)
@@ -441,6 +443,45 @@ class OccupancyGrid(nn.Module):
         self.prior_free = free
         return int(free.sum())
 
+    @torch.no_grad()
+    def hold_from_priors(
+        self,
+        K: torch.Tensor,  # [V, 3, 3]
+        cams_from_nerf: torch.Tensor,  # [V, 3, 4]
+        depth: torch.Tensor,  # [V, H, W] NeRF-frame z-depth, 0 = no prior
+        confidence: torch.Tensor,  # [V, H, W] in [0, 1]
+        min_confidence: float = 0.5,
+        min_views: int = 2,
+    ) -> int:
+        """Set ``prior_held``: the cells holding a confident MVS point of at least
+        ``min_views`` views; returns their number.
+
+        Pixel ``(i, j)`` of view ``v`` with depth ``z > 0`` and confidence ``>=
+        min_confidence`` back-projects to ``x = R^T (z K^-1 [i + 0.5, j + 0.5, 1] - t)``
+        (``cam_from_nerf = [R | t]``); a cell counts each view once. Held cells stay
+        occupied (:meth:`update`), so a structure thinner than a cell, which the EMA of a
+        random point per cell misses while its density is still low, keeps its samples.
+        """
+        V = depth.shape[0]
+        n = self.resolution**3
+        count = torch.zeros(n, dtype=torch.int32, device=self.occs.device)
+        for v in range(V):
+            ok = (depth[v] > 0) & (confidence[v] >= min_confidence)
+            j, i = torch.nonzero(ok, as_tuple=True)
+            if i.numel() == 0:
+                continue
+            z = depth[v][j, i]
+            pix = torch.stack([i + 0.5, j + 0.5, torch.ones_like(z)], dim=-1).to(depth.dtype)  # [P, 3]
+            x_cam = (pix @ torch.linalg.inv(K[v]).T) * z[:, None]
+            R, t = cams_from_nerf[v][:, :3], cams_from_nerf[v][:, 3]
+            x = (x_cam - t) @ R  # R^T (x_cam - t), row vectors
+            inside = ((x >= self.aabb[0]) & (x <= self.aabb[1])).all(dim=-1)
+            cells = torch.unique(self.cell_index(x[inside]))
+            count[cells] += 1
+        held = (count >= min_views) & (self.occs >= 0)
+        self.prior_held = held
+        return int(held.sum())
+
     def visit_thresholds(self, fraction: float, warmup: bool) -> tuple[int, int]:
         """24-bit thresholds of the per-cell draws that pick the visited cells: all
         during warm-up (grids up to 64^3); else each cell with the probability of being
@@ -458,7 +499,7 @@ class OccupancyGrid(nn.Module):
     @torch.no_grad()
     def update(self, density_fn, threshold: float, decay: float = 0.95, warmup: bool = False,
                generator: torch.Generator | None = None, chunk: int = 1 << 18, fraction: float = 0.25,
-               skip_above: float = 16.0, hold_free: bool = False) -> None:
+               skip_above: float = 16.0, hold_free: bool = False, hold_occupied: bool = False) -> None:
         """One EMA update ``occ <- max(decay * occ, σ(x))`` of the visited cells
         (:meth:`visit_thresholds`), each at a random point inside the cell; then a cell is
         occupied when its value exceeds ``min(mean over seen cells, threshold)``.
@@ -473,7 +514,8 @@ class OccupancyGrid(nn.Module):
         share of the occupied cells. The draws are :mod:`~mvgnerf.nerf.draws` of the cell
         index, so the C++ kernel (CPU) and the torch path pick the same cells. With
         ``hold_free`` the cells of ``prior_free`` stay unoccupied whatever their value
-        (their values are still updated)."""
+        (their values are still updated); with ``hold_occupied`` those of ``prior_held``
+        stay occupied."""
         p_uniform, p_occupied = self.visit_thresholds(fraction, warmup)
         seed = new_seed(generator, self.occs.device)
         idx, x = occupancy_select(self.occs, self.binary, self.aabb, p_uniform, p_occupied, seed, decay,
@@ -482,3 +524,5 @@ class OccupancyGrid(nn.Module):
         self.binary = occupancy_finish(self.occs, idx, new, threshold)
         if hold_free:
             self.binary &= ~self.prior_free
+        if hold_occupied:
+            self.binary |= self.prior_held

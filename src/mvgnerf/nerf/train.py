@@ -132,6 +132,8 @@ class TrainOptions:
     """Fast field: fraction of the grid's cells re-evaluated per update (as many at random, plus as many occupied ones)."""
     occ_prior_steps: int = 0
     """Fast field, methods with MVS priors (beyond the paper): for this many steps the occupancy grid holds empty the cells that at least two views' confident MVS depth sees through (0: off), so early steps sample near the surfaces instead of the whole box (released earlier, those cells fill again; 100000000 holds them for the run). Off by default because it does not hold on both presets: with the MLP background, held for the run, it cut samples per ray at step 100 from about 200 to 70 (object) and 150 (truck), raised rays/s 1.6-2.1x and F-score on both presets, and test PSNR by 0.6-0.9 dB on object, but at the demo's setting truck's test PSNR fell by 1.5 dB, with haze in front of the objects; with the textures background (the default since) it raised truck's PSNR by 1.1 dB and F-score by 0.015 and lowered object's by 1.0 dB and 0.025 (benchmarks/RESULTS.md, `nerf-occupancy-prior-demo`, `nerf-options-demo-budget`, `nerf-background-demo`)."""
+    occ_hold_steps: int = 100_000_000
+    """Fast field, methods with MVS priors (beyond the paper): for this many steps the occupancy grid keeps occupied the cells that hold a confident MVS point of at least two views (0: off; the default holds them for the run). The grid's update reads one random point per cell, which misses a structure thinner than a cell while its density is still low, and a pruned cell gets no samples again: on truck's trained field 55 % of the thin poles' surface lay in empty cells, 91 % of it in held cells (about 23k of 2.1M cells, 1.3k of them not occupied anyway). At the demo's setting it raised truck's thin recall from 0.32 to 0.90, F-score from 0.899 to 0.913 and test PSNR by 0.85 dB, and object's PSNR by 0.37 dB (benchmarks/RESULTS.md, `nerf-occupancy-hold-demo`)."""
     eval_every: int = 1000
     """Steps between evaluations on the test views (0: only at the end)."""
     eval_views: int = 2
@@ -317,10 +319,13 @@ class _Run:
             cams = torch.stack([view_rays(v, self.norm, False).cam_from_nerf for v in self.train_views]).to(self.device)
             sizes = torch.tensor([[v.camera.width, v.camera.height] for v in self.train_views], device=self.device)
             self.model.occupancy.mark_unseen(K, cams, sizes)
-            if self.method.geometric and cfg.occ_prior_steps > 0:
+            if self.method.geometric and (cfg.occ_prior_steps > 0 or cfg.occ_hold_steps > 0):
                 depth, conf = prior_maps(self.bank, self.method, self.train_views)
-                self.bank_stats["occ_prior_free_cells"] = self.model.occupancy.free_from_priors(
-                    K, cams, depth.to(self.device), conf.to(self.device))
+                depth, conf = depth.to(self.device), conf.to(self.device)
+                if cfg.occ_prior_steps > 0:
+                    self.bank_stats["occ_prior_free_cells"] = self.model.occupancy.free_from_priors(K, cams, depth, conf)
+                if cfg.occ_hold_steps > 0:
+                    self.bank_stats["occ_held_cells"] = self.model.occupancy.hold_from_priors(K, cams, depth, conf)
         if state is not None:
             self._restore(state)
         self.eval_views = [view_rays(v, self.norm, True, self.ws) for v in self.test_views[: cfg.eval_views]]
@@ -421,7 +426,8 @@ class _Run:
         if model.occupancy is not None and self.step % cfg.occ_update_every == 0:
             model.occupancy.update(model.field.density, model.occupancy_threshold(), warmup=self.step < 256,
                                    generator=self.generator, fraction=cfg.occ_update_fraction,
-                                   hold_free=self.step < cfg.occ_prior_steps)
+                                   hold_free=self.step < cfg.occ_prior_steps,
+                                   hold_occupied=self.method.geometric and self.step < cfg.occ_hold_steps)
         idx = torch.randint(0, len(self.bank), (self.batch_rays,), device=self.device, generator=self.ray_generator)
         batch = self.bank.batch(idx)
         conf = None
