@@ -218,8 +218,9 @@ def test_run_passes_seed_threads_and_clock_to_its_stages(tmp_path):
     from mvgnerf.pipeline import RunConfig, run_stage_configs
 
     cfg = RunConfig(images=tmp_path / "photos", output=tmp_path / "ws", seed=7, threads=1, clock="process",
-                    train_minutes=3.0, max_image_size=320)
+                    train_minutes=3.0, max_image_size=320, background="white")
     sfm, mvs, train = run_stage_configs(cfg, cfg.output)
     assert (sfm.seed, mvs.seed, train.seed) == (7, 7, 7)
+    assert train.background == "white" and run_stage_configs(RunConfig(images=cfg.images), cfg.output)[2].background == "auto"
     assert (train.threads, train.clock, train.max_minutes) == (1, "process", 3.0)
     assert mvs.max_image_size == 320 and sfm.images == cfg.images

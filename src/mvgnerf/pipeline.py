@@ -671,6 +671,8 @@ class RunConfig:
     """Longest side of the MVS maps in pixels (0: the photos' size; see `mvgnerf mvs --help`): larger photos are reduced for MVS only, the NeRF trains on the full photos."""
     field: Literal["fast", "vanilla"] = "fast"
     """Radiance field (see `mvgnerf train --help`)."""
+    background: Literal["auto", "learned", "envmap", "white", "black"] = "auto"
+    """Colour of rays that leave the field's box (see `mvgnerf train --help`): auto (learned textures for methods with MVS depth, a small MLP for rgb-only nerf), learned (the MLP), envmap (the textures), or fixed white or black (photos of an object on a plain backdrop)."""
     train_minutes: float = 5.0
     """Training budget in minutes of --clock time (0: no time limit, --steps only); 5 keeps 11 photos within 10 minutes end to end on 2 cores."""
     steps: int = 1_000_000
@@ -705,7 +707,8 @@ def run_stage_configs(config: RunConfig, ws_root: Path):
                     overwrite=config.overwrite)
     mvs = MvsConfig(workspace=ws_root, max_image_size=config.max_image_size, fuse=False, previews=True,
                     device=config.device, seed=config.seed, overwrite=config.overwrite)
-    train = TrainConfig(workspace=ws_root, method=config.method, field=config.field, run_name=config.method,
+    train = TrainConfig(workspace=ws_root, method=config.method, field=config.field, background=config.background,
+                        run_name=config.method,
                         steps=config.steps, max_minutes=config.train_minutes, clock=config.clock, seed=config.seed,
                         threads=config.threads, overwrite=True, device=config.device)
     return sfm, mvs, train
