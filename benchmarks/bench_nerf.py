@@ -9,7 +9,8 @@ Modes (``--mode``):
   field for each of ``--budgets`` minutes (1, 2.5, 5, 10), each its own run, for each
   ``--variants NAME=SRC[:key=value,...]`` (a ``src/`` folder and training options) on
   each of ``--workspaces`` (with MVS priors); test PSNR on every test view at full
-  resolution, samples per ray at steps 100, 300 and 1,000, rays/s. A budget's
+  resolution, samples per ray at steps 100, 300 and 1,000, rays/s (a variant's option
+  ``budgets=[10]`` runs it at those budgets only). A budget's
   variants run at once, one thread each, so a drift of the shared machine falls on
   all of them::
 
@@ -358,6 +359,10 @@ def mode_quality(args) -> None:
         for minutes in args.budgets:
             procs = []
             for name, src, options in variants:
+                only = options.get("budgets")
+                if only is not None and minutes not in only:  # a variant measured at some budgets only
+                    continue
+                options = {k: v for k, v in options.items() if k != "budgets"}
                 run = f"ttq-{name}-{minutes:g}min"
                 cmd = [sys.executable, __file__, "--mode", "_quality_child", "--ws", str(ws), "--run", run,
                        "--minutes", str(minutes), "--threads", str(args.threads or 1),
@@ -393,6 +398,8 @@ def mode_quality(args) -> None:
     for ws in args.workspaces:
         for name, *_ in variants[1:]:
             for minutes in args.budgets:
+                if (str(ws), minutes, base) not in results or (str(ws), minutes, name) not in results:
+                    continue
                 a, b = results[(str(ws), minutes, base)], results[(str(ws), minutes, name)]
                 ratios.append([Path(ws).name, minutes, f"{name} / {base}", round(b["psnr"] - a["psnr"], 2),
                                round(b["steps"] / a["steps"], 2),
