@@ -99,7 +99,7 @@ def march(
     else :func:`march_torch` (no state). ``save``: False / :data:`SAVE_NONE`; True /
     :data:`SAVE_ALL`, every density layer's input (the fused backward needs them);
     :data:`SAVE_LAST`, the last layer's only, all that :func:`head_forward` reads
-    (rendering: a third of the bytes written)."""
+    (rendering: 64 of the 96 floats per sample with the default layers)."""
     if not density.use_kernel(origins, directions, t, near, far):
         return march_torch(origins, directions, t, near, far, binary, aabb, density, eps, width)
     from mvgnerf.nerf.ops import load_kernel
