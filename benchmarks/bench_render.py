@@ -91,30 +91,34 @@ def main() -> None:
     from common import machine, record, table
 
     variants = [v.split("=", 1) for v in args.variants]
+    # a label per workspace: its folder's name, with its parent's where two share it (WS/scene)
+    names = [ws.name for ws in args.workspaces]
+    labels = {ws: (ws.name if names.count(ws.name) == 1 else f"{ws.parent.name}/{ws.name}") for ws in args.workspaces}
     tmp = Path(tempfile.mkdtemp(prefix="bench_render_"))
     results: dict[tuple[str, str], list[dict]] = {}
     for rep in range(args.repeats):
         for ws in args.workspaces:
             for name, src in variants:
-                out = tmp / f"{ws.name}-{name}-{rep}.json"
+                out = tmp / f"{labels[ws].replace('/', '_')}-{name}-{rep}.json"
                 cmd = [sys.executable, __file__, "--child", "--src", src, "--ws", str(ws), "--run", args.run,
                        "--out", str(out), "--passes", str(args.passes), "--threads", str(args.threads)]
                 subprocess.run(cmd, check=True)
                 res = json.loads(out.read_text())
-                results.setdefault((ws.name, name), []).append(res)
-                print(f"round {rep + 1} {ws.name} {name}: median {statistics.median(res['wall']):.3f} s/view",
+                results.setdefault((labels[ws], name), []).append(res)
+                print(f"round {rep + 1} {labels[ws]} {name}: median {statistics.median(res['wall']):.3f} s/view",
                       flush=True)
     rows = []
     for ws in args.workspaces:
-        ref = np.load(tmp / f"{ws.name}-{variants[0][0]}-0.npz")
+        stem = labels[ws].replace("/", "_")
+        ref = np.load(tmp / f"{stem}-{variants[0][0]}-0.npz")
         for name, _ in variants:
-            runs = results[(ws.name, name)]
+            runs = results[(labels[ws], name)]
             wall = [t for r in runs for t in r["wall"]]
             cpu = [t for r in runs for t in r["cpu"]]
-            got = np.load(tmp / f"{ws.name}-{name}-0.npz")
+            got = np.load(tmp / f"{stem}-{name}-0.npz")
             diff = max(float(np.abs(got[k] - ref[k]).max()) for k in ref.files)
             w, h = runs[0]["size"]
-            rows.append([ws.name, name, f"{w}x{h}", round(statistics.median(wall), 3),
+            rows.append([labels[ws], name, f"{w}x{h}", round(statistics.median(wall), 3),
                          round(min(statistics.median(r["wall"]) for r in runs), 3), round(statistics.median(cpu), 3),
                          round(runs[0]["samples_per_ray"], 1), diff])
     header = ["workspace", "variant", "size", "s / view (median)", "fastest round's median", "CPU s / view",
