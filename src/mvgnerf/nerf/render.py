@@ -56,7 +56,7 @@ class RenderConfig:
     chunk: int = 8192
     """Rays rendered at once."""
     normals: bool = True
-    """Also render normal maps (central-difference density gradients: about a fifth of the time); without, the normal outputs are zero."""
+    """Also render normal maps (central-difference density gradients: about a third of a view's time); without, the normal outputs are zero."""
     depth: Literal["expected", "median"] = "expected"
     """Depth maps: expected, Σ w t / Σ w (the rendered depth D̂ the paper's loss supervises, normalised by opacity); median, t where a ray's accumulated weight reaches 0.5 (nerfacto's depth: a half-transparent thin surface is not averaged with what lies behind it)."""
     device: str = "auto"
