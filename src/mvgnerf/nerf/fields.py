@@ -30,6 +30,7 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
+from mvgnerf.data.camera import backproject_depth
 from mvgnerf.nerf import ops
 from mvgnerf.nerf.draws import new_seed
 from mvgnerf.nerf.ops.hash_mlp import DensityEvaluator, HashGrid, MarchState, Mlp, field_forward, field_forward_torch
@@ -456,9 +457,9 @@ class OccupancyGrid(nn.Module):
         """Set ``prior_held``: the cells holding a confident MVS point of at least
         ``min_views`` views; returns their number.
 
-        Pixel ``(i, j)`` of view ``v`` with depth ``z > 0`` and confidence ``>=
-        min_confidence`` back-projects to ``x = R^T (z K^-1 [i + 0.5, j + 0.5, 1] - t)``
-        (``cam_from_nerf = [R | t]``); a cell counts each view once. Held cells stay
+        Each view's pixels with depth ``z > 0`` and confidence ``>= min_confidence`` are
+        lifted to NeRF points (:func:`~mvgnerf.data.camera.backproject_depth`); a cell
+        counts each view once. Held cells stay
         occupied (:meth:`update`), so a structure thinner than a cell, which the EMA of a
         random point per cell misses while its density is still low, keeps its samples.
         """
@@ -467,14 +468,9 @@ class OccupancyGrid(nn.Module):
         count = torch.zeros(n, dtype=torch.int32, device=self.occs.device)
         for v in range(V):
             ok = (depth[v] > 0) & (confidence[v] >= min_confidence)
-            j, i = torch.nonzero(ok, as_tuple=True)
-            if i.numel() == 0:
+            if not ok.any():
                 continue
-            z = depth[v][j, i]
-            pix = torch.stack([i + 0.5, j + 0.5, torch.ones_like(z)], dim=-1).to(depth.dtype)  # [P, 3]
-            x_cam = (pix @ torch.linalg.inv(K[v]).T) * z[:, None]
-            R, t = cams_from_nerf[v][:, :3], cams_from_nerf[v][:, 3]
-            x = (x_cam - t) @ R  # R^T (x_cam - t), row vectors
+            x = backproject_depth(depth[v], K[v], cams_from_nerf[v])[ok]  # [P, 3]
             inside = ((x >= self.aabb[0]) & (x <= self.aabb[1])).all(dim=-1)
             cells = torch.unique(self.cell_index(x[inside]))
             count[cells] += 1

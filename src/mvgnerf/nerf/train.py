@@ -427,7 +427,7 @@ class _Run:
             model.occupancy.update(model.field.density, model.occupancy_threshold(), warmup=self.step < 256,
                                    generator=self.generator, fraction=cfg.occ_update_fraction,
                                    hold_free=self.step < cfg.occ_prior_steps,
-                                   hold_occupied=self.method.geometric and self.step < cfg.occ_hold_steps)
+                                   hold_occupied=self.step < cfg.occ_hold_steps)  # prior_held is empty without priors
         idx = torch.randint(0, len(self.bank), (self.batch_rays,), device=self.device, generator=self.ray_generator)
         batch = self.bank.batch(idx)
         conf = None
