@@ -396,12 +396,15 @@ def _dtu_lines(d: dict) -> str:
 def settings_report(runs: list[tuple[str, str, dict]], kernel: dict) -> str:
     """One row per (preset, setting): accuracy of the geometric maps, completeness, time per image."""
     rows = ["| preset | setting | options | within 1 % | within 5 % | median normal (deg) | completeness (fg) "
-            "| s / image (wall) | photometric s | geometric s | CPU s / image | fused within 0.01 | load before / after |",
-            "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+            "| textureless: completeness / within 5 % | planar fill s | s / image (wall) | photometric s | geometric s "
+            "| CPU s / image | fused within 0.01 | load before / after |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for preset, name, r in runs:
         m, t, f = r["geometric"], r["per_pass_s"], r["fusion"]
         rows.append(f"| {preset} | {name} | `{json.dumps(r['options'])}` | {m['within_1pct']:.3f} | {m['within_5pct']:.3f} "
-                    f"| {m['median_normal_deg']:.2f} | {m['completeness']:.3f} | {r['s_per_image']:.2f} "
+                    f"| {m['median_normal_deg']:.2f} | {m['completeness']:.3f} "
+                    f"| {m.get('completeness_textureless', float('nan')):.3f} / {m.get('within_5pct_textureless', float('nan')):.3f} "
+                    f"| {t.get('planar', 0):.2f} | {r['s_per_image']:.2f} "
                     f"| {t.get('photometric', 0):.2f} | {t.get('geometric', 0):.2f} | {r['cpu_s_per_image']:.2f} "
                     f"| {f['within_0.01']:.3f} | {r['load_before']} / {r['load_after']} |")
     return "\n".join(rows + ["", f"Cost kernel: {kernel.get('threads')} threads; the settings ran one after another, "

@@ -7,7 +7,11 @@ import torch
 from mvgnerf.mvs.kernel import load_kernel
 from mvgnerf.mvs.patchmatch import PatchMatchOptions, ViewSet, patch_match
 
-FAST = PatchMatchOptions(window_radius=4, window_step=2, num_iterations=3, num_scales=1, geom_iterations=1)
+# sigma_color is COLMAP's 0.2, as when these bounds were set. The default 0.1 is for depth edges,
+# which these single planes do not have; on the slanted one it is worse (within 1 % 0.960 -> 0.918,
+# median normal error 2.7 -> 4.4 degrees), as the smaller colour sigma leaves fewer samples per window.
+FAST = PatchMatchOptions(window_radius=4, window_step=2, num_iterations=3, num_scales=1, geom_iterations=1,
+                         sigma_color=0.2)
 BORDER = 6  # the window needs some image around it
 
 

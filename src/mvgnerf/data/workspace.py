@@ -97,6 +97,10 @@ class Workspace:
     def normal_map_path(self, name: str, kind: str) -> Path:
         return self.stereo_dir / "normal_maps" / f"{name}.{kind}.bin"
 
+    def planar_mask_path(self, name: str) -> Path:
+        """``stereo/planar_masks/NAME.png``: the pixels of the final maps that the planar fill gave a depth."""
+        return self.stereo_dir / "planar_masks" / f"{name}.png"
+
     def confidence_dir(self, mode: str = "reprojection") -> Path:
         """The confidence maps of ``mode``: each mode has its own folder, so a method reads
         the maps it was made for."""

@@ -12,6 +12,7 @@ import tyro
 from mvgnerf.data.executor import ClusterOptions
 from mvgnerf.data.workspace import jsonable
 from mvgnerf.mvs.patchmatch import PatchMatchOptions
+from mvgnerf.mvs.planar import PlanarOptions
 
 
 # The size budget of dense work. On DTU scan 24, 480 px took 0.37x the time of the full
@@ -36,6 +37,8 @@ class MvsConfig:
     """Run COLMAP's geometric-consistency pass after the photometric one and write NAME.geometric.bin maps."""
     patchmatch: tyro.conf.OmitArgPrefixes[PatchMatchOptions] = field(default_factory=PatchMatchOptions)
     """PatchMatch's numerical settings (the builtin backend's; the colmap backend maps the ones COLMAP has)."""
+    planar: PlanarOptions = field(default_factory=PlanarOptions)
+    """Planar fill of textureless holes in the final maps (builtin backend; --planar.no-enable turns it off)."""
     depth_min: float | None = None
     """Override the near end of every image's depth range (world units; default: from the sparse points)."""
     depth_max: float | None = None
@@ -59,7 +62,9 @@ class MvsConfig:
     @classmethod
     def from_flat(cls, workspace: Path, **fields) -> "MvsConfig":
         """``MvsConfig`` from one flat set of fields, PatchMatch's (``window_radius``, ...)
-        routed into :attr:`patchmatch` (for option dicts such as the benchmarks')."""
+        routed into :attr:`patchmatch` and ``planar_NAME`` into :attr:`planar` (for option dicts
+        such as the benchmarks')."""
         names = {f.name for f in dataclasses.fields(PatchMatchOptions)}
         pm = {k: fields.pop(k) for k in list(fields) if k in names}
-        return cls(workspace=workspace, patchmatch=PatchMatchOptions(**pm), **fields)
+        planar = {k[len("planar_"):]: fields.pop(k) for k in list(fields) if k.startswith("planar_")}
+        return cls(workspace=workspace, patchmatch=PatchMatchOptions(**pm), planar=PlanarOptions(**planar), **fields)

@@ -10,7 +10,10 @@ Pixel classes come from ``gt/object_ids`` and ``manifest["scene"]["objects"]``:
 * ``median_normal_deg``: median angle between estimated and true normals there;
 * ``completeness``: estimated pixels over foreground pixels (``completeness_textured``:
   over textured pixels);
-* ``background_valid``: fraction of background pixels (no surface) given a depth.
+* ``background_valid``: fraction of background pixels (no surface) given a depth;
+* ``completeness_textureless``, ``within_5pct_textureless``: the same two over the
+  pixels of objects tagged ``textureless`` (where the planar fill of
+  :mod:`mvgnerf.mvs.planar` works).
 """
 
 from __future__ import annotations
@@ -50,6 +53,10 @@ def depth_metrics(
                   -1.0, 1.0)
     angle = np.degrees(np.arccos(cos))
     background = object_ids == 0
+    plain = np.isin(object_ids, [int(i) for i, o in objects.items() if "textureless" in o.get("tags", ())])
+    plain &= gt_depth > 0
+    plain_sel = plain & valid
+    plain_rel = np.abs(depth[plain_sel] - gt_depth[plain_sel]) / gt_depth[plain_sel]
     nan = float("nan")
     return {
         "within_1pct": float(np.mean(rel < 0.01)) if sel.any() else nan,
@@ -59,8 +66,12 @@ def depth_metrics(
         "completeness": float(valid[foreground].mean()) if foreground.any() else nan,
         "completeness_textured": float(valid[textured].mean()) if textured.any() else nan,
         "background_valid": float(valid[background].mean()) if background.any() else nan,
+        "completeness_textureless": float(plain_sel.sum() / plain.sum()) if plain.any() else nan,
+        "within_5pct_textureless": float(np.mean(plain_rel < 0.05)) if plain_sel.any() else nan,
         "n_textured_valid": int(sel.sum()),
         "n_foreground": int(foreground.sum()),
+        "n_textureless": int(plain.sum()),
+        "n_textureless_valid": int(plain_sel.sum()),
     }
 
 
@@ -98,6 +109,13 @@ def summarize(per_image: list[dict]) -> dict:
     vals = np.array([m["completeness"] for m in per_image])
     ok = np.isfinite(vals)
     out["completeness"] = float((vals[ok] * f[ok]).sum() / max(f[ok].sum(), 1))
+    n_plain = np.array([m.get("n_textureless", 0) for m in per_image], dtype=np.float64)
+    n_plain_valid = np.array([m.get("n_textureless_valid", 0) for m in per_image], dtype=np.float64)
+    vals = np.array([m.get("within_5pct_textureless", float("nan")) for m in per_image])
+    ok = np.isfinite(vals)
+    out["completeness_textureless"] = float(n_plain_valid.sum() / n_plain.sum()) if n_plain.sum() else float("nan")
+    out["within_5pct_textureless"] = (float((vals[ok] * n_plain_valid[ok]).sum() / n_plain_valid[ok].sum())
+                                      if n_plain_valid[ok].sum() else float("nan"))
     for key in ("median_normal_deg", "median_rel_error", "completeness_textured", "background_valid"):
         vals = np.array([m[key] for m in per_image])
         out[key] = float(np.nanmedian(vals)) if np.isfinite(vals).any() else float("nan")

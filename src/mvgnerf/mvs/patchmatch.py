@@ -69,8 +69,8 @@ class PatchMatchOptions:
     """Sample every window_step-th pixel of the window (COLMAP's window_step; 2 is 3.4x faster than 1 at radius 5)."""
     sigma_spatial: float = -1.0
     """Spatial sigma of the bilateral NCC weights in pixels (<= 0: the window radius, as COLMAP)."""
-    sigma_color: float = 0.2
-    """Colour sigma of the bilateral NCC weights (grey values in [0, 1]; COLMAP's sigma_color)."""
+    sigma_color: float = 0.1
+    """Colour sigma of the bilateral NCC weights (grey values in [0, 1]; COLMAP's sigma_color, whose default is 0.2). 0.1 puts less of the other side of a depth edge into a window: within 1 % 0.962 -> 0.974 on truck, 0.971 -> 0.982 on object, for 3-4 % of completeness that the planar fill more than gives back (benchmarks/RESULTS.md, `mvs-speed-accuracy`). On a textured plane without edges it is worse (fewer samples count): tests/mvs/test_patchmatch.py."""
     min_var: float = 1e-5
     """Weighted window variance below which a patch is textureless (its cost is the worst)."""
     num_iterations: int = 2

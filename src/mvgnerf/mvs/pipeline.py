@@ -48,16 +48,18 @@ from tqdm import tqdm
 
 from mvgnerf.data.arrays import array_shape, read_array, write_array
 from mvgnerf.data.atomic import atomic_path
-from mvgnerf.data.camera import View, capped_size
+from mvgnerf.data.camera import View, capped_size, resized_view
 from mvgnerf.data.executor import Executor, make_executor
 from mvgnerf.data.colmap_log import colmap_log
 from mvgnerf.data.colmap import SparsePoints, to_colmap_dense_pixels, write_model
-from mvgnerf.data.images import read_image, resize_image
+from mvgnerf.data.images import read_image, read_mask, resize_image, write_png
 from mvgnerf.data.workspace import Workspace
 from mvgnerf.errors import MvgnerfError
 from mvgnerf.mvs.config import MvsConfig
-from mvgnerf.mvs.inputs import KINDS, load_viewset, resolve_device
+from mvgnerf.mvs.geometry import src_from_ref
+from mvgnerf.mvs.inputs import KINDS, load_gray, load_viewset, resolve_device
 from mvgnerf.mvs.patchmatch import PatchMatchOptions, ViewSet, patch_match, resolve_kernel
+from mvgnerf.mvs.planar import PlanarOptions, consistent_candidates, planar_candidates, window_variance
 from mvgnerf.data.preview import write_preview
 from mvgnerf.mvs.views import SourceChoice, depth_range, observed_points, select_sources, write_stereo_configs
 
@@ -258,9 +260,15 @@ def run_builtin(ws: Workspace, views: list[View], choices: dict[str, SourceChoic
         for job, result in executor.map(patchmatch_job, jobs, len(todo), desc=f"mvs {kind}"):
             if "depth" in result:
                 write_maps(ws, job.name, kind, result.pop("depth"), result.pop("normal"))
+            if kind == passes[-1]:  # a new map: an earlier fill's mask no longer applies
+                ws.planar_mask_path(job.name).unlink(missing_ok=True)
             per_image[job.name][kind] = result
         timings[kind] = round(time.perf_counter() - start, 3)
     final = passes[-1]
+    start = time.perf_counter()
+    for name, stats in fill_planar(ws, by_name, choices, ranges, final, config.max_image_size, config.planar).items():
+        per_image[name]["planar"] = stats
+    timings["planar"] = round(time.perf_counter() - start, 3)
     if config.previews:
         start = time.perf_counter()
         for name in names:
@@ -278,6 +286,61 @@ def run_builtin(ws: Workspace, views: list[View], choices: dict[str, SourceChoic
         "timings": timings,
         "per_image": per_image,
     }
+
+
+def fill_planar(ws: Workspace, by_name: dict[str, View], choices: dict[str, SourceChoice],
+                ranges: dict[str, tuple[float, float, str]], kind: str, max_image_size: int,
+                options: PlanarOptions) -> dict[str, dict]:
+    """The planar fill (:mod:`mvgnerf.mvs.planar`) of every image's ``kind`` maps, in place.
+
+    The filled pixels of each image are written to ``stereo/planar_masks/NAME.png``. An
+    earlier fill is taken out first (its mask's pixels emptied), so the fill starts from
+    PatchMatch's own maps whether or not they were resumed, and ``enable=False`` undoes
+    it; maps that come out the same are not rewritten. Returns per image the candidate
+    and filled pixel counts (none when disabled).
+    """
+    names = sorted(choices)
+    disk, maps = {}, {}
+    for name in names:
+        depth = read_array(ws.depth_map_path(name, kind))
+        normal = read_array(ws.normal_map_path(name, kind))
+        disk[name] = (depth, normal)
+        mask_path = ws.planar_mask_path(name)
+        if mask_path.exists():
+            mask = read_mask(mask_path)
+            if mask.shape == depth.shape:
+                depth, normal = np.where(mask, 0.0, depth), np.where(mask[..., None], 0.0, normal)
+        maps[name] = (depth.astype(np.float32), normal.astype(np.float32))
+    results, out = {}, {}
+    if options.enable:
+        cams = {n: resized_view(by_name[n], max_image_size) for n in names}
+        candidates = {}
+        for name in tqdm(names, desc="mvs planar fill", unit="image", leave=False):
+            gray = torch.from_numpy(load_gray(ws, by_name[name], max_image_size))
+            var = window_variance(gray, options.window_radius).numpy()
+            candidates[name] = planar_candidates(*maps[name], var, cams[name].camera.K, ranges[name][:2], options)
+        for name in names:
+            cand_d, cand_n = candidates[name]
+            sources = [s for s in choices[name].sources if s in maps]
+            if sources:
+                keep = consistent_candidates(
+                    cand_d, cams[name].camera.K, np.stack([cams[s].camera.K for s in sources]),
+                    np.stack([src_from_ref(cams[name], cams[s]) for s in sources]),
+                    [np.where(maps[s][0] > 0, maps[s][0], candidates[s][0]) for s in sources], options)
+            else:
+                keep = np.zeros(cand_d.shape, bool)
+            out[name] = {"candidates": int((cand_d > 0).sum()), "filled": int(keep.sum())}
+            results[name] = (keep, np.where(keep, cand_d, maps[name][0]).astype(np.float32),
+                             np.where(keep[..., None], cand_n, maps[name][1]).astype(np.float32))
+    for name in names:
+        keep, depth, normal = results.get(name, (None, *maps[name]))
+        if not (np.array_equal(depth, disk[name][0]) and np.array_equal(normal, disk[name][1])):
+            write_maps(ws, name, kind, depth, normal)
+        if keep is not None and keep.any():
+            write_png(ws.planar_mask_path(name), keep)
+        else:
+            ws.planar_mask_path(name).unlink(missing_ok=True)
+    return out
 
 
 # --------------------------------------------------------------------------- COLMAP
