@@ -38,7 +38,7 @@ class MvsConfig:
     patchmatch: tyro.conf.OmitArgPrefixes[PatchMatchOptions] = field(default_factory=PatchMatchOptions)
     """PatchMatch's numerical settings (the builtin backend's; the colmap backend maps the ones COLMAP has)."""
     planar: PlanarOptions = field(default_factory=PlanarOptions)
-    """Planar fill of textureless holes in the final maps (builtin backend; --planar.no-enable turns it off)."""
+    """Planar fill of textureless holes in the geometric maps (builtin backend, with --geometric; --planar.no-enable turns it off)."""
     depth_min: float | None = None
     """Override the near end of every image's depth range (world units; default: from the sparse points)."""
     depth_max: float | None = None

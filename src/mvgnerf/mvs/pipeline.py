@@ -8,12 +8,15 @@ Written (``NAME`` is the image file name with its extension, as COLMAP names map
     stereo/normal_maps/NAME.photometric.bin     camera-frame unit normals facing the camera
     stereo/depth_maps/NAME.geometric.bin        the same after the geometric pass (filtered)
     stereo/normal_maps/NAME.geometric.bin
+    stereo/planar_masks/NAME.png                pixels of the geometric maps the planar fill gave a depth
     stereo/previews/NAME.png                    with --previews: image | depth | normal
     stereo/fused.ply                            with --fuse (or :func:`fuse`)
     manifest.json  stages.mvs                   settings, timings, per-image statistics
 
 Both kinds of map are filtered (pixels without enough support have depth 0 and normal
-0); the geometric pass starts from the photometric maps (new random planes where they
+0). The geometric maps then get the planar fill of :mod:`mvgnerf.mvs.planar`
+(textureless holes, where other views agree), listed in the masks; the photometric maps
+never do. The geometric pass starts from the photometric maps (new random planes where they
 are empty) and checks against the sources' photometric maps. Keeping the photometric
 maps filtered in every mode means a map's meaning never depends on which mode wrote
 it, so a resumed run can mix modes safely. Test images never take part. Images are processed one at a time (memory does not grow with their
@@ -260,15 +263,17 @@ def run_builtin(ws: Workspace, views: list[View], choices: dict[str, SourceChoic
         for job, result in executor.map(patchmatch_job, jobs, len(todo), desc=f"mvs {kind}"):
             if "depth" in result:
                 write_maps(ws, job.name, kind, result.pop("depth"), result.pop("normal"))
-            if kind == passes[-1]:  # a new map: an earlier fill's mask no longer applies
+            if geometric:  # a new map: an earlier fill's mask no longer applies
                 ws.planar_mask_path(job.name).unlink(missing_ok=True)
             per_image[job.name][kind] = result
         timings[kind] = round(time.perf_counter() - start, 3)
     final = passes[-1]
-    start = time.perf_counter()
-    for name, stats in fill_planar(ws, by_name, choices, ranges, final, config.max_image_size, config.planar).items():
-        per_image[name]["planar"] = stats
-    timings["planar"] = round(time.perf_counter() - start, 3)
+    if final == "geometric":  # photometric maps stay PatchMatch's own (the geometric pass starts from them)
+        start = time.perf_counter()
+        for name, stats in fill_planar(ws, by_name, choices, ranges, final, config.max_image_size,
+                                       config.planar).items():
+            per_image[name]["planar"] = stats
+        timings["planar"] = round(time.perf_counter() - start, 3)
     if config.previews:
         start = time.perf_counter()
         for name in names:
@@ -510,10 +515,13 @@ def run_mvs(config: MvsConfig) -> int:
         finally:
             executor.close()
         report["executor"] = config.cluster.executor
-    elif config.backend == "colmap":
-        report = run_colmap(ws, config, names)
     else:
-        report = register_existing(ws, names, "geometric" if config.geometric else "photometric")
+        # maps from elsewhere: a builtin run's fill masks do not describe them
+        shutil.rmtree(ws.stereo_dir / "planar_masks", ignore_errors=True)
+        if config.backend == "colmap":
+            report = run_colmap(ws, config, names)
+        else:
+            report = register_existing(ws, names, "geometric" if config.geometric else "photometric")
     outputs = {
         "depth_maps": "stereo/depth_maps",
         "normal_maps": "stereo/normal_maps",
@@ -522,6 +530,8 @@ def run_mvs(config: MvsConfig) -> int:
     }
     if config.previews and config.backend == "builtin":
         outputs["previews"] = "stereo/previews"
+    if (ws.stereo_dir / "planar_masks").is_dir():
+        outputs["planar_masks"] = "stereo/planar_masks"
     if config.fuse:
         t0 = time.perf_counter()
         fuse(ws, report["kind"])

@@ -44,7 +44,7 @@ class PlanarOptions:
     """Settings of the planar fill of textureless holes (``mvgnerf mvs --planar.*``)."""
 
     enable: bool = True
-    """Fill empty textureless pixels of the final maps from planes through their estimated neighbours, where other views agree (ACMP's planar prior); the filled pixels are listed in stereo/planar_masks/NAME.png."""
+    """Fill empty textureless pixels of the geometric maps from planes through their estimated neighbours, where other views agree (ACMP's planar prior); the filled pixels are listed in stereo/planar_masks/NAME.png."""
     cell: int = 6
     """Anchor spacing in map pixels: one estimated pixel per cell x cell block spans the triangulation."""
     window_radius: int = 3
