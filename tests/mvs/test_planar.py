@@ -191,3 +191,18 @@ def test_the_fill_adds_accurate_depth_on_textureless_objects_and_can_be_undone(m
 def test_flat_options_reach_the_planar_settings(tmp_path):
     cfg = MvsConfig.from_flat(tmp_path, planar_cell=3, planar_enable=False, window_radius=2)
     assert cfg.planar == PlanarOptions(cell=3, enable=False) and cfg.patchmatch.window_radius == 2
+
+
+def test_photometric_runs_leave_the_fill_alone_and_other_backends_drop_its_masks(filled, tmp_path, quick):
+    ws = Workspace(tmp_path / "ws")
+    shutil.copytree(filled.root, ws.root)
+    names = sorted(ws.split().train)
+    masks = {n: ws.planar_mask_path(n).exists() for n in names}
+    geometric = {n: read_array(ws.depth_map_path(n, "geometric")) for n in names}
+    run_mvs(MvsConfig(workspace=ws.root, geometric=False, planar=SMALL, **quick))  # photometric maps resumed
+    assert "planar" not in ws.stage("mvs")["timings"]
+    assert {n: ws.planar_mask_path(n).exists() for n in names} == masks
+    for n in names:
+        np.testing.assert_array_equal(read_array(ws.depth_map_path(n, "geometric")), geometric[n])
+    run_mvs(MvsConfig(workspace=ws.root, backend="existing"))
+    assert not (ws.stereo_dir / "planar_masks").exists()
