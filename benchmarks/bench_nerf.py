@@ -355,6 +355,12 @@ def mode_quality(args) -> None:
     and one thread each (``--together``, the default) or one after another."""
     variants = [_variant(v) for v in args.variants]
     rows, results = [], {}
+    names = [Path(w).name for w in args.workspaces]
+
+    def label(ws) -> str:  # workspaces that share a folder name (WS/scene) get their parent's in the label
+        ws = Path(ws)
+        return ws.name if names.count(ws.name) == 1 else f"{ws.parent.name}/{ws.name}"
+
     for ws in args.workspaces:
         for minutes in args.budgets:
             procs = []
@@ -379,7 +385,7 @@ def mode_quality(args) -> None:
                 r = json.loads(out.strip().splitlines()[-1])
                 results[(str(ws), minutes, name)] = r
                 spr = r["samples_per_ray"]
-                rows.append([Path(ws).name, minutes, name, r["steps"], round(r["psnr"], 2),
+                rows.append([label(ws), minutes, name, r["steps"], round(r["psnr"], 2),
                              round(r["depth_mae"], 4), round(r["normal_mean_deg"], 1),
                              *(spr.get(k, "-") for k in ("100", "300", "1000")), r["samples_per_ray_end"],
                              round(r["rays_per_s"]) if r["rays_per_s"] else "-",
@@ -390,7 +396,7 @@ def mode_quality(args) -> None:
     for (ws, minutes, name), r in results.items():
         for source, m in (r.get("meshes") or {}).items():
             rec = m["recall"]
-            mesh_rows.append([Path(ws).name, minutes, name, source, round(m["fscore"], 4), f"{m['chamfer']:.3e}",
+            mesh_rows.append([label(ws), minutes, name, source, round(m["fscore"], 4), f"{m['chamfer']:.3e}",
                               *(round(rec[k], 3) if rec.get(k) is not None else "-"
                                 for k in ("textured", "textureless", "shiny", "thin"))])
     ratios = []
@@ -401,7 +407,7 @@ def mode_quality(args) -> None:
                 if (str(ws), minutes, base) not in results or (str(ws), minutes, name) not in results:
                     continue
                 a, b = results[(str(ws), minutes, base)], results[(str(ws), minutes, name)]
-                ratios.append([Path(ws).name, minutes, f"{name} / {base}", round(b["psnr"] - a["psnr"], 2),
+                ratios.append([label(ws), minutes, f"{name} / {base}", round(b["psnr"] - a["psnr"], 2),
                                round(b["steps"] / a["steps"], 2),
                                round(b["rays_per_s"] / a["rays_per_s"], 2) if a["rays_per_s"] and b["rays_per_s"] else "-"])
     legend = "\n".join(f"- `{n}`: code in `{s}`" + (f", training options {o}" if o else "") for n, s, o in variants)
