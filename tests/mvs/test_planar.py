@@ -82,14 +82,14 @@ def test_a_hole_in_a_plane_is_filled_with_the_plane():
     textured = np.zeros((H, W), bool)
     textured[20:24, 20:40] = True  # texture inside the hole: no fill there
     var = np.where(textured, 1.0, 0.0)
-    est_d, est_n = np.where(hole, 0, depth), np.where(hole[..., None], 0, normal)
-    cand_d, cand_n = planar_candidates(est_d, est_n, var, K, (0.5, 10.0), PlanarOptions(cell=4))
+    est_d = np.where(hole, 0, depth)
+    cand_d, cand_n = planar_candidates(est_d, var, K, (0.5, 10.0), PlanarOptions(cell=4))
     filled = cand_d > 0
     assert (filled == (hole & ~textured)).all()
     np.testing.assert_allclose(cand_d[filled], depth[filled], rtol=1e-5)
     np.testing.assert_allclose(cand_n[filled], normal[filled], atol=1e-5)
     # out of the depth range: nothing
-    none_d, _ = planar_candidates(est_d, est_n, var, K, (5.0, 10.0), PlanarOptions(cell=4))
+    none_d, _ = planar_candidates(est_d, var, K, (5.0, 10.0), PlanarOptions(cell=4))
     assert not (none_d > 0).any()
 
 
@@ -98,10 +98,9 @@ def test_long_triangles_are_not_used():
     depth = _plane_depth(n, d, K, H, W).astype(np.float32)
     est = np.zeros_like(depth)
     est[:, :4], est[:, -4:] = depth[:, :4], depth[:, -4:]  # only two far strips
-    normal = np.where(est[..., None] > 0, n, 0).astype(np.float32)
-    cand, _ = planar_candidates(est, normal, np.zeros((H, W)), K, (0.5, 10.0), PlanarOptions(cell=4, max_edge=0.5))
+    cand, _ = planar_candidates(est, np.zeros((H, W)), K, (0.5, 10.0), PlanarOptions(cell=4, max_edge=0.5))
     assert not (cand[:, 16:48] > 0).any()  # every triangle across the gap is longer than 32 px
-    cand, _ = planar_candidates(est, normal, np.zeros((H, W)), K, (0.5, 10.0), PlanarOptions(cell=4, max_edge=1.5))
+    cand, _ = planar_candidates(est, np.zeros((H, W)), K, (0.5, 10.0), PlanarOptions(cell=4, max_edge=1.5))
     assert (cand[4:-4, 16:48] > 0).all()
 
 

@@ -323,7 +323,7 @@ def fill_planar(ws: Workspace, by_name: dict[str, View], choices: dict[str, Sour
         for name in tqdm(names, desc="mvs planar fill", unit="image", leave=False):
             gray = torch.from_numpy(load_gray(ws, by_name[name], max_image_size))
             var = window_variance(gray, options.window_radius).numpy()
-            candidates[name] = planar_candidates(*maps[name], var, cams[name].camera.K, ranges[name][:2], options)
+            candidates[name] = planar_candidates(maps[name][0], var, cams[name].camera.K, ranges[name][:2], options)
         for name in names:
             cand_d, cand_n = candidates[name]
             sources = [s for s in choices[name].sources if s in maps]

@@ -109,7 +109,6 @@ def triangle_planes(
 
 def planar_candidates(
     depth: np.ndarray,  # [H, W] estimate, 0 = none
-    normal: np.ndarray,  # [H, W, 3]
     variance: np.ndarray,  # [H, W] window grey variance
     K: np.ndarray,  # [3, 3]
     depth_range: tuple[float, float],
