@@ -98,7 +98,7 @@ class Workspace:
         return self.stereo_dir / "normal_maps" / f"{name}.{kind}.bin"
 
     def planar_mask_path(self, name: str) -> Path:
-        """``stereo/planar_masks/NAME.png``: the pixels of the final maps that the planar fill gave a depth."""
+        """``stereo/planar_masks/NAME.png``: the pixels of the geometric maps that the planar fill gave a depth."""
         return self.stereo_dir / "planar_masks" / f"{name}.png"
 
     def confidence_dir(self, mode: str = "reprojection") -> Path:

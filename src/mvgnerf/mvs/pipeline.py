@@ -270,8 +270,7 @@ def run_builtin(ws: Workspace, views: list[View], choices: dict[str, SourceChoic
     final = passes[-1]
     if final == "geometric":  # photometric maps stay PatchMatch's own (the geometric pass starts from them)
         start = time.perf_counter()
-        for name, stats in fill_planar(ws, by_name, choices, ranges, final, config.max_image_size,
-                                       config.planar).items():
+        for name, stats in fill_planar(ws, by_name, choices, ranges, config.max_image_size, config.planar).items():
             per_image[name]["planar"] = stats
         timings["planar"] = round(time.perf_counter() - start, 3)
     if config.previews:
@@ -294,9 +293,9 @@ def run_builtin(ws: Workspace, views: list[View], choices: dict[str, SourceChoic
 
 
 def fill_planar(ws: Workspace, by_name: dict[str, View], choices: dict[str, SourceChoice],
-                ranges: dict[str, tuple[float, float, str]], kind: str, max_image_size: int,
+                ranges: dict[str, tuple[float, float, str]], max_image_size: int,
                 options: PlanarOptions) -> dict[str, dict]:
-    """The planar fill (:mod:`mvgnerf.mvs.planar`) of every image's ``kind`` maps, in place.
+    """The planar fill (:mod:`mvgnerf.mvs.planar`) of every image's geometric maps, in place.
 
     The filled pixels of each image are written to ``stereo/planar_masks/NAME.png``. An
     earlier fill is taken out first (its mask's pixels emptied), so the fill starts from
@@ -304,17 +303,18 @@ def fill_planar(ws: Workspace, by_name: dict[str, View], choices: dict[str, Sour
     it; maps that come out the same are not rewritten. Returns per image the candidate
     and filled pixel counts (none when disabled).
     """
+    kind = "geometric"
     names = sorted(choices)
-    disk, maps = {}, {}
+    disk, maps, masks = {}, {}, {}
     for name in names:
         depth = read_array(ws.depth_map_path(name, kind))
         normal = read_array(ws.normal_map_path(name, kind))
         disk[name] = (depth, normal)
         mask_path = ws.planar_mask_path(name)
         if mask_path.exists():
-            mask = read_mask(mask_path)
-            if mask.shape == depth.shape:
-                depth, normal = np.where(mask, 0.0, depth), np.where(mask[..., None], 0.0, normal)
+            masks[name] = read_mask(mask_path)
+            if masks[name].shape == depth.shape:
+                depth, normal = np.where(masks[name], 0.0, depth), np.where(masks[name][..., None], 0.0, normal)
         maps[name] = (depth.astype(np.float32), normal.astype(np.float32))
     results, out = {}, {}
     if options.enable:
@@ -342,7 +342,8 @@ def fill_planar(ws: Workspace, by_name: dict[str, View], choices: dict[str, Sour
         if not (np.array_equal(depth, disk[name][0]) and np.array_equal(normal, disk[name][1])):
             write_maps(ws, name, kind, depth, normal)
         if keep is not None and keep.any():
-            write_png(ws.planar_mask_path(name), keep)
+            if name not in masks or not np.array_equal(masks[name], keep):
+                write_png(ws.planar_mask_path(name), keep)
         else:
             ws.planar_mask_path(name).unlink(missing_ok=True)
     return out

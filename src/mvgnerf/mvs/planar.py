@@ -36,6 +36,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from mvgnerf.mvs.cost import pad_sources
 from mvgnerf.mvs.geometry import reprojection_error
 
 
@@ -158,8 +159,6 @@ def consistent_candidates(
     options: PlanarOptions,
 ) -> np.ndarray:  # [H, W] bool
     """Which candidates at least ``min_consistent`` sources reproject within ``max_error`` px."""
-    from mvgnerf.mvs.cost import pad_sources
-
     H, W = candidate.shape
     keep = np.zeros((H, W), bool)
     rows, cols = np.nonzero(candidate > 0)
