@@ -58,6 +58,15 @@ def test_analytic_sphere_view():
     res = silhouette_iou(sphere, [view], {"v.png": mask})
     assert res["iou"] > 0.97  # a pixel or two of the polygonised rim
     assert silhouette_iou(sphere, [view], {"v.png": ~mask})["iou"] == 0.0
+    # errors of each kind against a disc of half the radius: the annulus is extra, nothing missing
+    inner = ang < np.arcsin(0.25) / 2
+    half = silhouette_iou(sphere, [view], {"v.png": inner})
+    assert half["missing"] == 0.0
+    assert half["extra"] == pytest.approx((mask & ~inner).sum() / inner.sum(), rel=0.05)
+    assert half["iou"] == pytest.approx(1 / (1 + half["extra"]), rel=1e-9)  # inter = |mask| when nothing is missing
+    # and a mesh the mask holds whole, with an annulus left over: missing only
+    res_out = silhouette_iou(trimesh.creation.icosphere(subdivisions=5, radius=0.5), [view], {"v.png": mask})
+    assert res_out["extra"] == 0.0 and res_out["missing"] > 0.5
     assert iou(np.zeros((2, 2), bool), np.zeros((2, 2), bool)) == 1.0
     with pytest.raises(MvgnerfError, match="mask of v.png"):
         silhouette_iou(sphere, [view], {"v.png": mask[:10]})

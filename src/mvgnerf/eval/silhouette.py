@@ -8,7 +8,10 @@ the same pixels:
     IoU_view = |covered AND mask| / |covered OR mask|,   IoU = mean over views
 
 (a view where both are empty counts as 1). ``pooled_iou`` is the ratio of the sums over
-all views instead.
+all views instead. The two kinds of error, pooled over the views as fractions of the
+masks' area, tell a mesh that covers too much from one with holes:
+
+    extra = |covered AND NOT mask| / |mask|,   missing = |mask AND NOT covered| / |mask|
 
 Excluding the ground (and other background)
 -------------------------------------------
@@ -135,12 +138,12 @@ def silhouette_iou(
 ) -> dict:
     """Per-view and mean silhouette IoU of ``mesh`` (clipped by ``clip``) against ``masks``.
 
-    Views without a mask are skipped. Returns ``{"iou", "pooled_iou", "views",
-    "per_view": {name: iou}, "stride", "faces_after_clip"}``.
+    Views without a mask are skipped. Returns ``{"iou", "pooled_iou", "extra", "missing",
+    "views", "per_view": {name: iou}, "stride", "faces_after_clip"}`` (module doc).
     """
     if clip:
         mesh = clip_mesh(mesh, clip)
-    per_view, inter, union = {}, 0, 0
+    per_view, inter, union, extra, missing, area = {}, 0, 0, 0, 0, 0
     for view in views:
         mask = masks.get(view.name)
         if mask is None:
@@ -156,11 +159,16 @@ def silhouette_iou(
         per_view[view.name] = iou(cov, ref)
         inter += np.count_nonzero(cov & ref)
         union += np.count_nonzero(cov | ref)
+        extra += np.count_nonzero(cov & ~ref)
+        missing += np.count_nonzero(ref & ~cov)
+        area += np.count_nonzero(ref)
     if not per_view:
         raise MvgnerfError("no view has a mask: silhouette IoU is undefined")
     return {
         "iou": float(np.mean(list(per_view.values()))),
         "pooled_iou": 1.0 if union == 0 else inter / union,
+        "extra": extra / area if area else None,
+        "missing": missing / area if area else None,
         "views": len(per_view),
         "per_view": per_view,
         "stride": stride,
