@@ -47,3 +47,22 @@ def test_class_table_marks_the_best_recall_per_class_and_skips_methods_without_c
     md = tables.to_markdown(results)
     assert "| method | textured P / R | shiny P / R | thin P / R |" in md and md.count("| COLMAP |") == 2
     assert "By object class" not in tables.to_markdown(_results())
+
+
+def test_error_shares_count_off_samples_and_missed_points_per_class():
+    results = _results()
+    # 1000 samples at P 0.9 hold 100 off, 500 at P 0.6 hold 200: shares 1/3 and 2/3; recall likewise
+    results["methods"][1]["per_class"] = {
+        "textured": {"precision": 0.9, "recall": 0.95, "num_mesh_samples": 1000, "num_gt_points": 2000},
+        "shiny": {"precision": 0.6, "recall": 0.7, "num_mesh_samples": 500, "num_gt_points": 1000},
+    }
+    results["methods"][2]["per_class"] = {"shiny": {"precision": 0.8, "recall": 0.6}}  # no counts: skipped
+    assert tables.error_share_header(results) == ["method", "textured off / missed", "shiny off / missed"]
+    rows = tables.error_share_rows(results)
+    assert rows == [["MVG-NeRF", "0.33 / 0.25", "0.67 / 0.75"]]  # missed: 100 and 300 of 400
+    md = tables.to_markdown(results)
+    assert "Where the errors are" in md and "| MVG-NeRF | 0.33 / 0.25 | 0.67 / 0.75 |" in md
+    # a perfect mesh has no errors to share
+    results["methods"][1]["per_class"]["textured"].update(precision=1.0, recall=1.0)
+    results["methods"][1]["per_class"]["shiny"].update(precision=1.0, recall=1.0)
+    assert tables.error_share_rows(results) == [["MVG-NeRF", "- / -", "- / -"]]

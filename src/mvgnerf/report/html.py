@@ -284,7 +284,17 @@ def _classes_html(results: dict) -> str:
 {html_table(tables.class_header(results), tables.class_rows(results), "classes")}
 <p class="note">Precision / recall at the F-score's tau per object class of the scene's tags (* best recall of the
 column): recall over the ground-truth points on objects of the class, precision over the mesh samples whose nearest
-ground-truth point lies on one.</p>"""
+ground-truth point lies on one.</p>""" + _error_shares_html(results)
+
+
+def _error_shares_html(results: dict) -> str:
+    rows = tables.error_share_rows(results)
+    if not rows:
+        return ""
+    return f"""
+{html_table(tables.error_share_header(results), rows, "error-shares")}
+<p class="note">Where the errors are: each class's share of the mesh samples off the ground truth (farther than tau)
+and of the ground-truth points missed (no mesh sample within tau).</p>"""
 
 
 def write_report(

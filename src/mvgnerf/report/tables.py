@@ -3,8 +3,9 @@
 ``results["methods"]`` is a list of dicts, one per method, with the keys of
 :data:`COLUMNS` (``None`` where a metric does not apply or is unavailable, e.g.
 image metrics of the COLMAP + Poisson mesh, or LPIPS without its weights), and on
-synthetic scenes ``per_class``: ``{class: {"precision", "recall", ...}}`` (the second
-table, :func:`class_rows`).
+synthetic scenes ``per_class``: ``{class: {"precision", "recall", "num_mesh_samples",
+"num_gt_points", ...}}`` (the second table, :func:`class_rows`, and the third,
+:func:`error_share_rows`: where a mesh's errors are).
 """
 
 from __future__ import annotations
@@ -91,6 +92,40 @@ def class_rows(results: dict) -> list[list[str]]:
     return out
 
 
+def error_share_header(results: dict) -> list[str]:
+    return ["method"] + [f"{c} off / missed" for c in class_names(results)]
+
+
+def error_share_rows(results: dict) -> list[list[str]]:
+    """Per method, each class's share of the mesh's errors: of its samples farther than tau
+    from the ground truth (off) and of the ground-truth points with no sample within tau
+    (missed). A class with n mesh samples at precision P holds (1 - P) n off samples, so
+
+        off_c = (1 - P_c) n_c / sum_k (1 - P_k) n_k,   missed_c = (1 - R_c) g_c / sum_k (1 - R_k) g_k
+
+    (g: ground-truth points). Samples beyond the outlier cap of every ground-truth point
+    belong to no class and are left out of the off shares. Methods whose per-class scores
+    lack the counts are skipped."""
+    names = class_names(results)
+    out = []
+    for m in results["methods"]:
+        pc = m.get("per_class") or {}
+        if not pc or any("num_mesh_samples" not in v or "num_gt_points" not in v for v in pc.values()):
+            continue
+        off = {c: (1 - v["precision"]) * v["num_mesh_samples"] for c, v in pc.items()}
+        missed = {c: (1 - v["recall"]) * v["num_gt_points"] for c, v in pc.items()}
+        t_off, t_missed = sum(off.values()), sum(missed.values())
+        row = [m.get("label", m["name"])]
+        for c in names:
+            if c not in pc:
+                row.append("-")
+                continue
+            share = [f"{x[c] / t:.2f}" if t > 0 else "-" for x, t in ((off, t_off), (missed, t_missed))]
+            row.append(" / ".join(share))
+        out.append(row)
+    return out
+
+
 def _markdown_table(head: list[str], body: list[list[str]]) -> list[str]:
     return ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)] + ["| " + " | ".join(r) + " |" for r in body]
 
@@ -104,6 +139,11 @@ def to_markdown(results: dict) -> str:
         lines += ["", "By object class (the scene's tags): precision / recall at the F-score's tau; a mesh sample "
                   "belongs to the class of its nearest ground-truth point.", ""]
         lines += _markdown_table(class_header(results), class_rows(results))
+        shares = error_share_rows(results)
+        if shares:
+            lines += ["", "Where the errors are: each class's share of the mesh samples off the ground truth "
+                      "(beyond tau) and of the ground-truth points missed (none within tau).", ""]
+            lines += _markdown_table(error_share_header(results), shares)
     return "\n".join(lines) + "\n"
 
 
