@@ -64,7 +64,24 @@ def test_forward_capture_box_drops_far_background():
     assert bounds.normalization.box_max[2] < 10
 
 
-def test_sphere_hint_wins():
+def test_sphere_hint_is_cut_to_the_points_inside_it():
+    rng = np.random.default_rng(0)
+    obj = rng.uniform(-0.5, 0.5, (2000, 3))  # the object, 1 unit across, in a generous sphere of radius 2
+    far = rng.uniform(-1, 1, (300, 3)) + np.array([0.0, 0.0, 3.5])  # points outside the sphere: not used
+    hint = {"center": [0.0, 0.0, 0.0], "radius": 2.0}
+    bounds = estimate_bounds(_ring(), np.concatenate([obj, far]), hint)
+    norm = bounds.normalization
+    assert _inside(norm, obj).mean() > 0.97 and not _inside(norm, far).any()
+    # the points' percentile box (1-99 %: 0.98 units, +10 % each side): 1.18 a side, inside the sphere's 4
+    np.testing.assert_allclose(norm.box_max - norm.box_min, 0.98 * 1.2, atol=0.01)
+    assert bounds.method.startswith("percentiles") and "sphere" in bounds.method
+    # points off to one side of the sphere: their box is cut to the sphere's
+    side = rng.uniform(-0.5, 0.5, (2000, 3)) * np.array([1.0, 1.0, 0.2]) + np.array([1.8, 0.0, 0.0])
+    cut = estimate_bounds(_ring(), side[np.linalg.norm(side, axis=1) <= 2.0], hint).normalization
+    assert cut.box_max[0] == 2.0 and cut.box_min[0] > 1.0
+
+
+def test_sphere_hint_without_points_inside_is_the_box():
     hint = {"center": [1.0, 2.0, 3.0], "radius": 0.5}
     bounds = estimate_bounds(_ring(), np.zeros((100, 3)), hint)
     np.testing.assert_allclose(bounds.normalization.box_min, [0.5, 1.5, 2.5])

@@ -20,8 +20,12 @@ sky) and a few outliers. The box must hold what the cameras look at:
 3. **Box.** Per-axis percentiles (1 %, 99 %) of the kept points, grown by 10 % of its
    size (:meth:`Normalization.from_points`).
 
-A box hint from the pose source (NeuS' ``scale_mat`` sphere: the dataset's own region
-of interest) is used as it is. Without points, an object-centred box is centred on
+A sphere hint from the pose source (NeuS' ``scale_mat`` sphere: the dataset's own region
+of interest) bounds the box: with at least :data:`MIN_POINTS` sparse points inside the
+sphere, the box is theirs (steps 2-3 on those points), cut to the sphere's box; otherwise
+it is the sphere's box. Such spheres are drawn generously (DTU's holds the table around
+the object and much air), and a box that large left the field with a fraction of the
+resolution on the object and room for floaters. Without points, an object-centred box is centred on
 ``p*`` with the half-size of an object that fills the (wider) field of view at distance
 ``r``; a forward-facing one without points is only a rough guess (a warning says so).
 """
@@ -179,6 +183,14 @@ def estimate_bounds(
 
     if sphere_hint is not None:
         c, r = np.asarray(sphere_hint["center"], dtype=np.float64), float(sphere_hint["radius"])
+        inside = xyz[np.linalg.norm(xyz - c, axis=1) <= r]
+        if len(inside) >= MIN_POINTS:
+            kept, rule = looked_at_points(views, _subsample(inside, len(views), seed), convergence, radius)
+            pts = Normalization.from_points(kept, PERCENTILES, MARGIN)
+            norm = Normalization.from_box(np.maximum(pts.box_min, c - r), np.minimum(pts.box_max, c + r))
+            method = (f"percentiles {PERCENTILES[0]:g}-{PERCENTILES[1]:g} of the sparse points inside the sphere of "
+                      f"interest given with the poses, {rule}, +{MARGIN:.0%} margin, cut to the sphere's box")
+            return SceneBounds(norm, capture, method, len(kept), _inside_fraction(norm, xyz), convergence)
         norm = Normalization.from_box(c - r, c + r)
         method = "sphere of interest given with the poses"
         return SceneBounds(norm, capture, method, 0, _inside_fraction(norm, xyz), convergence)
