@@ -14,15 +14,19 @@ time, the held-out views' PSNR / SSIM (from the run's report), and:
 * dtu_scan24: the silhouette IoU of the mesh against DTU's foreground masks on the
   held-out views. The mesh is moved into the calibrated frame by the Sim(3) of the
   camera centres, clipped to the box of DTU's object sphere (``scale_mat``; the
-  table and background are outside it), and ray-cast from the calibrated cameras of
-  the held-out views (:mod:`mvgnerf.eval.silhouette`).
+  background is outside it, the table near the object is not), and ray-cast from the
+  calibrated cameras of the held-out views (:mod:`mvgnerf.eval.silhouette`).
 
 ``--meshes`` scores instead, on dtu_scan24, every mesh the workspace can give beside the
 run's own (RESULTS ``photos-dtu-meshes``, ``photos-dtu-meshes-estimated-poses`` with ``--poses
 estimate``): marching cubes at the paper's tau = 50, TSDF
 fusion of the field's depth renders of the training views (rendered at 1/4 size:
 DTU's 44 training views at full size would take about 20 minutes on 2 cores) and COLMAP fusion + Poisson of the same MVS maps
-(``mvgnerf baseline``), each timed.
+(``mvgnerf baseline``), each timed. Beside the score, diagnostics of where each mesh's
+errors lie: the pixels it covers off the masks and the mask pixels it misses; the IoU
+with the meshes also clipped above the table (a plane fitted to the MVS depths off the
+training masks); and the IoU with the faces outside the training masks' visual hull
+dropped. The held-out masks only score.
 
 The photos and everything made from them stay in the work folder (their licences
 forbid copying them into the repository).
@@ -58,29 +62,108 @@ def reference_workspace(data: Path, name: str, work: Path) -> Path | None:
     return root
 
 
-def dtu_iou(data: Path, run: Path, calibrated: Path, mesh_path: Path | None = None) -> dict:
+def dtu_frame(data: Path, run: Path, calibrated: Path) -> dict:
+    """What scoring in DTU's calibrated frame needs: the Sim(3) from the run's frame, the
+    object sphere, and the calibrated views of the split with their masks."""
     import numpy as np
 
     from bench_mvs import dtu_mask
     from mvgnerf.data.workspace import Workspace
-    from mvgnerf.eval.geometry import load_mesh
     from mvgnerf.eval.poses import evaluate_poses
-    from mvgnerf.eval.silhouette import box_clip_planes, silhouette_iou
 
     ws, ref = Workspace(run), Workspace(calibrated)
-    poses = evaluate_poses(ws.views(), ref.views())
-    a = poses["alignment"]
-    s, R, t = a["scale"], np.array(a["rotation"]), np.array(a["translation"])
-    mesh = load_mesh(mesh_path or run / ws.stage("mesh")["outputs"]["mesh"])
-    mesh.vertices = np.asarray(mesh.vertices) @ (s * R).T + t
+    a = evaluate_poses(ws.views(), ref.views())["alignment"]
     cams = np.load(data / "dtu_scan24" / "cameras_sphere.npz")
     scale = cams["scale_mat_0"]  # unit sphere -> world: centre and radius of the object
-    centre, radius = scale[:3, 3], scale[0, 0]
-    test = set(ws.split().test)
-    views = [v for v in ref.views() if v.name in test]
-    masks = {v.name: dtu_mask(str(data / "dtu_scan24"), v.name) for v in views}
-    res = silhouette_iou(mesh, views, masks, stride=2, clip=box_clip_planes(centre - radius, centre + radius))
-    return {"iou": res["iou"], "per_view": res["per_view"], "views": len(views), "faces_in_box": res["faces_after_clip"]}
+    split = ws.split()
+    views = {v.name: v for v in ref.views()}
+    test = [views[n] for n in split.test if n in views]
+    train = [views[n] for n in split.train if n in views]
+    return {
+        "cal_from_run": (a["scale"], np.array(a["rotation"]), np.array(a["translation"])),
+        "centre": scale[:3, 3], "radius": scale[0, 0], "test": test, "train": train,
+        "test_masks": {v.name: dtu_mask(str(data / "dtu_scan24"), v.name) for v in test},
+        "train_masks": {v.name: dtu_mask(str(data / "dtu_scan24"), v.name) for v in train},
+    }
+
+
+TABLE_TOLERANCE = 0.01  # of the object sphere's radius: the table plane's RANSAC inlier band, and its clip's margin
+HULL_DILATE_PX = 4  # the training masks' dilation for the hull column (forgives their border)
+
+
+def table_plane(data: Path, run: Path, frame: dict) -> tuple:
+    """The table DTU's object stands on, in the calibrated frame: Open3D's RANSAC plane of
+    the training views' MVS depths (geometric maps, shared by every mesh) off the object's
+    masks and inside its sphere's box, its normal turned towards the sphere's centre.
+    Returns ``(point, normal, inliers, candidates)``."""
+    import numpy as np
+    import open3d as o3d
+    import torch
+
+    from bench_mvs import dtu_mask
+    from mvgnerf.data.arrays import read_array
+    from mvgnerf.data.camera import backproject_depth
+    from mvgnerf.data.workspace import Workspace
+
+    ws = Workspace(run)
+    s, R, t = frame["cal_from_run"]
+    centre, radius = frame["centre"], frame["radius"]
+    views = {v.name: v for v in ws.views()}
+    points = []
+    for v in frame["train"]:
+        depth = read_array(ws.depth_map_path(v.name, "geometric"))  # [h, w]
+        h, w = depth.shape
+        cam = views[v.name].camera.resized(w, h)
+        xyz = backproject_depth(torch.as_tensor(depth, dtype=torch.float64), torch.as_tensor(cam.K),
+                                torch.as_tensor(views[v.name].cam_from_world)).numpy()  # [h, w, 3] run frame
+        off = (depth > 0) & ~dtu_mask(str(data / "dtu_scan24"), v.name, shape=(h, w))
+        points.append(xyz[off] @ (s * R).T + t)
+    pts = np.concatenate(points)
+    pts = pts[np.all(np.abs(pts - centre) <= radius, axis=1)]
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    o3d.utility.random.seed(0)
+    (a, b, c, d), inliers = cloud.segment_plane(TABLE_TOLERANCE * radius, 3, 2000)
+    normal = np.array([a, b, c]) / np.linalg.norm([a, b, c])
+    point = -d * np.array([a, b, c]) / np.dot([a, b, c], [a, b, c])
+    if (centre - point) @ normal < 0:
+        normal = -normal
+    return point, normal, len(inliers), len(pts)
+
+
+def dtu_iou(data: Path, run: Path, calibrated: Path, mesh_path: Path | None = None, frame: dict | None = None,
+            table: tuple | None = None) -> dict:
+    """The mesh's silhouette IoU on the held-out views (module doc), clipped to the object
+    sphere's box; with ``table`` (:func:`table_plane`) also above the table, and with the
+    training masks' visual hull, inside it (both diagnostics: the first column is the score)."""
+    import numpy as np
+    import trimesh
+
+    from mvgnerf.data.workspace import Workspace
+    from mvgnerf.eval.geometry import load_mesh
+    from mvgnerf.eval.region import MaskRegion
+    from mvgnerf.eval.silhouette import box_clip_planes, silhouette_iou
+
+    ws = Workspace(run)
+    frame = frame or dtu_frame(data, run, calibrated)
+    s, R, t = frame["cal_from_run"]
+    mesh = load_mesh(mesh_path or run / ws.stage("mesh")["outputs"]["mesh"])
+    mesh.vertices = np.asarray(mesh.vertices) @ (s * R).T + t
+    centre, radius = frame["centre"], frame["radius"]
+    box = box_clip_planes(centre - radius, centre + radius)
+    views, masks = frame["test"], frame["test_masks"]
+    res = silhouette_iou(mesh, views, masks, stride=2, clip=box)
+    out = {"iou": res["iou"], "per_view": res["per_view"], "views": len(views), "faces_in_box": res["faces_after_clip"],
+           "extra": res["extra"], "missing": res["missing"]}
+    if table is not None:
+        point, normal = table[0], table[1]
+        above = silhouette_iou(mesh, views, masks, stride=2, clip=box + [(point + normal * TABLE_TOLERANCE * radius, normal)])
+        out.update(iou_above_table=above["iou"], extra_above_table=above["extra"])
+        hull = MaskRegion(frame["train"], frame["train_masks"], dilate_px=HULL_DILATE_PX)
+        faces = np.asarray(mesh.faces)
+        carved = trimesh.Trimesh(mesh.vertices, faces[hull.contains(np.asarray(mesh.vertices))[faces].all(axis=1)],
+                                 process=False)
+        out["iou_in_hull"] = silhouette_iou(carved, views, masks, stride=2, clip=box)["iou"]
+    return out
 
 
 TSDF_DOWNSCALE = 4
@@ -115,14 +198,18 @@ def dtu_meshes(data: Path, run: Path, calibrated: Path) -> list[list]:
                  run / ws.stage("baseline")["outputs"]["mesh"]))
     extra = {k: v for k, v in own.items() if k not in ("finished", "config", "outputs", "seconds")}
     ws.record_stage("mesh", own["config"], own["outputs"], own["seconds"], **extra)  # the run's mesh stays its record
+    frame = dtu_frame(data, run, calibrated)
+    table = table_plane(data, run, frame)
+    print(f"table plane: {table[2]} of {table[3]} off-mask MVS points within the band", flush=True)
     rows = []
     for label, seconds, path in made:
-        r = dtu_iou(data, run, calibrated, path)
+        r = dtu_iou(data, run, calibrated, path, frame, table)
         per_view = list(r["per_view"].values())
         rows.append([label, f"{seconds:.0f}", f"{r['iou']:.3f}", f"{min(per_view):.3f}-{max(per_view):.3f}",
-                     r["faces_in_box"]])
+                     f"{r['extra']:.3f} / {r['missing']:.3f}", f"{r['iou_above_table']:.3f}",
+                     f"{r['extra_above_table']:.3f}", f"{r['iou_in_hull']:.3f}", r["faces_in_box"]])
         print(label, rows[-1], flush=True)
-    return rows
+    return rows, table
 
 
 def stage_seconds(log: str) -> dict[str, float]:
@@ -208,12 +295,21 @@ def main() -> None:
     if args.meshes and "dtu_scan24" in details and "error" not in details["dtu_scan24"]:
         r = details["dtu_scan24"]
         shown = shlex.join(["mvgnerf", *shlex.split(r["command"])[1:]]).replace(str(args.data), "DATA")
-        mesh_rows = dtu_meshes(args.data, args.work / "dtu_scan24", reference_workspace(args.data, "dtu_scan24", args.work))
+        mesh_rows, plane = dtu_meshes(args.data, args.work / "dtu_scan24",
+                                      reference_workspace(args.data, "dtu_scan24", args.work))
         record("DTU scan 24: every mesh's silhouette IoU", table(
-            ["mesh", "seconds", "IoU (held-out masks)", "per view", "faces in box"], mesh_rows)
+            ["mesh", "seconds", "IoU (held-out masks)", "per view", "extra / missing", "IoU above the table",
+             "extra above the table", "IoU in the training masks' hull", "faces in box"], mesh_rows)
             + f"\n\n`{shown}` ({r['wall_s'] / 60:.1f} min; held-out PSNR / SSIM {r['psnr']} / {r['ssim']}), "
             "then every other mesh of its workspace, scored as `photos-end-to-end` scores the run's (the module doc). "
-            "Seconds: the mesh's own work (for the TSDF, the renders of the training views and the fusion).",
+            "Seconds: the mesh's own work (for the TSDF, the renders of the training views and the fusion). "
+            "IoU (held-out masks) is the score; the other columns say where its errors are. Extra / missing: "
+            "covered pixels off the masks and mask pixels not covered, as fractions of the masks' area. "
+            "Above the table: the same, the meshes also clipped "
+            f"{TABLE_TOLERANCE:g} radius above the table plane (Open3D's RANSAC plane of the training views' MVS "
+            f"depths off the masks, {plane[2]} of {plane[3]} points within {TABLE_TOLERANCE:g} radius). "
+            "In the training masks' hull: the faces outside the visual hull of the training views' masks "
+            f"(dilated {HULL_DILATE_PX} px) dropped first; the held-out masks are not used for either.",
             id="photos-dtu-meshes" + ("" if args.poses == "known" else "-estimated-poses"))
     if args.poses != "estimate" or args.meshes:
         return  # photos-end-to-end is the record of the runs alone, with estimated poses
