@@ -181,23 +181,24 @@ def estimate_bounds(
     radius = float(np.median(np.linalg.norm(centers - point, axis=1))) if object_centred else None
     xyz = np.zeros((0, 3)) if xyz is None else np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
 
+    sphere_box = None
     if sphere_hint is not None:
         c, r = np.asarray(sphere_hint["center"], dtype=np.float64), float(sphere_hint["radius"])
-        inside = xyz[np.linalg.norm(xyz - c, axis=1) <= r]
-        if len(inside) >= MIN_POINTS:
-            kept, rule = looked_at_points(views, _subsample(inside, len(views), seed), convergence, radius)
-            pts = Normalization.from_points(kept, PERCENTILES, MARGIN)
-            norm = Normalization.from_box(np.maximum(pts.box_min, c - r), np.minimum(pts.box_max, c + r))
-            method = (f"percentiles {PERCENTILES[0]:g}-{PERCENTILES[1]:g} of the sparse points inside the sphere of "
-                      f"interest given with the poses, {rule}, +{MARGIN:.0%} margin, cut to the sphere's box")
-            return SceneBounds(norm, capture, method, len(kept), _inside_fraction(norm, xyz), convergence)
-        norm = Normalization.from_box(c - r, c + r)
-        method = "sphere of interest given with the poses"
-        return SceneBounds(norm, capture, method, 0, _inside_fraction(norm, xyz), convergence)
-    if len(xyz) >= MIN_POINTS:
-        kept, rule = looked_at_points(views, _subsample(xyz, len(views), seed), convergence, radius)
+        sphere_box = (c - r, c + r)
+        points = xyz[np.linalg.norm(xyz - c, axis=1) <= r]
+        if len(points) < MIN_POINTS:
+            norm = Normalization.from_box(*sphere_box)
+            method = "sphere of interest given with the poses"
+            return SceneBounds(norm, capture, method, 0, _inside_fraction(norm, xyz), convergence)
+    else:
+        points = xyz
+    if len(points) >= MIN_POINTS:
+        kept, rule = looked_at_points(views, _subsample(points, len(views), seed), convergence, radius)
         norm = Normalization.from_points(kept, PERCENTILES, MARGIN)
         method = f"percentiles {PERCENTILES[0]:g}-{PERCENTILES[1]:g} of sparse points {rule}, +{MARGIN:.0%} margin"
+        if sphere_box is not None:
+            norm = Normalization.from_box(np.maximum(norm.box_min, sphere_box[0]), np.minimum(norm.box_max, sphere_box[1]))
+            method += ", of those inside the sphere of interest given with the poses, cut to the sphere's box"
         return SceneBounds(norm, capture, method, len(kept), _inside_fraction(norm, xyz), convergence)
     if object_centred:
         half = radius * np.tan(np.median([half_fov(v) for v in views]))  # an object filling the image
