@@ -70,6 +70,7 @@ def dtu_frame(data: Path, run: Path, calibrated: Path) -> dict:
     from bench_mvs import dtu_mask
     from mvgnerf.data.workspace import Workspace
     from mvgnerf.eval.poses import evaluate_poses
+    from mvgnerf.eval.region import MaskRegion
 
     ws, ref = Workspace(run), Workspace(calibrated)
     a = evaluate_poses(ws.views(), ref.views())["alignment"]
@@ -79,11 +80,13 @@ def dtu_frame(data: Path, run: Path, calibrated: Path) -> dict:
     views = {v.name: v for v in ref.views()}
     test = [views[n] for n in split.test if n in views]
     train = [views[n] for n in split.train if n in views]
+    train_masks = {v.name: dtu_mask(str(data / "dtu_scan24"), v.name) for v in train}
     return {
         "cal_from_run": (a["scale"], np.array(a["rotation"]), np.array(a["translation"])),
         "centre": scale[:3, 3], "radius": scale[0, 0], "test": test, "train": train,
         "test_masks": {v.name: dtu_mask(str(data / "dtu_scan24"), v.name) for v in test},
-        "train_masks": {v.name: dtu_mask(str(data / "dtu_scan24"), v.name) for v in train},
+        "train_masks": train_masks,
+        "train_hull": MaskRegion(train, train_masks, dilate_px=HULL_DILATE_PX),
     }
 
 
@@ -140,7 +143,6 @@ def dtu_iou(data: Path, run: Path, calibrated: Path, mesh_path: Path | None = No
 
     from mvgnerf.data.workspace import Workspace
     from mvgnerf.eval.geometry import load_mesh
-    from mvgnerf.eval.region import MaskRegion
     from mvgnerf.eval.silhouette import box_clip_planes, silhouette_iou
 
     ws = Workspace(run)
@@ -158,9 +160,8 @@ def dtu_iou(data: Path, run: Path, calibrated: Path, mesh_path: Path | None = No
         point, normal = table[0], table[1]
         above = silhouette_iou(mesh, views, masks, stride=2, clip=box + [(point + normal * TABLE_TOLERANCE * radius, normal)])
         out.update(iou_above_table=above["iou"], extra_above_table=above["extra"])
-        hull = MaskRegion(frame["train"], frame["train_masks"], dilate_px=HULL_DILATE_PX)
         faces = np.asarray(mesh.faces)
-        carved = trimesh.Trimesh(mesh.vertices, faces[hull.contains(np.asarray(mesh.vertices))[faces].all(axis=1)],
+        carved = trimesh.Trimesh(mesh.vertices, faces[frame["train_hull"].contains(np.asarray(mesh.vertices))[faces].all(axis=1)],
                                  process=False)
         out["iou_in_hull"] = silhouette_iou(carved, views, masks, stride=2, clip=box)["iou"]
     return out
