@@ -228,3 +228,43 @@ def test_normals_over_every_sample():
         w_sum = sum(w[i].item() for i in expected if ray[i] == r)
         assert torch.allclose(normal[r], w_sum * n_ref, atol=1e-6)
     assert torch.all(normal[2] == 0)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64], ids=["kernel", "reference"])
+def test_a_chunk_with_no_kept_sample_renders_the_background(dtype):
+    """Rays through an all-empty occupancy grid, and rays beside the box, keep no sample:
+    colour = the background, depth, opacity and normal 0, with and without gradients
+    (float64 takes the pure-torch ops); chunks that keep nothing between chunks that do
+    render as one call over all the rays."""
+    cfg = ModelConfig(field="fast", bound=1.5, levels=2, log2_table=8, finest_resolution=32, hidden=8, samples=32)
+    torch.manual_seed(0)
+    model = RadianceModel(cfg).to(dtype)
+    gen = torch.Generator().manual_seed(1)
+    o, d = _rays(40, gen)
+    o, d = o.to(dtype), d.to(dtype)
+    o[20:] += torch.tensor([0.0, 9.0, 0.0], dtype=dtype)  # beside the box
+    model.occupancy.binary = torch.zeros_like(model.occupancy.binary)
+
+    def check(out, bg):
+        assert out["num_samples"] == 0
+        assert torch.equal(out["rgb"].detach(), bg)
+        for key in ("depth", "opacity", "depth_median", "normal"):
+            if key in out:
+                assert not out[key].detach().any(), key
+
+    from mvgnerf.nerf.fields import spherical_harmonics
+
+    with torch.no_grad():
+        bg = model.background(d, spherical_harmonics(d))
+        check(model.render_rays(o, d, normals=True, median=True), bg)
+        check(model.render_rays(o, d, normals=False), bg)
+    out = model.render_rays(o, d, train=True, normals=True, distortion=True, free_depth=torch.ones(40, dtype=dtype))
+    check(out, bg)
+    (out["rgb"].sum() + out["normal"].sum() + out["distortion"].sum() + out["free_mass"].sum()).backward()
+
+    model.occupancy.binary = torch.ones_like(model.occupancy.binary)  # the first 20 rays keep samples
+    whole = model.render_chunked(o, d, chunk=40, normals=True, median=True)
+    parts = model.render_chunked(o, d, chunk=10, normals=True, median=True)  # chunks 3 and 4 keep nothing
+    for key in ("rgb", "depth", "opacity", "depth_median", "normal"):
+        torch.testing.assert_close(parts[key], whole[key], rtol=1e-5, atol=1e-6)
+    assert torch.equal(parts["rgb"][20:], bg[20:])

@@ -287,6 +287,117 @@ def case_stratified():
     return [("t", sampling.stratified(near, far, 64, 99), sampling.stratified_torch(near, far, 64, 99), 0)]
 
 
+# ------------------------------------------------ chunks with no sample at all
+# A render chunk whose rays all miss the box, or cross only empty cells, keeps no sample:
+# every op must then return its empty (or all-zero per ray) result, as its reference does.
+
+
+def _missing_rays(model, how):
+    """Rays of the dense model with no kept sample: through an all-empty grid, or beside the box."""
+    o, d = _rays(300)
+    if how == "outside":
+        o = o + torch.tensor([0.0, 8.0, 0.0])  # beside the box: near == far
+    else:
+        model.occupancy.binary = torch.zeros_like(model.occupancy.binary)
+    near, far, _ = ray_aabb(o, d, model.aabb, model.cfg.near_min)
+    t = stratified_samples(near, far, model.cfg.samples, torch.rand(300, model.cfg.samples, generator=_gen(3)))
+    return o, d, t, near, far
+
+
+@needs_kernel
+@pytest.mark.parametrize("save", [False, march.SAVE_LAST, True], ids=["none", "last", "all"])
+@pytest.mark.parametrize("how", ["empty-grid", "outside"])
+def test_march_with_no_sample_keeps_nothing(how, save):
+    """The kernel's march (its state too) and the reference keep no sample; the saved
+    stores are empty with the density layers' widths."""
+    model = _dense_model()
+    o, d, t, near, far = _missing_rays(model, how)
+    args = (o, d, t, near, far, model.occupancy.binary, model.aabb)
+    evaluator = model.field.density_evaluator()
+    got = march.march(*args, evaluator, model.cfg.early_stop, 16, save)
+    ref = march.march_torch(*args, hash_mlp.DensityEvaluator(evaluator.grid, evaluator.mlp, kernel=False),
+                            model.cfg.early_stop, 16)
+    for m in (got, ref):
+        assert m.idx.shape == (0,) and m.idx.dtype == torch.int64 and m.delta.shape == (0,)
+    st = got.state
+    assert st.x01.shape == (0, 3) and st.inside.shape == (0,) and st.rows.shape == (0,)
+    widths = [layer.shape[1] for layer in evaluator.mlp.weights]  # each density layer's input width
+    if save:
+        assert [tuple(s.shape) for s in st.stores] == [(0, w) for w in widths]
+    else:
+        assert st.stores == []
+
+
+@needs_kernel
+@pytest.mark.parametrize("grad", [False, True])
+def test_head_forward_and_composite_of_no_sample_give_the_background(grad):
+    """After an empty march: no sample's colour (and gradients of zeros), opacity 0 on
+    every ray, the same as the references; the backward runs."""
+    model = _dense_model()
+    o, d, t, near, far = _missing_rays(model, "empty-grid")
+    f = model.field
+    with torch.no_grad():
+        got = march.march(o, d, t, near, far, model.occupancy.binary, model.aabb, f.density_evaluator(),
+                          model.cfg.early_stop, 16, march.SAVE_ALL if grad else march.SAVE_LAST)
+    ray = got.idx // t.shape[1]
+    sh = spherical_harmonics(d)
+    dens, col = f._mlp(f.density_mlp), f._mlp(f.color_mlp)
+    with torch.set_grad_enabled(grad):
+        sigma, rgb = hash_mlp.head_forward(got.state, sh, ray, f.grid(), dens, col)
+        s_ref, c_ref = hash_mlp.field_forward_torch(got.state.x01, sh[ray], f.grid(), dens, col)
+        assert sigma.shape == s_ref.shape == (0,) and rgb.shape == c_ref.shape == (0, 3)
+        t_k = t.reshape(-1)[got.idx]
+        k = composite.composite_packed(sigma, rgb, got.delta, t_k, ray, 300)
+        r = composite.composite_packed_torch(s_ref, c_ref, got.delta, t_k, ray, 300)
+    for a, b, shape in zip(k, r, [(300, 3), (300,), (300,), (0,)]):
+        assert a.shape == b.shape == shape and torch.equal(a.detach(), b.detach()) and not a.detach().any()
+    if grad:
+        params = [f.table, *dens.params(), *col.params()]
+        for a, b in zip(_grads(k[:3], params), _grads(r[:3], params)):
+            assert torch.equal(a, b) and not a.any()
+
+
+@needs_kernel
+def test_the_other_ops_of_no_sample_return_empty_results():
+    """top_weights, fd_points, field_forward, hash_encode and the occupancy ops on zero
+    samples or rays, against their references."""
+    f = _field()
+    none3, none_ray = torch.zeros(0, 3), torch.zeros(0, dtype=torch.int64)
+    use = torch.ones(5, dtype=torch.bool)
+    for u in (None, use):
+        got = normals.top_weights(torch.zeros(0), none_ray, 5, 3, 0.1, u)
+        assert torch.equal(got, normals.top_weights_torch(torch.zeros(0), none_ray, 5, 3, 0.1, u)) and got.shape == (0,)
+    aabb = torch.tensor([[-1.5, -1.0, -1.5], [1.5, 1.0, 1.5]])
+    for a, b in zip(normals.fd_points(none3, 0.05, aabb), normals.fd_points_torch(none3, 0.05, aabb)):
+        assert a.shape == b.shape and a.shape[0] == 0 and a.dtype == b.dtype
+    with torch.no_grad():
+        enc = hash_mlp.hash_encode(none3, f.grid())
+    assert enc.shape == hash_mlp.hash_encode_torch(none3, f.table, f.resolutions, f.table_size).shape
+    dens, col = f._mlp(f.density_mlp), f._mlp(f.color_mlp)
+    sh = torch.zeros(0, 16)
+    k = hash_mlp.field_forward(none3, sh, f.grid(), dens, col)
+    r = hash_mlp.field_forward_torch(none3, sh, f.grid(), dens, col)
+    assert [v.shape for v in k] == [v.shape for v in r] == [(0,), (0, 3)]
+    params = [f.table, *dens.params(), *col.params()]
+    assert all(not g.any() for g in _grads(k, params))
+    with torch.no_grad():
+        assert hash_mlp.field_forward(none3, None, f.grid(), dens, None)[0].shape == (0,)
+    grid = OccupancyGrid(aabb, resolution=8)
+    t0 = torch.zeros(0, 16)
+    assert occupancy.occupancy_mask(none3, none3, t0, grid.binary, grid.aabb).shape == (0, 16)
+    empty = torch.zeros(8**3, dtype=torch.bool)
+    o, d = _rays(50)
+    t = torch.sort(torch.rand(50, 16, generator=_gen(2)) * 6.0, dim=-1).values
+    assert not occupancy.occupancy_mask(o, d, t, empty, grid.aabb).any()
+    occs = torch.rand(8**3, generator=_gen(4))
+    for finish in (occupancy.occupancy_finish, occupancy.occupancy_finish_torch):
+        a = occs.clone()
+        assert torch.equal(finish(a, none_ray, torch.zeros(0), 2.0), occupancy.occupancy_finish_torch(occs.clone(), none_ray, torch.zeros(0), 2.0))
+        assert torch.equal(a, occs)
+    near = torch.zeros(0)
+    assert sampling.stratified(near, near, 8, 1).shape == sampling.stratified_torch(near, near, 8, 1).shape == (0, 8)
+
+
 @needs_kernel
 @pytest.mark.parametrize("op", sorted(CASES))
 def test_kernel_matches_its_reference(op):

@@ -205,8 +205,9 @@ struct March {
       }
     });
     std::vector<at::Tensor> result{idx, dk, x01, inside, rows};
+    // a store is undefined when no round evaluated anything (every ray missed or crossed only empty cells)
     for (size_t l = 0; l < store.size(); ++l)
-      result.push_back(saved(l) ? store[l].narrow(0, 0, used) : at::empty({0, widths[l]}, opts));
+      result.push_back(saved(l) && store[l].defined() ? store[l].narrow(0, 0, used) : at::empty({0, widths[l]}, opts));
     return result;
   }
 };
