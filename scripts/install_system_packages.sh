@@ -1,12 +1,12 @@
 #!/usr/bin/env bash
-# System packages some tests need, installed with apt when missing and usable:
-# - chromium: the HTML report's browser test (tests/report/test_html.py);
-# - libusb-1.0-0: Open3D's wheel links it (the tsdf extra, `mvgnerf mesh --from renders`).
-# Otherwise says so and leaves those tests to skip with that reason.
+# The one system package a test needs, installed with apt when missing and usable:
+# chromium, for the HTML report's browser test (tests/report/test_html.py). A user does not
+# need it to run mvgnerf, so only CI installs it; elsewhere that test skips and says why.
+# Nothing else is installed: the suite must pass on a machine with no other system library
+# (no libusb, which Open3D's wheel links; the test extra's libusb-package brings its own).
 set -uo pipefail
 need=()
 command -v chromium >/dev/null 2>&1 || command -v chromium-browser >/dev/null 2>&1 || need+=(chromium)
-ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0' || need+=(libusb-1.0-0)
 [ ${#need[@]} -eq 0 ] && exit 0
 if [ "$(id -u)" = "0" ] && command -v apt-get >/dev/null 2>&1; then
     echo "installing ${need[*]} for the tests..."

@@ -20,5 +20,5 @@ if ! "$venv/bin/python" -c "import torch" 2>/dev/null; then
     "${pip[@]}" install -q "torch==$TORCH_VERSION" --index-url https://download.pytorch.org/whl/cpu
   fi
 fi
-# the cluster (Ray) and tsdf (Open3D) extras too: their tests run them
-"${pip[@]}" install -q -e ".[test,cluster,tsdf]"
+# the cluster extra (Ray) too: its tests run it
+"${pip[@]}" install -q -e ".[test,cluster]"

@@ -145,12 +145,6 @@ def test_mesh_from_depth_renders_is_the_ball(ws, fake_nerf):
     clear error naming the render command."""
     from mvgnerf.data.arrays import write_array
     from mvgnerf.data.workspace import render_path
-    from mvgnerf.mesh import tsdf
-
-    try:
-        tsdf.open3d()
-    except MvgnerfError as exc:
-        pytest.skip(str(exc))
     views = ws.views()
     ws.update(split={"train": [v.name for v in views[:5]], "test": [views[5].name], "seed": 0, "test_fraction": 0.2})
     run_dir = ws.run_dir("ball")

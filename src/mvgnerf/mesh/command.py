@@ -50,7 +50,7 @@ class MeshConfig:
     workspace: tyro.conf.Positional[Annotated[Path, tyro.conf.arg(metavar="WORKSPACE")]]
     """Workspace holding a trained NeRF (written by `mvgnerf train`)."""
     source: Annotated[Literal["density", "renders", "sdf"], tyro.conf.arg(name="from")] = "density"
-    """density: marching cubes on the field's density at --threshold (the paper's); renders: TSDF fusion (Open3D) of the run's depth renders of the training views (make them with `mvgnerf render WS --views train --depth median`; `run` and `compare` render them so), on the scene box at --resolution (beyond the paper); sdf: an mvg-sdf run's signed distance marched at its zero level (--threshold is not used)."""
+    """density: marching cubes on the field's density at --threshold (the paper's); renders: TSDF fusion of the run's depth renders of the training views (make them with `mvgnerf render WS --views train --depth median`; `run` and `compare` render them so), on the scene box at --resolution (beyond the paper); sdf: an mvg-sdf run's signed distance marched at its zero level (--threshold is not used)."""
     run: str | None = None
     """Training run to mesh: a run name (WS/nerf/RUN) or a path (default: the workspace's latest run)."""
     resolution: int = 256
