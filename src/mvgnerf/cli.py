@@ -117,7 +117,6 @@ def _usage(commands: dict[str, Command] = COMMANDS, prog: str = "mvgnerf") -> st
 
 def run_command(name: str, argv: list[str], commands: dict[str, Command] = COMMANDS, prog: str = "mvgnerf") -> int:
     """Parse ``argv`` for command ``name`` and run it; returns the exit status."""
-    import tyro
 
     cmd = commands[name]
     if cmd.subcommands:

@@ -638,7 +638,6 @@ def run_compare(config: CompareConfig) -> int:
     if results["claim"]:
         for c in results["claim"]["checks"]:
             print(f"  [{'x' if c['holds'] else ' '}] {c['text']}")
-    from mvgnerf.confidence import STAGE
     from mvgnerf.plan import format_actuals
 
     actual = {**{k: v for k, v in timings.items() if k in ("mvs", "confidence")},

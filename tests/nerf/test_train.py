@@ -455,3 +455,17 @@ def test_mvg_sdf_trains_with_the_eikonal_term(scene_copy):
     want = e["rgb"] + 0.3 * (e["depth"] + e["normal"]) + 1.0 * e["eikonal"]
     assert abs(e["total"] - want) < 1e-5 + 1e-3 * e["total"]
     assert np.mean([e["eikonal"] for e in steps[-5:]]) < 0.5 * np.mean([e["eikonal"] for e in steps[:5]])
+
+
+def test_auto_background_is_the_colour_the_import_composited_alpha_over(tmp_path):
+    """A workspace whose photos had alpha (Blender captures): auto renders over that colour for every method."""
+    ws = Workspace(tmp_path / "ws")
+    ws.root.mkdir()
+    box = (1.0, 1.0, 1.0)
+    ws.record_stage("sfm", {}, {}, 1.0, alpha={"background": "white", "composited": 0})
+    assert TrainConfig(ws.root, method="mvg-nerf").model_config(box).background == "envmap"  # nothing composited
+    for colour in ("white", "black"):
+        ws.record_stage("sfm", {}, {}, 1.0, alpha={"background": colour, "composited": 3})
+        for method in ("nerf", "mvg-nerf"):
+            assert TrainConfig(ws.root, method=method).model_config(box).background == colour, (colour, method)
+        assert TrainConfig(ws.root, method="nerf", background="learned").model_config(box).background == "learned"

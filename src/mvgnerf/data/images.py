@@ -13,6 +13,8 @@ from mvgnerf.data.atomic import atomic_write_bytes
 from mvgnerf.errors import MvgnerfError
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
+BACKGROUNDS = {"white": (1.0, 1.0, 1.0), "black": (0.0, 0.0, 0.0)}  # what alpha is composited over
+FOREGROUND_ALPHA = 0.5  # a pixel of an alpha channel is foreground above this (its mask)
 
 
 def list_images(folder: str | os.PathLike) -> list[Path]:
@@ -41,6 +43,43 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
     return rgb
 
 
+def _open_failed(path: Path, exc: Exception) -> MvgnerfError:
+    return MvgnerfError(f"image {path} cannot be read: {exc}", hint="remove or replace the file")
+
+
+def has_alpha(path: str | os.PathLike) -> bool:
+    """Whether the image file has an alpha channel (or a transparent palette colour); header only."""
+    try:
+        with Image.open(path) as im:
+            return im.mode in ("RGBA", "LA", "PA", "RGBa", "La") or "transparency" in im.info
+    except (UnidentifiedImageError, OSError, SyntaxError) as exc:
+        raise _open_failed(Path(path), exc) from exc
+
+
+def read_rgba(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray | None]:
+    """An image as float32 RGB ``[H, W, 3]`` and its alpha ``[H, W]`` in ``[0, 1]``
+    (``None`` without an alpha channel). The colour is as stored (straight alpha)."""
+    path = Path(path)
+    if not has_alpha(path):
+        return read_image(path), None
+    try:
+        with Image.open(path) as im:
+            im.load()
+            rgba = np.asarray(im.convert("RGBA"), dtype=np.float32) / 255.0
+    except (UnidentifiedImageError, OSError, SyntaxError) as exc:
+        raise _open_failed(path, exc) from exc
+    return rgba[..., :3], rgba[..., 3]
+
+
+def composite(rgb: np.ndarray, alpha: np.ndarray, background: str) -> np.ndarray:
+    """``rgb [H, W, 3]`` over the ``background`` colour (a :data:`BACKGROUNDS` name) by
+    ``alpha [H, W]``: ``a c + (1 - a) b``, PNG's straight alpha."""
+    if background not in BACKGROUNDS:
+        raise MvgnerfError(f"unknown background {background!r}", hint=f"use one of {', '.join(BACKGROUNDS)}")
+    a = np.asarray(alpha, dtype=np.float32)[..., None]
+    return (a * rgb + (1.0 - a) * np.asarray(BACKGROUNDS[background], dtype=np.float32)).astype(np.float32)
+
+
 def resize_image(rgb: np.ndarray, width: int, height: int) -> np.ndarray:
     """A float image ``[H, W, C]`` (or ``[H, W]``) resized to ``[height, width]`` by area
     averaging (each output pixel is the mean over its footprint, as
@@ -65,16 +104,28 @@ def read_mask(path: str | os.PathLike) -> np.ndarray:
     return a > 127
 
 
-def encode_png(array: np.ndarray) -> bytes:
-    """Encode float ``[0, 1]`` or uint8 ``[H, W]`` / ``[H, W, 3]`` as PNG bytes."""
+def _uint8(array: np.ndarray) -> np.ndarray:
     a = np.asarray(array)
     if a.dtype == bool:
-        a = a.astype(np.uint8) * 255
-    elif a.dtype != np.uint8:
-        a = np.round(np.clip(a, 0.0, 1.0) * 255.0).astype(np.uint8)
+        return a.astype(np.uint8) * 255
+    if a.dtype != np.uint8:
+        return np.round(np.clip(a, 0.0, 1.0) * 255.0).astype(np.uint8)
+    return a
+
+
+def encode_png(array: np.ndarray) -> bytes:
+    """Encode float ``[0, 1]`` or uint8 ``[H, W]`` / ``[H, W, 3]`` as PNG bytes."""
     buf = io.BytesIO()
-    Image.fromarray(a).save(buf, format="PNG")
+    Image.fromarray(_uint8(array)).save(buf, format="PNG")
     return buf.getvalue()
+
+
+def write_image(path: str | os.PathLike, array: np.ndarray) -> None:
+    """Like :func:`write_png`, in the format of the path's extension (8 bits)."""
+    path = Path(path)
+    buf = io.BytesIO()
+    Image.fromarray(_uint8(array)).save(buf, format=Image.registered_extensions().get(path.suffix.lower(), "PNG"))
+    atomic_write_bytes(path, buf.getvalue())
 
 
 def write_png(path: str | os.PathLike, array: np.ndarray) -> None:

@@ -19,16 +19,26 @@ Conventions
   ``fy, cy`` by ``s_y``); images are resized with an anti-aliased bilinear filter of
   the same pixel convention (``torch.nn.functional.interpolate``).
 
-Output names: an image that needs no resampling (pinhole camera, no resize) is copied
-byte for byte under its own name. A resampled image is re-encoded as 8-bit PNG and its
-extension becomes ``.png`` (``0001.jpg`` -> ``0001.png``); if that would collide with
-another name, the old extension is kept in front (``0001.jpg.png``).
+Output names: an image that needs no resampling (pinhole camera, no resize) and has no
+alpha is copied byte for byte under its own name. A resampled image, or one with alpha,
+is re-encoded as 8-bit RGB PNG and its extension becomes ``.png`` (``0001.jpg`` ->
+``0001.png``); if that would collide with another name, the old extension is kept in
+front (``0001.jpg.png``).
+
+Alpha and masks: an image with an alpha channel is composited over the chosen
+background (:func:`mvgnerf.data.images.composite`) before it is resampled (the blend
+is linear in the premultiplied colour, so this equals resampling first), and its alpha,
+resampled the same way, gives the mask ``masks/NAME.png``: foreground where it is
+above :data:`~mvgnerf.data.images.FOREGROUND_ALPHA`. A source's own mask file
+(:attr:`PosedImages.masks`) is resampled as a 0/1 image and thresholded at 0.5, and
+wins over the alpha.
 """
 
 from __future__ import annotations
 
 import os
 import shutil
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -39,7 +49,7 @@ from tqdm import tqdm
 from mvgnerf.data.atomic import atomic_directory
 from mvgnerf.data.camera import Camera, View
 from mvgnerf.data.colmap import SparsePoints, write_model
-from mvgnerf.data.images import encode_png, read_image
+from mvgnerf.data.images import FOREGROUND_ALPHA, composite, encode_png, has_alpha, read_mask, read_rgba
 from mvgnerf.data.readers.base import PosedImages, closest_rigid, image_size
 from mvgnerf.data.workspace import Workspace
 from mvgnerf.errors import MvgnerfError
@@ -173,26 +183,59 @@ def output_names(names: list[str], resampled: list[bool]) -> list[str]:
     return out
 
 
-def _write_one(view: View, src: Path, dst: Path, size: tuple[int, int], resample: bool) -> Camera:
-    """Write one workspace image; returns its pinhole camera."""
+@dataclass
+class WrittenImages:
+    """What :func:`write_workspace_images` wrote: the pinhole views (in the order of the
+    posed views), and the workspace names whose alpha was composited and that got a mask."""
+
+    views: list[View]
+    composited: tuple[str, ...]
+    masks: tuple[str, ...]
+
+
+def _source_mask(path: Path, cam: Camera) -> np.ndarray:
+    """A source mask file as float ``[H, W]`` 0/1, checked against its camera's size."""
+    mask = read_mask(path)
+    if mask.shape != (cam.height, cam.width):
+        raise MvgnerfError(f"mask {path} is {mask.shape[1]}x{mask.shape[0]}, its image {cam.width}x{cam.height}",
+                           hint="a mask must have its image's size; fix or remove the mask")
+    return mask.astype(np.float32)
+
+
+def _write_one(view: View, src: Path, dst: Path, size: tuple[int, int], resample: bool,
+               background: str, mask_src: Path | None, mask_dst: Path) -> tuple[Camera, bool, bool]:
+    """Write one workspace image (and its mask); returns its pinhole camera, whether
+    alpha was composited and whether a mask was written."""
     cam = view.camera
     dst.parent.mkdir(parents=True, exist_ok=True)
-    if not resample:
+    if not resample:  # no alpha either (it re-encodes): a copy
         w, h = image_size(src)
         if (w, h) != (cam.width, cam.height):
             raise MvgnerfError(f"image {src} is {w}x{h}, its camera {cam.width}x{cam.height}")
         shutil.copyfile(src, dst)
-        return cam
-    image = read_image(src)  # [H, W, 3]
-    if image.shape[:2] != (cam.height, cam.width):
+        if mask_src is not None:
+            mask_dst.parent.mkdir(parents=True, exist_ok=True)
+            mask_dst.write_bytes(encode_png(_source_mask(mask_src, cam) > 0.5))
+        return cam, False, mask_src is not None
+    rgb, alpha = read_rgba(src)  # [H, W, 3], [H, W] or None
+    if rgb.shape[:2] != (cam.height, cam.width):
         raise MvgnerfError(
-            f"image {src} is {image.shape[1]}x{image.shape[0]}, its camera {cam.width}x{cam.height}",
+            f"image {src} is {rgb.shape[1]}x{rgb.shape[0]}, its camera {cam.width}x{cam.height}",
             hint="the poses do not belong to these images, or the images were resized after calibration",
         )
-    image, pinhole = undistort_image(image, cam)
+    planes = [composite(rgb, alpha, background) if alpha is not None else rgb]
+    if mask_src is not None:
+        planes.append(_source_mask(mask_src, cam)[..., None])
+    elif alpha is not None:
+        planes.append(alpha[..., None])
+    image, pinhole = undistort_image(np.concatenate(planes, axis=-1), cam)  # resampled together
     image, pinhole = resize_image(image, pinhole, *size)
-    dst.write_bytes(encode_png(image))
-    return pinhole
+    dst.write_bytes(encode_png(image[..., :3]))
+    if image.shape[-1] > 3:
+        level = 0.5 if mask_src is not None else FOREGROUND_ALPHA
+        mask_dst.parent.mkdir(parents=True, exist_ok=True)
+        mask_dst.write_bytes(encode_png(image[..., 3] > level))
+    return pinhole, alpha is not None, image.shape[-1] > 3
 
 
 def _map_points(points: SparsePoints | None, old: list[View], new: list[View]) -> SparsePoints | None:
@@ -213,27 +256,44 @@ def _map_points(points: SparsePoints | None, old: list[View], new: list[View]) -
     return SparsePoints(points.xyz, points.rgb, tracks)
 
 
-def undistort_to_workspace(
-    posed: PosedImages, workspace_root: str | os.PathLike, max_image_size: int | None = None
-) -> list[View]:
-    """Write ``WS/images/`` (pinhole images) and ``WS/sparse/`` (PINHOLE COLMAP model).
+def write_workspace_images(
+    posed: PosedImages, workspace_root: str | os.PathLike, max_image_size: int | None = None,
+    background: str = "black",
+) -> WrittenImages:
+    """Write ``WS/images/`` (pinhole images, alpha composited over ``background``),
+    ``WS/masks/`` (where an image has alpha or the source a mask; absent otherwise)
+    and ``WS/sparse/`` (PINHOLE COLMAP model).
 
-    Both folders are built beside their destination and swapped in when complete,
+    The folders are built beside their destination and swapped in when complete,
     so a failure leaves any previous ones untouched. Poses are made exactly rigid
-    (:func:`~mvgnerf.data.readers.base.closest_rigid`; sources round them). Returns
-    the pinhole views, as written, in the order of ``posed.views``.
+    (:func:`~mvgnerf.data.readers.base.closest_rigid`; sources round them).
     """
     if not posed.views:
         raise MvgnerfError(f"no posed images to write ({posed.format})")
     ws = Workspace(workspace_root)
     sizes = [fit_size(v.camera.width, v.camera.height, max_image_size) for v in posed.views]
-    resample = [_needs_resampling(v, s) for v, s in zip(posed.views, sizes)]
+    resample = [_needs_resampling(v, s) or has_alpha(posed.image_paths[v.name]) for v, s in zip(posed.views, sizes)]
     names = output_names([v.name for v in posed.views], resample)
-    new_views = []
-    with atomic_directory(ws.images_dir) as tmp_images, atomic_directory(ws.sparse_dir) as tmp_sparse:
+    new_views, composited, masked = [], [], []
+    with atomic_directory(ws.images_dir) as tmp_images, atomic_directory(ws.sparse_dir) as tmp_sparse, \
+            atomic_directory(ws.masks_dir) as tmp_masks:
         jobs = zip(posed.views, names, sizes, resample)
         for view, name, size, r in tqdm(jobs, total=len(names), desc="undistort", unit="image", disable=None):
-            cam = _write_one(view, posed.image_paths[view.name], tmp_images / name, size, r)
+            cam, blended, mask = _write_one(view, posed.image_paths[view.name], tmp_images / name, size, r,
+                                            background, posed.masks.get(view.name), tmp_masks / f"{name}.png")
             new_views.append(View(name, cam, closest_rigid(view.cam_from_world)))
+            composited += [name] if blended else []
+            masked += [name] if mask else []
         write_model(tmp_sparse, new_views, _map_points(posed.points, posed.views, new_views))
-    return new_views
+    if not masked:
+        ws.masks_dir.rmdir()  # no masks: no folder (later stages test for it)
+    return WrittenImages(new_views, tuple(composited), tuple(masked))
+
+
+def undistort_to_workspace(
+    posed: PosedImages, workspace_root: str | os.PathLike, max_image_size: int | None = None,
+    background: str = "black",
+) -> list[View]:
+    """:func:`write_workspace_images`, returning only the pinhole views as written, in
+    the order of ``posed.views``."""
+    return write_workspace_images(posed, workspace_root, max_image_size, background).views

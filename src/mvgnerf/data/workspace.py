@@ -4,7 +4,10 @@ Layout (COLMAP's own for ``images/``, ``sparse/`` and ``stereo/``, so COLMAP and
 pycolmap open it as an undistorted dense workspace)::
 
     WS/
-      images/              undistorted PINHOLE images
+      images/              undistorted PINHOLE images (photos with alpha composited over a
+                           background at import: manifest stages.sfm.alpha)
+      masks/NAME.png       optional foreground masks of images/NAME (COLMAP's mask naming, 0 =
+                           background): an image's alpha > 0.5, or a source's own masks
       sparse/              COLMAP model (cameras, images, points3D; .bin)
       stereo/              depth_maps/NAME.KIND.bin, normal_maps/NAME.KIND.bin (KIND photometric
                            or geometric), confidence_maps/NAME.bin (reprojection confidence),
@@ -85,6 +88,15 @@ class Workspace:
     @property
     def gt_dir(self) -> Path:
         return self.root / "gt"
+
+    @property
+    def masks_dir(self) -> Path:
+        return self.root / "masks"
+
+    def mask_path(self, name: str) -> Path:
+        """``masks/NAME.png``: the foreground mask of image ``NAME`` (with its extension, as
+        COLMAP's ``mask_path`` names them), where the import wrote one."""
+        return self.masks_dir / f"{name}.png"
 
     @property
     def manifest_path(self) -> Path:
@@ -201,6 +213,13 @@ class Workspace:
         if "split" not in manifest:
             raise MvgnerfError(f"workspace {self.root} has no train/test split", hint="run `mvgnerf sfm` first")
         return Split.from_dict(manifest["split"])
+
+    def alpha_background(self) -> str | None:
+        """``"white"`` or ``"black"``: what the import composited the photos' alpha over, or
+        ``None`` when no image had alpha (or the workspace predates the record)."""
+        entry = self.stage("sfm") or {}
+        alpha = entry.get("alpha") or {}
+        return alpha.get("background") if alpha.get("composited") else None
 
     def normalization(self) -> Normalization:
         manifest = self.read_manifest()

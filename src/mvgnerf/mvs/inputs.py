@@ -10,12 +10,9 @@ is at most that many pixels, and the maps have that size: map pixel ``(i, j)`` l
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import torch
 
-from mvgnerf.data.device import resolve_device
 from mvgnerf.data.arrays import read_array
 from mvgnerf.data.camera import View, resized_view
 from mvgnerf.data.images import read_image, resize_image

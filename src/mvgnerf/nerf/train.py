@@ -121,7 +121,7 @@ class TrainOptions:
     bound: float = ModelConfig.bound
     """Half-size of the field's box as a multiple of the scene box's on each axis (the scene box, from the SfM points, has largest half-size 1 NeRF unit; the rest holds surroundings). Following the scene box's shape keeps empty air out of the box, where floaters grew in front of the test views."""
     background: Literal["auto", "learned", "envmap", "white", "black"] = "auto"
-    """Colour of rays leaving the box by direction: a small MLP on the direction's spherical harmonics (learned), learned equirectangular textures (envmap), or fixed. auto: envmap for methods with an MVS depth term, learned for rgb-only nerf. Surroundings sharper than the MLP's degree-3 harmonics (the built-in scenes' banded horizon) were painted as density into the box's far side: at the demo's setting envmap raised mvg-nerf's test PSNR from 19.6 to 23.8 dB on truck and from 27.9 to 28.5 on object, and rays/s 2.0x and 1.4x (the grid no longer holds the painting); at half that compute mvg-nerf gained 2.5 dB and 0.21 F-score on truck and nerf-depth 2.1 dB and 0.21 F, and on object mvg-nerf stayed level. Rgb-only nerf lost F-score with it on both scenes (0.17 to 0.09 on object, 0.32 to 0.13 on truck: with no depth to hold the geometry, the textures absorb the scene), so it keeps the MLP (benchmarks/RESULTS.md, `nerf-background-demo`, `compare-variants-object`, `compare-variants-truck`)."""
+    """Colour of rays leaving the box by direction: a small MLP on the direction's spherical harmonics (learned), learned equirectangular textures (envmap), or fixed. auto: the colour the workspace's photos' alpha was composited over at import, where they had alpha (white for Blender captures: manifest stages.sfm.alpha), else envmap for methods with an MVS depth term, learned for rgb-only nerf. Surroundings sharper than the MLP's degree-3 harmonics (the built-in scenes' banded horizon) were painted as density into the box's far side: at the demo's setting envmap raised mvg-nerf's test PSNR from 19.6 to 23.8 dB on truck and from 27.9 to 28.5 on object, and rays/s 2.0x and 1.4x (the grid no longer holds the painting); at half that compute mvg-nerf gained 2.5 dB and 0.21 F-score on truck and nerf-depth 2.1 dB and 0.21 F, and on object mvg-nerf stayed level. Rgb-only nerf lost F-score with it on both scenes (0.17 to 0.09 on object, 0.32 to 0.13 on truck: with no depth to hold the geometry, the textures absorb the scene), so it keeps the MLP (benchmarks/RESULTS.md, `nerf-background-demo`, `compare-variants-object`, `compare-variants-truck`)."""
     samples: int = ModelConfig.samples
     """Fast field: stratified candidate samples per ray before occupancy filtering."""
     log2_table: int = ModelConfig.log2_table
@@ -199,9 +199,17 @@ class TrainConfig(TrainOptions, TrainTarget):
         (the method is the run's, not an option)."""
         cfg = super().model_config(extent)
         method = METHODS[self.method]
-        if self.background == "auto" and not method.depth:
+        composited = self._composited_background() if self.background == "auto" else None
+        if composited is not None:  # the photos' own background is known exactly
+            cfg = dataclasses.replace(cfg, background=composited)
+        elif self.background == "auto" and not method.depth:
             cfg = dataclasses.replace(cfg, background="learned")  # the option's doc says why
         return dataclasses.replace(cfg, eikonal_beta=self.sdf_beta) if method.eikonal else cfg
+
+    def _composited_background(self) -> str | None:
+        """What the import composited the photos' alpha over (``None``: no alpha, or no workspace yet)."""
+        ws = Workspace(self.workspace)
+        return ws.alpha_background() if ws.manifest_path.is_file() else None
 
     def resolved_run_name(self) -> str:
         return self.run_name or f"{self.method}-{self.field}"

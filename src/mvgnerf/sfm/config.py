@@ -60,6 +60,10 @@ class SfmConfig:
     """Seed of COLMAP's RANSAC and mapper and of the train/test split. Multi-threaded COLMAP is not bit-for-bit reproducible; use --num-threads 1 for that."""
     test_fraction: float = 0.1
     """Fraction of the registered photos held out for testing (never used by MVS or training)."""
+    split: Literal["auto", "random"] = "auto"
+    """auto: a capture's own train/test split where it has one (nerf-synthetic's transforms_train.json + transforms_test.json; transforms_val.json is left out), else a seeded random split of --test-fraction; random: always the random split."""
+    alpha_background: Literal["auto", "white", "black"] = "auto"
+    """--poses known: photos with an alpha channel (RGBA PNGs) are composited over this colour at import, so every later stage sees the same opaque photo, and their alpha (> 0.5) is kept as the mask WS/masks/NAME.png, as are a source's own masks (DTU's mask/, nerfstudio's mask_path); `mvgnerf eval mesh --region masks` uses them where the workspace has no gt/masks. auto: white for transforms.json captures (the NeRF/Blender format, whose synthetic scenes are scored over white), else black. With estimated poses the photos are composited before SfM and get no masks."""
     keep_database: bool = False
     """Keep COLMAP's database.db and the raw (distorted) models under WS/sfm/ for inspection (by default they live in a temporary folder that is deleted)."""
     verbose: bool = False

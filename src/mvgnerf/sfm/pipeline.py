@@ -13,11 +13,15 @@ no half-written workspace and the previous one, if any, untouched. COLMAP's data
 and raw (distorted) models are scratch inside that folder and are deleted, unless
 ``--keep-database`` keeps them as ``WS/sfm/``. Written::
 
-    images/          undistorted PINHOLE images (registered photos only)
+    images/          undistorted PINHOLE images (registered photos only; photos with alpha
+                     composited over --alpha-background)
+    masks/           with known poses only, where a photo has alpha or the source masks:
+                     NAME.png, the foreground (Workspace.mask_path)
     sparse/          COLMAP model (cameras, images, points3D, rigs, frames; .bin)
     stereo/          patch-match.cfg, fusion.cfg, empty depth_maps/ normal_maps/ ...
-    manifest.json    split (seeded 90/10 over registered names), normalisation, and
-                     stages.sfm: settings, timings, registration and bounds reports
+    manifest.json    split (seeded 90/10 over registered names, or the capture's own),
+                     normalisation, and stages.sfm: settings, timings, registration, bounds
+                     and alpha (what was composited over what) reports
     sfm/             only with --keep-database: database.db, distorted/N (the mapper's raw
                      models), retries/ (the retries' models, and their database when more
                      features were extracted), model/ (the one undistorted)
@@ -26,6 +30,7 @@ and raw (distorted) models are scratch inside that folder and are deleted, unles
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import shutil
 import sys
 import time
@@ -38,9 +43,10 @@ from mvgnerf.data.atomic import atomic_directory
 from mvgnerf.data.colmap import SparsePoints, points_from_reconstruction, write_model
 from mvgnerf.data.colmap_log import colmap_log
 from mvgnerf.data.stereo import write_stereo_configs as write_patch_match_and_fusion
+from mvgnerf.data.images import composite, has_alpha, read_rgba, write_image
 from mvgnerf.data.readers import PosedImages, detect_formats, read_poses
-from mvgnerf.data.split import make_split
-from mvgnerf.data.undistort import undistort_to_workspace
+from mvgnerf.data.split import Split, given_split, make_split
+from mvgnerf.data.undistort import WrittenImages, write_workspace_images
 from mvgnerf.data.workspace import Workspace
 from mvgnerf.errors import MvgnerfError
 from mvgnerf.sfm import colmap_steps as steps
@@ -85,10 +91,11 @@ def write_stereo_configs(stereo: Path, names: list[str], num_sources: int = 20) 
     write_patch_match_and_fusion(stereo, {n: None for n in names}, num_sources)
 
 
-def _bounds_and_split(ws: Workspace, config: SfmConfig, hint: dict | None = None) -> tuple[SceneBounds, object, int]:
+def _bounds_and_split(ws: Workspace, config: SfmConfig, hint: dict | None = None,
+                      given: Split | None = None) -> tuple[SceneBounds, object, int]:
     views, points = ws.model()
     bounds = estimate_bounds(views, points.xyz, hint, seed=config.seed)
-    split = make_split([v.name for v in views], config.test_fraction, config.seed)
+    split = given or make_split([v.name for v in views], config.test_fraction, config.seed)
     ws.update(split=split.to_dict(), normalization=bounds.normalization.to_dict())
     return bounds, split, len(points.xyz)
 
@@ -102,6 +109,36 @@ def _camera_report(cameras: dict) -> list[dict]:
 
 def _finish(ws: Workspace, config: SfmConfig, start: float, progress: Progress, outputs: dict, **extra) -> None:
     ws.record_stage("sfm", config.to_dict(), outputs, time.perf_counter() - start, timings=progress.timings, **extra)
+
+
+def alpha_background(config: SfmConfig, format: str | None) -> str:
+    """The colour photos' alpha is composited over: ``auto`` is white for transforms.json
+    captures (the NeRF/Blender format, nerf-synthetic's benchmark composites over white),
+    black for the others (``format`` None: photos without poses)."""
+    if config.alpha_background != "auto":
+        return config.alpha_background
+    return "white" if format == "transforms.json" else "black"
+
+
+def _alpha_report(config: SfmConfig, background: str, composited: int, masks: int) -> dict:
+    return {"option": config.alpha_background, "background": background, "composited": composited,
+            "masks": masks, "foreground": "alpha > 0.5"}
+
+
+def _composite_photos(photos: PhotoSet, folder: Path, background: str) -> int:
+    """Copies of the photos in ``folder`` (same names), those with alpha composited over
+    ``background`` (COLMAP itself drops alpha); returns how many were."""
+    folder.mkdir(parents=True)
+    done = 0
+    for name in photos.names:
+        src = photos.folder / name
+        if not has_alpha(src):
+            shutil.copyfile(src, folder / name)
+            continue
+        rgb, alpha = read_rgba(src)
+        write_image(folder / name, composite(rgb, alpha, background))  # the name's own format
+        done += 1
+    return done
 
 
 # --------------------------------------------------------------------------- estimate
@@ -168,7 +205,16 @@ def build_estimated(config: SfmConfig) -> Workspace:
         scratch = tmp / SCRATCH
         scratch.mkdir()
         database = scratch / "database.db"
-        with progress.step("features", f"SIFT on {n} photos from {photos.folder} ({_size_text(config)})"):
+        background = alpha_background(config, None)
+        source = photos.folder
+        if any(has_alpha(photos.folder / name) for name in photos.names):
+            photos = dataclasses.replace(photos, folder=scratch / "composited")
+            composited = _composite_photos(PhotoSet(source, photos.names, photos.sizes), photos.folder, background)
+            print(f"    {composited} photos with alpha composited over {background} (no masks: they are kept "
+                  "with --poses known only)", flush=True)
+        else:
+            composited = 0
+        with progress.step("features", f"SIFT on {n} photos from {source} ({_size_text(config)})"):
             steps.extract_features(config, database, photos.folder, photos.names, single)
         with progress.step("matching", f"{matcher} matching"):
             steps.match_features(config, database, matcher)
@@ -182,7 +228,7 @@ def build_estimated(config: SfmConfig) -> Workspace:
             rec = found.model
             report = _registration_report(photos, rec, found.others, found.database, config)
             report["retries"] = [r.to_dict() for r in found.retries]
-            _check_registration(report, photos.folder)
+            _check_registration(report, source)
             rec, principal_point = steps.refine_principal_point(config, rec)
             model_dir = scratch / "model"
             model_dir.mkdir()
@@ -205,7 +251,8 @@ def build_estimated(config: SfmConfig) -> Workspace:
             shutil.rmtree(scratch)
         counts = {"views": report["registered"], "points": num_points}
         _finish(ws, config, start, progress, outputs, poses="estimated", matcher=matcher,
-                registration=report, bounds=bounds.to_dict(), counts=counts)
+                registration=report, bounds=bounds.to_dict(), counts=counts,
+                alpha=_alpha_report(config, background, composited, 0))
     _summary(Workspace(config.output), split, bounds)
     return Workspace(config.output)
 
@@ -213,8 +260,18 @@ def build_estimated(config: SfmConfig) -> Workspace:
 # --------------------------------------------------------------------------- known poses
 
 
-def _undistort_known(posed: PosedImages, root: Path, config: SfmConfig) -> list:
-    return undistort_to_workspace(posed, root, None if config.max_image_size <= 0 else config.max_image_size)
+def _undistort_known(posed: PosedImages, root: Path, config: SfmConfig, background: str) -> WrittenImages:
+    return write_workspace_images(posed, root, None if config.max_image_size <= 0 else config.max_image_size,
+                                  background)
+
+
+def _given_split(posed: PosedImages, views: list, config: SfmConfig) -> Split | None:
+    """The capture's own split in the workspace's names (``None``: draw one)."""
+    if posed.split is None or config.split == "random":
+        return None
+    rename = {old.name: new.name for old, new in zip(posed.views, views)}
+    return given_split([v.name for v in views], [rename[n] for n in posed.split.train],
+                       [rename[n] for n in posed.split.test], posed.split.source, config.seed)
 
 
 def _has_points(points: SparsePoints | None) -> bool:
@@ -231,8 +288,14 @@ def build_known(config: SfmConfig) -> Workspace:
     with atomic_directory(config.output) as tmp, \
             (colmap_log(tmp, "sfm", config.verbose) if triangulate else contextlib.nullcontext()):
         ws = Workspace(tmp)
+        background = alpha_background(config, posed.format)
         with progress.step("import", f"{len(posed.views)} posed photos ({posed.format}), undistorted to PINHOLE"):
-            views = _undistort_known(posed, tmp, config)
+            written = _undistort_known(posed, tmp, config, background)
+            views = written.views
+            if written.composited:
+                print(f"    {len(written.composited)} photos with alpha composited over {background}", flush=True)
+            if written.masks:
+                print(f"    {len(written.masks)} foreground masks in masks/", flush=True)
         report: dict = {"photos": len(posed.views), "registered": len(views), "format": posed.format}
         if triangulate:
             with progress.step("triangulation", "SIFT + matching + triangulation with the poses held fixed"):
@@ -250,15 +313,19 @@ def build_known(config: SfmConfig) -> Workspace:
                 else:
                     shutil.rmtree(scratch)
         write_stereo_configs(ws.stereo_dir, [v.name for v in views])
-        bounds, split, num_points = _bounds_and_split(ws, config, posed.normalization)
+        bounds, split, num_points = _bounds_and_split(ws, config, posed.normalization,
+                                                      _given_split(posed, views, config))
         if num_points == 0:
             print("warning: the workspace has no sparse points; --triangulate adds them (view selection, bounds)",
                   file=sys.stderr)
         outputs = {"images": "images", "sparse": "sparse", "stereo": "stereo"}
+        if written.masks:
+            outputs["masks"] = "masks"
         if triangulate and config.keep_database:
             outputs["database"] = f"{KEPT}/database.db"
         _finish(ws, config, start, progress, outputs, poses=f"known ({posed.format})", source=str(config.images),
-                registration=report, bounds=bounds.to_dict(), counts={"views": len(views), "points": num_points})
+                registration=report, bounds=bounds.to_dict(), counts={"views": len(views), "points": num_points},
+                alpha=_alpha_report(config, background, len(written.composited), len(written.masks)))
     _summary(Workspace(config.output), split, bounds)
     return Workspace(config.output)
 
@@ -279,8 +346,9 @@ def resolve_poses(config: SfmConfig) -> str:
 def _summary(ws: Workspace, split, bounds: SceneBounds) -> None:
     entry = ws.stage("sfm")
     size = bounds.normalization.box_max - bounds.normalization.box_min
+    given = f", the split of {split.source}" if split.source else ""
     print(
-        f"wrote {ws.root}: {entry['counts']['views']} views ({len(split.train)} train / {len(split.test)} test), "
+        f"wrote {ws.root}: {entry['counts']['views']} views ({len(split.train)} train / {len(split.test)} test{given}), "
         f"{entry['counts']['points']} sparse points, {bounds.capture}-centred box "
         f"{' x '.join(f'{s:.3g}' for s in size)}, in {entry['seconds']:.1f} s"
     )

@@ -4,7 +4,8 @@ Supported formats, looked for in this order in a folder:
 
 =====================  ==============================================================
 ``colmap``             a COLMAP model in ``sparse/0``, ``sparse/`` or the folder itself
-``transforms.json``    instant-ngp / nerfstudio (:mod:`.transforms_json`)
+``transforms.json``    instant-ngp / nerfstudio, or nerf-synthetic's ``transforms_train.json`` +
+                       ``transforms_test.json`` with their split (:mod:`.transforms_json`)
 ``cameras_sphere.npz`` NeuS / IDR, e.g. DTU (:mod:`.neus`)
 ``middlebury``         one ``*_par.txt`` (:mod:`.middlebury`)
 =====================  ==============================================================
@@ -22,15 +23,16 @@ import os
 from collections.abc import Callable
 from pathlib import Path
 
-from mvgnerf.data.readers.base import PosedImages, as_path
+from mvgnerf.data.readers.base import GivenSplit, PosedImages, as_path
 from mvgnerf.data.readers.colmap_folder import find_colmap_model, read_colmap_folder
 from mvgnerf.data.readers.middlebury import find_par_file, read_middlebury
 from mvgnerf.data.readers.neus import read_cameras_sphere
-from mvgnerf.data.readers.transforms_json import read_transforms_json
+from mvgnerf.data.readers.transforms_json import has_split_files, read_transforms_json
 from mvgnerf.errors import MvgnerfError
 
 __all__ = [
     "FORMATS",
+    "GivenSplit",
     "PosedImages",
     "detect_formats",
     "read_cameras_sphere",
@@ -48,7 +50,7 @@ FORMATS: dict[str, Callable[[Path], PosedImages]] = {
 }
 _LOOKED_FOR = (
     "a COLMAP model (cameras.bin/.txt and images.bin/.txt) in sparse/0, sparse/ or the folder itself; "
-    "transforms.json; cameras_sphere.npz; a Middlebury *_par.txt"
+    "transforms.json (or transforms_train.json); cameras_sphere.npz; a Middlebury *_par.txt"
 )
 
 
@@ -57,7 +59,7 @@ def detect_formats(folder: Path) -> list[str]:
     found = []
     if find_colmap_model(folder) is not None:
         found.append("colmap")
-    if (folder / "transforms.json").is_file():
+    if (folder / "transforms.json").is_file() or has_split_files(folder):
         found.append("transforms.json")
     if (folder / "cameras_sphere.npz").is_file():
         found.append("cameras_sphere.npz")

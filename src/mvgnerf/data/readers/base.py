@@ -21,6 +21,15 @@ from mvgnerf.data.colmap import SparsePoints
 from mvgnerf.errors import MvgnerfError
 
 
+@dataclass(frozen=True)
+class GivenSplit:
+    """The train and test views (view names) a capture names itself, and from where."""
+
+    train: tuple[str, ...]
+    test: tuple[str, ...]
+    source: str  # e.g. "transforms_train.json + transforms_test.json"
+
+
 @dataclass
 class PosedImages:
     """Posed source images as a reader found them (before undistortion).
@@ -29,7 +38,8 @@ class PosedImages:
     ``{"center": [x, y, z], "radius": r}`` in world units (NeuS' ``scale_mat``), or
     ``None``. ``masks`` maps view names to foreground-mask files (empty when the
     source has none). ``points`` holds the sparse points of a COLMAP model (``None``
-    for the other formats); their track pixels are in the *source* cameras.
+    for the other formats); their track pixels are in the *source* cameras. ``split``
+    is the capture's own train/test split (``None``: the workspace draws one).
     """
 
     views: list[View]
@@ -38,6 +48,7 @@ class PosedImages:
     normalization: dict | None = None
     masks: dict[str, Path] = field(default_factory=dict)
     points: SparsePoints | None = None
+    split: GivenSplit | None = None
 
     def __post_init__(self) -> None:
         names = [v.name for v in self.views]
@@ -46,6 +57,10 @@ class PosedImages:
         missing = [n for n in names if n not in self.image_paths]
         if missing:
             raise MvgnerfError(f"{self.format}: no image path for view(s) {', '.join(missing[:5])}")
+        if self.split is not None:
+            unknown = sorted(set(self.split.train + self.split.test) - set(names))
+            if unknown:
+                raise MvgnerfError(f"{self.format}: the split names unknown view(s) {', '.join(unknown[:5])}")
 
 
 def image_size(path: Path) -> tuple[int, int]:

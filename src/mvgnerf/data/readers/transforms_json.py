@@ -26,8 +26,16 @@ Conventions of the format, and what this reader does with them:
   nerf-synthetic data sets write ``./train/r_0``); the first existing file among the
   usual image extensions is taken. A frame's ``mask_path`` (nerfstudio) becomes a mask.
 
-View names are the image paths relative to the deepest folder holding all images
-(``images/0001.jpg`` -> ``0001.jpg``), so the workspace's ``images/`` stays flat.
+* nerf-synthetic (Blender) captures come as ``transforms_train.json``,
+  ``transforms_test.json`` and ``transforms_val.json`` instead of one ``transforms.json``:
+  a folder without ``transforms.json`` but with ``transforms_train.json`` is read as
+  the train and test views of the capture's own split (:attr:`PosedImages.split`);
+  the val views are left out, as NeRF's benchmark trains on train and scores on test.
+
+View names are the image paths relative to the deepest folder holding all images, with
+``/`` made ``_`` so that the workspace's ``images/`` stays flat and names stay unique
+(``images/0001.jpg`` -> ``0001.jpg``; nerf-synthetic's ``train/r_0.png`` and
+``test/r_0.png`` -> ``train_r_0.png`` and ``test_r_0.png``).
 """
 
 from __future__ import annotations
@@ -42,13 +50,15 @@ import numpy as np
 
 from mvgnerf.data.camera import Camera, View
 from mvgnerf.data.images import IMAGE_EXTENSIONS
-from mvgnerf.data.readers.base import PosedImages, as_path, checked_pose, image_size
+from mvgnerf.data.readers.base import GivenSplit, PosedImages, as_path, checked_pose, image_size
 from mvgnerf.errors import MvgnerfError
 
 FORMAT = "transforms.json"
 GL_TO_CV = np.diag([1.0, -1.0, -1.0, 1.0])  # flips camera y and z: OpenGL <-> OpenCV axes
 _SUPPORTED_MODELS = ("OPENCV", "PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL")
 _FIX = "see https://docs.nerf.studio/quickstart/data_conventions.html for the format"
+SPLIT_FILES = {"train": "transforms_train.json", "test": "transforms_test.json"}  # nerf-synthetic
+LEFT_OUT_FILE = "transforms_val.json"  # not imported (module doc)
 
 
 def cam_from_world_from_gl(c2w_gl: np.ndarray, what: str) -> np.ndarray:
@@ -166,18 +176,18 @@ def _pose(frame: dict, path: Path, where: str) -> np.ndarray:
 
 
 def _names(paths: list[Path]) -> list[str]:
-    """Paths relative to the deepest folder that holds all of them (posix)."""
+    """Paths relative to the deepest folder that holds all of them, ``/`` as ``_``."""
     common = Path(os.path.commonpath([str(p.parent) for p in paths]))
-    return [p.relative_to(common).as_posix() for p in paths]
+    names = [p.relative_to(common).as_posix().replace("/", "_") for p in paths]
+    if len(set(names)) != len(names):
+        dup = sorted({n for n in names if names.count(n) > 1})
+        raise MvgnerfError(f"image names {', '.join(dup[:3])} would not be unique in the workspace's flat images/",
+                           hint="rename the images so that their paths differ in more than a '/' or '_'")
+    return names
 
 
-def read_transforms_json(path: str | os.PathLike) -> PosedImages:
-    """Read a ``transforms.json`` (a file, or a folder holding ``transforms.json``)."""
-    path = as_path(path)
-    if path.is_dir():
-        path = path / "transforms.json"
-    if not path.is_file():
-        raise MvgnerfError(f"{path} does not exist", hint="pass a transforms.json or the folder that holds it")
+def _read_frames(path: Path) -> tuple[list[Path], list[Camera], list[np.ndarray], list[Path | None]]:
+    """The image, camera, ``cam_from_world`` and mask (or ``None``) of every frame of one json file."""
     data = _load_json(path)
     root = path.parent
     top = {k: v for k, v in data.items() if k != "frames"}
@@ -191,13 +201,59 @@ def read_transforms_json(path: str | os.PathLike) -> PosedImages:
         cameras.append(_camera({**top, **frame}, image, path, where))
         poses.append(_pose(frame, path, where))
         masks.append(_resolve_image(root, frame["mask_path"], path, where + " mask") if "mask_path" in frame else None)
+    return images, cameras, poses, masks
+
+
+def _posed(images, cameras, poses, masks, what: Path | str, subsets: list[str] | None = None,
+           source: str = "") -> PosedImages:
     if len(set(images)) != len(images):
-        raise MvgnerfError(f"{path}: several frames name the same image", hint="remove the duplicate frames")
+        raise MvgnerfError(f"{what}: several frames name the same image", hint="remove the duplicate frames")
     names = _names(images)
-    views = [View(n, c, p) for n, c, p in zip(names, cameras, poses)]
+    split = None
+    if subsets is not None:
+        split = GivenSplit(tuple(n for n, s in zip(names, subsets) if s == "train"),
+                           tuple(n for n, s in zip(names, subsets) if s == "test"), source)
     return PosedImages(
-        views=views,
+        views=[View(n, c, p) for n, c, p in zip(names, cameras, poses)],
         image_paths=dict(zip(names, images)),
         format=FORMAT,
         masks={n: m for n, m in zip(names, masks) if m is not None},
+        split=split,
     )
+
+
+def has_split_files(folder: Path) -> bool:
+    """A nerf-synthetic style folder: ``transforms_train.json`` and no ``transforms.json``."""
+    return (folder / SPLIT_FILES["train"]).is_file() and not (folder / "transforms.json").is_file()
+
+
+def read_split_transforms(folder: str | os.PathLike) -> PosedImages:
+    """The train and test views of ``transforms_train.json`` + ``transforms_test.json``
+    with their split (only train when there is no test file; the val file is left out)."""
+    folder = as_path(folder)
+    files = {s: folder / f for s, f in SPLIT_FILES.items() if (folder / f).is_file()}
+    if "train" not in files:
+        raise MvgnerfError(f"{folder} has no {SPLIT_FILES['train']}", hint="pass a folder with the split files")
+    images, cameras, poses, masks, subsets = [], [], [], [], []
+    for subset, path in files.items():
+        frames = _read_frames(path)
+        for acc, part in zip((images, cameras, poses, masks), frames):
+            acc.extend(part)
+        subsets += [subset] * len(frames[0])
+    source = " + ".join(p.name for p in files.values())
+    if (folder / LEFT_OUT_FILE).is_file():
+        source += f" ({LEFT_OUT_FILE} left out)"
+    return _posed(images, cameras, poses, masks, folder, subsets if "test" in files else None, source)
+
+
+def read_transforms_json(path: str | os.PathLike) -> PosedImages:
+    """Read a ``transforms.json`` (a file, or a folder holding ``transforms.json``, or a
+    nerf-synthetic folder of ``transforms_{train,test}.json``: :func:`read_split_transforms`)."""
+    path = as_path(path)
+    if path.is_dir():
+        if has_split_files(path):
+            return read_split_transforms(path)
+        path = path / "transforms.json"
+    if not path.is_file():
+        raise MvgnerfError(f"{path} does not exist", hint="pass a transforms.json or the folder that holds it")
+    return _posed(*_read_frames(path), path)
