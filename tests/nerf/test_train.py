@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 import shutil
 
 import numpy as np
@@ -469,3 +470,44 @@ def test_auto_background_is_the_colour_the_import_composited_alpha_over(tmp_path
         for method in ("nerf", "mvg-nerf"):
             assert TrainConfig(ws.root, method=method).model_config(box).background == colour, (colour, method)
         assert TrainConfig(ws.root, method="nerf", background="learned").model_config(box).background == "learned"
+
+
+def test_steps_auto_ends_on_the_budget_or_at_5000():
+    """--steps 0 (auto): 5000 without --max-minutes, no step limit with it; a number bounds either."""
+    ws = Path("ws")
+    assert TrainConfig(ws).resolved_steps() == 5000
+    assert TrainConfig(ws, max_minutes=5.0).resolved_steps() > 10**9
+    assert TrainConfig(ws, max_minutes=5.0, steps=300).resolved_steps() == 300
+    assert TrainConfig(ws, steps=7).resolved_steps() == 7
+    with pytest.raises(MvgnerfError, match="--steps must be 0"):
+        TrainConfig(ws, steps=-1).resolved_steps()
+
+
+def test_the_budget_holds_the_evaluations_checkpoints_and_set_up(scene_copy, monkeypatch):
+    """Each evaluation and checkpoint takes a known 0.3 s more than it would: the stage
+    still ends within 5 % of --max-minutes (before, it ran the budget of steps plus them)."""
+    import time
+
+    evaluate, save = train_mod._Run.evaluate, train_mod._Run.save
+    calls = {"eval": 0, "save": 0}
+
+    def slow_eval(self):
+        calls["eval"] += 1
+        time.sleep(0.3)
+        return evaluate(self)
+
+    def slow_save(self, gather=True):
+        calls["save"] += 1
+        time.sleep(0.3)
+        return save(self, gather)
+
+    monkeypatch.setattr(train_mod._Run, "evaluate", slow_eval)
+    monkeypatch.setattr(train_mod._Run, "save", slow_save)
+    budget = 10.0
+    t = time.perf_counter()
+    run_train(tiny(scene_copy, steps=0, max_minutes=budget / 60, eval_every=60, eval_views=1, checkpoint_every=60))
+    wall = time.perf_counter() - t
+    assert calls["eval"] >= 3 and calls["save"] >= 3  # the periodic ones and the final ones
+    assert abs(wall - budget) < 0.05 * budget, wall
+    last = json.loads((scene_copy / "nerf" / "mvg-nerf-fast" / "log.jsonl").read_text().splitlines()[-1])
+    assert last["final"] and budget - 0.6 < last["time"] <= budget * 1.05  # the logged time: the stage's

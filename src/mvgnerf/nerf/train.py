@@ -8,7 +8,13 @@ Writes ``WS/nerf/<run-name>/`` (see :mod:`mvgnerf.nerf.checkpoint`) and records 
 
 Optimiser: Adam; the learning rate decays exponentially from ``lr`` to
 ``lr * lr_final`` over the run (``progress = step / steps``, or the elapsed fraction
-of ``--max-minutes`` when that is larger). Seeded: the same config, seed and thread
+of ``--max-minutes`` when that is larger).
+
+Budget: ``--max-minutes`` is the whole stage's. The elapsed time counts the set-up
+(ray bank, priors), every step, the periodic evaluations and checkpoints, and the loop
+stops early by what the final evaluation and checkpoint will take (the last measured
+ones, or before any, the evaluation's rays at the training rate), so the stage ends at
+the budget rather than past it. Seeded: the same config, seed and thread
 count give the same run on the CPU (the fused kernel reduces in a fixed order).
 """
 
@@ -50,6 +56,8 @@ from mvgnerf.presets import parse as parse_config
 # `--preset paper`: the paper's NeRF (vanilla 8x256 MLP, 64 + 128 samples, which are the
 # vanilla field's own), 1,024 rays per step, lr 5e-4 decaying to 5e-5 over 250k steps,
 # the loss as written (normals over every sample); every field is one of TrainOptions'
+DEFAULT_STEPS = 5000  # --steps auto without a time budget
+UNBOUNDED_STEPS = 10**12  # --steps auto with one: the budget ends the run
 PAPER_TRAIN = {"field": "vanilla", "batch_rays": 1024, "steps": 250_000, "max_minutes": 0.0, "lr": 5e-4,
                "lr_final": 0.1, "lambda_geom": 0.1, "lambda_dist": 0.0, "normal_points": "all", "background": "learned"}
 
@@ -80,10 +88,10 @@ class TrainOptions:
 
     field: Literal["fast", "vanilla"] = ModelConfig.field
     """fast: hash grid + tiny MLPs + occupancy grid (CPU default); vanilla: the paper's 8x256 NeRF MLP (for GPUs)."""
-    steps: int = 5000
-    """Number of optimisation steps (the run also stops at --max-minutes)."""
+    steps: int = 0
+    """Number of optimisation steps. 0 (auto): 5000 without --max-minutes, no step limit with it (the budget ends the run). Both given: whichever ends first."""
     max_minutes: float = 0.0
-    """Stop after this many minutes of training (0: no limit); the learning-rate schedule follows it."""
+    """Time budget of the whole stage in minutes of --clock time (0: none): set-up, evaluations, checkpoints and the final evaluation count against it, and the learning-rate schedule follows it."""
     clock: Literal["wall", "process"] = "wall"
     """Clock of --max-minutes and the logged times: wall time, or this process's CPU time (fairer on a shared machine)."""
     batch_rays: int = 4096
@@ -152,6 +160,14 @@ class TrainOptions:
     """CPU threads for torch (0: torch's default)."""
     progress: bool = True
     """Show a progress bar."""
+
+    def resolved_steps(self) -> int:
+        """--steps, with auto (0) resolved: 5000 without a time budget, unbounded with one."""
+        if self.steps < 0:
+            raise MvgnerfError(f"--steps must be 0 (auto) or positive, got {self.steps}")
+        if self.steps > 0:
+            return self.steps
+        return UNBOUNDED_STEPS if self.max_minutes > 0 else DEFAULT_STEPS
 
     def resolved_lr(self) -> float:
         return self.lr if self.lr > 0 else (1e-2 if self.field == "fast" else 5e-4)
@@ -321,6 +337,7 @@ class _Run:
             )
         self.bank: RayBank = bank.to(self.device)
         self.step, self.elapsed, self.history = 0, 0.0, []
+        self.reserve = 0.0  # seconds of the budget kept for the final evaluation and checkpoint
         self.batch_rays = cfg.batch_rays
         if self.model.occupancy is not None:
             K = torch.stack([view_rays(v, self.norm, False).K for v in self.train_views]).to(self.device)
@@ -422,10 +439,17 @@ class _Run:
 
     # ------------------------------------------------------------- training
     def progress(self) -> float:
-        p = self.step / max(self.config.steps, 1)
+        """The run's fraction done: steps, or the time budget less the final evaluation
+        and checkpoint still to come (:attr:`reserve`), whichever is further."""
+        p = self.step / max(self.config.resolved_steps(), 1)
         if self.config.max_minutes > 0:
-            p = max(p, self.elapsed / (60.0 * self.config.max_minutes))
+            p = max(p, (self.elapsed + self.reserve) / (60.0 * self.config.max_minutes))
         return p
+
+    def eval_rays(self) -> int:
+        """Rays an evaluation renders (its views at --eval-downscale)."""
+        d = self.config.eval_downscale
+        return sum((vr.width // d) * (vr.height // d) if d > 1 else vr.width * vr.height for vr in self.eval_views)
 
     def train_step(self) -> dict[str, float]:
         cfg, model, method = self.config, self.model, self.method
@@ -525,6 +549,8 @@ def run_train(config: TrainConfig) -> int:
 
 def _train(config: TrainConfig) -> int:
     start = time.perf_counter()
+    clock = time.process_time if config.clock == "process" else time.perf_counter
+    set_up = clock()
     run = _Run(config)
     run.prepare()
     main, group = run.group.main, run.group
@@ -533,23 +559,33 @@ def _train(config: TrainConfig) -> int:
         if not config.resume and (run.run_dir / "log.jsonl").exists():
             (run.run_dir / "log.jsonl").unlink()
         run.write_config()
-    total_steps = config.steps
+    total_steps = config.resolved_steps()
+    run.elapsed += clock() - set_up  # the set-up counts against the budget
     # the bar counts percent of the run: steps or the time budget, whichever ends it first
     bar = tqdm(total=100.0, initial=round(100 * min(run.progress(), 1.0), 1), disable=not (config.progress and main),
                unit="%", desc=f"{config.method}/{config.field}" + (f" x{group.world}" if group.active else ""),
                bar_format="{l_bar}{bar}| {n:.0f}% [{elapsed}<{remaining}{postfix}]")
     last_eval = {}
     last_save = time.perf_counter()
+    eval_s = save_s = None  # the last measured evaluation and checkpoint (main rank)
+    train_s, train_rays = 0.0, 0
     try:
-        clock = time.process_time if config.clock == "process" else time.perf_counter
+        tick = clock()
         while run.step < total_steps and run.progress() < 1.0:
             t0 = clock()
             res = run.train_step()
             run.step += 1
-            run.elapsed += clock() - t0
+            train_s, train_rays = train_s + clock() - t0, train_rays + res["rays"]
+            # everything since the last tick: this step, and the last one's logging, evaluation and checkpoint
+            now = clock()
+            run.elapsed, tick = run.elapsed + now - tick, now
             due = config.checkpoint_minutes > 0 and time.perf_counter() - last_save >= 60.0 * config.checkpoint_minutes
+            if main:  # the final evaluation and checkpoint, taken out of the budget beforehand
+                guess = run.eval_rays() * train_s / max(train_rays, 1)  # before one is measured: at the training rate
+                run.reserve = (eval_s if eval_s is not None else guess) * bool(run.eval_views) + (save_s or 0.0)
             if group.active:  # one collective: the slowest rank's time (all stop at the same step), rank 0's clock
-                run.elapsed, flag = distributed.reduce_values([run.elapsed, float(due and main)], group, "max")
+                run.elapsed, flag, run.reserve = distributed.reduce_values(
+                    [run.elapsed, float(due and main), run.reserve], group, "max")
                 due = flag > 0
             if run.step % config.log_every == 0 or run.step == 1:
                 if group.active:  # the global batch: mean losses, summed rays and samples
@@ -559,11 +595,14 @@ def _train(config: TrainConfig) -> int:
                 run.log({"step": run.step, "time": round(run.elapsed, 3), **{k: round(v, 6) for k, v in res.items()},
                          "psnr": round(psnr(res["mse"]), 3)})
             if config.eval_every > 0 and run.step % config.eval_every == 0 and run.eval_views and main:
+                t = clock()
                 last_eval = run.evaluate()
+                eval_s = clock() - t
                 run.log({"step": run.step, "time": round(run.elapsed, 3), **last_eval})
             if (config.checkpoint_every > 0 and run.step % config.checkpoint_every == 0) or due:
+                t = clock()
                 run.save()
-                last_save = time.perf_counter()
+                save_s, last_save = clock() - t, time.perf_counter()
             bar.update(round(100 * min(run.progress(), 1.0), 1) - bar.n)
             bar.set_postfix(step=run.step, loss=f"{res['total']:.4f}", psnr=f"{psnr(res['mse']):.2f}", rays=res["rays"],
                             spr=f"{res['samples'] / max(res['rays'], 1):.0f}", **(
@@ -579,6 +618,8 @@ def _train(config: TrainConfig) -> int:
     distributed.assert_in_sync([p for p in run.model.parameters()], group)
     if run.eval_views and main:
         last_eval = run.evaluate()
+    run.elapsed += clock() - tick if run.step else 0.0  # the last step's logging and the final evaluation
+    if run.eval_views and main:
         run.log({"step": run.step, "time": round(run.elapsed, 3), "final": True, **last_eval})
     run.save()
     if not main:
