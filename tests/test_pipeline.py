@@ -132,8 +132,8 @@ def test_compare_refuses_bad_requests(compared, tmp_path):
         run_compare(CompareConfig(workspace=root, methods=(), baseline=False))
     with pytest.raises(MvgnerfError):
         run_compare(CompareConfig(workspace=tmp_path / "missing"))
-    with pytest.raises(MvgnerfError, match="--train.max-minutes and --train.steps are both 0"):
-        run_compare(CompareConfig(workspace=root).with_train(max_minutes=0.0, steps=0))
+    with pytest.raises(MvgnerfError, match="--train.max-minutes and --train.steps must not be negative"):
+        run_compare(CompareConfig(workspace=root).with_train(max_minutes=0.0, steps=-1))
     # a workspace whose split has no test view
     copy = tmp_path / "ws"
     shutil.copytree(root, copy, ignore=shutil.ignore_patterns("nerf", "compare"))

@@ -196,10 +196,10 @@ def protocol_caption(config: CompareConfig, mvs: dict | None) -> str:
     else:
         nerf += "; background by method: " + ", ".join(f"{m} {names.get(b, b)}" for m, b in backgrounds.items())
     if config.preset == "paper":
-        budget = f"{train.steps:,} steps" + (f" or {train.max_minutes:g} min" if train.max_minutes > 0 else "")
+        budget = f"{train.resolved_steps():,} steps" + (f" or {train.max_minutes:g} min" if train.max_minutes > 0 else "")
         return f"Protocol: the paper's (--preset paper): {nerf}, lr 5e-4 to 5e-5, {budget}; {loss}; {mesh}; {priors}."
     budget = (f"{train.max_minutes:g} min ({train.clock} clock) per NeRF" if train.max_minutes > 0
-              else f"{train.steps:,} steps per NeRF") + " instead of the paper's 250k steps"
+              else f"{train.resolved_steps():,} steps per NeRF") + " instead of the paper's 250k steps"
     return f"Protocol: mvgnerf's defaults, beyond the paper: {nerf}; {budget}; {loss}; {mesh}; {priors}."
 
 
@@ -472,11 +472,12 @@ def _figures(ws: Workspace, config: CompareConfig, out: Path, methods: list[dict
 def _compare_plan(ws: Workspace, config: CompareConfig) -> list:
     """The comparison's stages with estimates (:mod:`mvgnerf.plan`), printed; those whose results exist are left out."""
     from mvgnerf.mvs import MvsConfig
-    from mvgnerf.plan import Estimate, estimate_mvs, estimate_nerf, format_plan
+    from mvgnerf.plan import Estimate, estimate_mvs, estimate_nerf, estimate_tsdf, format_plan, warm_kernels
 
+    geometric = any(m != "nerf" for m in config.methods) or config.baseline
+    compile_s = warm_kernels(mvs=geometric and ws.stage("mvs") is None)
     t = time.perf_counter()
     estimates = []
-    geometric = any(m != "nerf" for m in config.methods) or config.baseline
     if geometric and ws.stage("mvs") is None:
         conf = bool(_missing_confidence(ws, config.methods))
         estimates += estimate_mvs(ws, MvsConfig(workspace=ws.root, backend=mvs_backend_for(config), device=config.device),
@@ -494,14 +495,23 @@ def _compare_plan(ws: Workspace, config: CompareConfig) -> list:
         render = parts.get("render")
         per_train = (None if render is None or render.seconds is None or not split.test
                      else render.seconds * len(split.train) / len(split.test))
-        later = [Estimate(f"{m}+renders", per_train, f"render of the {len(split.train)} training views as "
-                          "the test views' above, then TSDF fusion") for m in config.renders_rows() if m in todo]
+        rows = [m for m in config.renders_rows() if m in todo]
+        if rows:
+            fusion = estimate_tsdf(ws, len(split.train), config.mesh_resolution)
+            seconds = None if per_train is None else per_train + fusion.seconds
+            later = [Estimate(f"{m}+renders", seconds, f"render of the {len(split.train)} training views as the "
+                              f"test views' above ({_fmt_s(per_train)}), then TSDF fusion ({fusion.basis})")
+                     for m in rows]
     if config.baseline and (config.overwrite or not (config.output_dir() / "methods" / "colmap-poisson.json").is_file()):
         estimates.append(Estimate("colmap-poisson", None, "not estimated (fusion + Poisson, usually well under a minute)"))
     estimates += later
     if estimates:
-        print(f"\n{format_plan(estimates)}\n  (calibrated in {time.perf_counter() - t:.0f} s)", flush=True)
+        print(f"\n{format_plan(estimates, compile_s, time.perf_counter() - t)}", flush=True)
     return estimates
+
+
+def _fmt_s(seconds: float | None) -> str:
+    return "?" if seconds is None else f"{seconds:.0f} s"
 
 
 def _priors_figure(ws: Workspace, names: list[str], path: Path) -> tuple[str, Path, str] | None:
@@ -531,9 +541,11 @@ def _priors_figure(ws: Workspace, names: list[str], path: Path) -> tuple[str, Pa
 
 
 def _check_training_budget(minutes: float, steps: int, flags: str) -> None:
-    """``flags``: the command's names of the two options, for the message."""
-    if minutes <= 0 and steps <= 0:
-        raise MvgnerfError(f"{flags} are both 0: training would never stop")
+    """``flags``: the command's names of the two options, for the message (steps 0 is
+    auto: 5000 without a time budget, none with one)."""
+    if minutes < 0 or steps < 0:
+        raise MvgnerfError(f"{flags} must not be negative (got {minutes:g} and {steps})",
+                           hint="0 minutes: no time budget; 0 steps: auto (5000 without a time budget, no limit with one)")
 
 
 def run_compare(config: CompareConfig) -> int:
@@ -619,6 +631,10 @@ def run_compare(config: CompareConfig) -> int:
     gt_mesh = ws.gt_dir / "mesh.ply" if (ws.gt_dir / "mesh.ply").is_file() else None
     figures = _figures(ws, config, out, methods, gt_mesh)
     results["figures"] = [{"title": title, "path": _rel(p, out), "caption": c} for title, p, c in figures]
+    actual = {**{k: v for k, v in timings.items() if k in ("mvs", "confidence")},
+              **{m["name"]: sum(m["seconds"].values()) for m in methods if "seconds" in m}}  # a row's own work
+    results["plan"] = {"estimates": [e.to_dict() for e in estimates],
+                       "actual_seconds": {k: round(v, 1) for k, v in actual.items()}}
     atomic_write_text(out / "results.json", json.dumps(results, indent=2) + "\n")
     atomic_write_text(out / "table.md", tables.to_markdown(results))
     atomic_write_text(out / "table.csv", tables.to_csv(results))
@@ -633,15 +649,14 @@ def run_compare(config: CompareConfig) -> int:
     total = time.perf_counter() - start
     ws.record_stage("compare", {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(config).items()},
                     outputs={"report": _rel(out / "report.html", ws.root), "results": _rel(out / "results.json", ws.root)},
-                    seconds=total, claim=(results["claim"] or {}).get("holds"))
+                    seconds=total, claim=(results["claim"] or {}).get("holds"),
+                    stage_seconds=results["plan"]["actual_seconds"], estimates=results["plan"]["estimates"])
     print("\n" + tables.to_markdown(results))
     if results["claim"]:
         for c in results["claim"]["checks"]:
             print(f"  [{'x' if c['holds'] else ' '}] {c['text']}")
     from mvgnerf.plan import format_actuals
 
-    actual = {**{k: v for k, v in timings.items() if k in ("mvs", "confidence")},
-              **{m["name"]: sum(m["seconds"].values()) for m in methods if "seconds" in m}}  # a row's own work
     print("\n" + format_actuals(estimates, actual))
     print(f"\ncompare finished in {total:.0f} s; report: {(out / 'report.html').resolve()}")
     return 0
@@ -674,8 +689,8 @@ class RunConfig:
     """Colour of rays that leave the field's box (see `mvgnerf train --help`): auto (learned textures for methods with MVS depth, a small MLP for rgb-only nerf), learned (the MLP), envmap (the textures), or fixed white or black (photos of an object on a plain backdrop)."""
     train_minutes: float = 5.0
     """Training budget in minutes of --clock time (0: no time limit, --steps only); 5 keeps 11 photos within 10 minutes end to end on 2 cores."""
-    steps: int = 1_000_000
-    """Upper bound on the optimisation steps (the time budget usually ends training first)."""
+    steps: int = 0
+    """Optimisation steps: 0 (auto) sets no step limit while --train-minutes is set (the budget ends training) and 5000 without it; a number: whichever of the two ends first."""
     mesh_resolution: int = 256
     """Grid of the mesh along the longest side of the scene box (marching cubes or TSDF voxels)."""
     mesh_from: Literal["density", "renders"] = RUN_MESH_FROM
@@ -709,7 +724,8 @@ def run_stage_configs(config: RunConfig, ws_root: Path):
     train = TrainConfig(workspace=ws_root, method=config.method, field=config.field, background=config.background,
                         run_name=config.method,
                         steps=config.steps, max_minutes=config.train_minutes, clock=config.clock, seed=config.seed,
-                        threads=config.threads, overwrite=True, device=config.device)
+                        threads=config.threads, overwrite=True, device=config.device,
+                        eval_views=0)  # the render stage scores every held-out view; the trainer's would eat the budget
     return sfm, mvs, train
 
 
@@ -805,17 +821,22 @@ def _run_render_views(ws: Workspace, render_downscale: int, mesh_from: str) -> f
 def _plan(ws: Workspace, todo: list[str], mvs, train, mesh_resolution: int, render_downscale: int,
           mesh_from: str) -> list:
     """Estimate the stages in ``todo`` on this machine and print the plan."""
-    from mvgnerf.plan import estimate_mvs, estimate_nerf, format_plan
+    from mvgnerf.plan import Estimate, estimate_mvs, estimate_nerf, estimate_tsdf, format_plan, warm_kernels
 
     if not todo:
         return []
+    compile_s = warm_kernels(mvs="mvs" in todo)
     t = time.perf_counter()
     estimates = []
     if "mvs" in todo:
         estimates += estimate_mvs(ws, mvs, "confidence" in todo)
     views = _run_render_views(ws, render_downscale, mesh_from)
     estimates += [e for e in estimate_nerf(ws, train, views, mesh_resolution) if e.stage in todo]
-    print(f"\n{format_plan(estimates)}\n  (calibrated in {time.perf_counter() - t:.0f} s)", flush=True)
+    if mesh_from == "renders" and "mesh" in todo:  # fusion of the renders, not density queries
+        fusion = estimate_tsdf(ws, len(ws.split().train), mesh_resolution)
+        estimates = [Estimate("mesh", fusion.seconds, f"TSDF fusion: {fusion.basis}") if e.stage == "mesh" else e
+                     for e in estimates]
+    print(f"\n{format_plan(estimates, compile_s, time.perf_counter() - t)}", flush=True)
     return estimates
 
 

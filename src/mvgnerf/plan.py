@@ -1,18 +1,26 @@
 """The plan of ``mvgnerf run`` / ``compare``: each long stage with an estimated time, before it starts.
 
-Estimates come from rates measured on this machine in a few seconds, not from constants:
+Estimates come from rates measured on this machine in a few seconds, not from constants.
+Kernels are compiled (or loaded from the cache) first, and each timed call follows an
+untimed one, so a first run's compile (tens of seconds) is neither a rate nor hidden:
+the plan says it apart.
 
 * **mvs**: the builtin PatchMatch's photometric pass, with the run's options, on the
   first reference image at half its map size; its time per (pixel x source) scales to
   every reference, and the geometric pass adds ``geom_iterations / num_iterations`` of it.
 * **confidence**: the forward-backward reprojection of that small map against itself,
   per (pixel x source), scaled to every map and its sources.
-* **train**: the budget itself (``run --train-minutes``, ``compare --train.max-minutes``), the stage stops on it.
-* **render**: the field renders a small view; per ray, scaled to the views' pixels.
-  Before training that is an untrained field, whose cost per ray differs from the
-  trained one's (a fog costs more than empty space or a surface), so ``run``
-  estimates it again from the trained field before rendering.
-* **mesh**: the untrained field's density per grid point, scaled to the grid.
+* **train**: the budget itself (``run --train-minutes``, ``compare --train.max-minutes``);
+  the stage ends on it, its evaluations and checkpoints included.
+* **render**: a field of the run's kind that renders at about a trained field's cost
+  (:func:`trained_like`) draws a small view; per ray, scaled to the views' pixels. An
+  untrained field is a fog that fills the whole box: its rays evaluate every sample,
+  tens of times a trained field's, whose occupancy grid is empty but near surfaces and
+  whose rays stop at the first one. ``run`` estimates it again from the trained field
+  before rendering.
+* **mesh**: the field's density per grid point, scaled to the grid.
+* **TSDF fusion** (compare's ``+renders`` rows): one view integrated into a 128³ grid,
+  per voxel, scaled to the grid and the views, plus marching cubes on it, per voxel.
 
 Calibration runs on the workspace's own images and cameras (so after SfM).
 """
@@ -49,7 +57,8 @@ def _timed(fn) -> float:
 def estimate_mvs(ws: Workspace, mvs_config, confidence: bool) -> list[Estimate]:
     """``mvs`` (and ``confidence``) from one small PatchMatch pass on this workspace."""
     from mvgnerf.confidence.reprojection import pixel_errors
-    from mvgnerf.mvs.inputs import load_viewset, resolve_device
+    from mvgnerf.data.device import resolve_device
+    from mvgnerf.mvs.inputs import load_viewset
     from mvgnerf.mvs.patchmatch import patch_match, resolve_kernel
     from mvgnerf.mvs.pipeline import depth_ranges, open_workspace
     from mvgnerf.mvs.views import select_sources
@@ -88,8 +97,59 @@ def estimate_mvs(ws: Workspace, mvs_config, confidence: bool) -> list[Estimate]:
     return out
 
 
+def warm_kernels(mvs: bool = True) -> float:
+    """Compile, or load from the cache, the kernels of the estimated stages (PatchMatch
+    with ``mvs``, the NeRF's, TSDF fusion's); returns the seconds (a first run's compile,
+    apart from every rate)."""
+    from mvgnerf.mesh import tsdf
+    from mvgnerf.nerf import ops
+
+    t = time.perf_counter()
+    if mvs:
+        from mvgnerf.mvs.patchmatch import load_kernel
+
+        load_kernel()
+    ops.load_kernel()
+    tsdf.load_kernel()
+    return time.perf_counter() - t
+
+
+SURFACE_OPTICAL_DEPTH = 3.0  # σ δ per sample in trained_like's occupied cells: 95 % opaque in one, 99.99 % in three
+
+
+def trained_like(model, ws: Workspace):
+    """``model`` (a fast field, changed in place) made to cost what a trained field costs to
+    render: its occupancy grid holds only the cells within one cell of an SfM point (the
+    scene box's cells when there are none), and its density there is ``σ`` with ``σ δ =``
+    :data:`SURFACE_OPTICAL_DEPTH` per sample, so a ray that meets them stops within a few
+    samples, as at a trained surface. A vanilla field samples every ray alike, trained
+    or not: returned as it is."""
+    occ = model.occupancy
+    if occ is None:
+        return model
+    n = occ.resolution
+    _, points = ws.model()
+    norm = ws.normalization()
+    x = torch.from_numpy(norm.nerf_from_world_points(points.xyz)).float().to(occ.aabb.device) if len(points.xyz) \
+        else torch.zeros(0, 3, device=occ.aabb.device)
+    inside = ((x >= occ.aabb[0]) & (x <= occ.aabb[1])).all(dim=-1)
+    grid = torch.zeros(n**3, dtype=torch.float32, device=occ.aabb.device)
+    if inside.any():
+        grid[occ.cell_index(x[inside])] = 1.0
+        grid = torch.nn.functional.max_pool3d(grid.view(1, 1, n, n, n), 3, stride=1, padding=1).reshape(-1)
+    else:  # no points: the scene box, in which the field's box has a margin of --bound
+        centers = occ.cell_centers(torch.arange(n**3, device=occ.aabb.device))
+        half = torch.tensor(model.cfg.extent, dtype=torch.float32, device=occ.aabb.device)
+        grid = (centers.abs() <= half).all(dim=-1).float()
+    occ.binary = grid > 0
+    with torch.no_grad():  # σ = exp(raw): the untrained MLP's output is near its bias
+        model.field.density_mlp[-1].bias[0] = float(np.log(SURFACE_OPTICAL_DEPTH / model.render_step))
+    return model
+
+
 def estimate_nerf(ws: Workspace, train_config, render_views: float, mesh_resolution: int) -> list[Estimate]:
-    """``train`` (its budget), ``render`` and ``mesh`` from an untrained field of the run's kind."""
+    """``train`` (its budget), ``render`` (a :func:`trained_like` field) and ``mesh`` for a
+    field of the run's kind."""
     from mvgnerf.data.device import resolve_device
     from mvgnerf.nerf.model import RadianceModel
     from mvgnerf.nerf.train import scene_extent
@@ -99,16 +159,19 @@ def estimate_nerf(ws: Workspace, train_config, render_views: float, mesh_resolut
         out.append(Estimate("train", 60.0 * train_config.max_minutes,
                             f"the budget, {train_config.max_minutes:g} min ({train_config.clock} clock)"))
     else:
-        out.append(Estimate("train", None, f"no time budget: {train_config.steps:,} steps (the bar shows the ETA)"))
+        out.append(Estimate("train", None, f"no time budget: {train_config.resolved_steps():,} steps (the bar shows the ETA)"))
     norm = ws.normalization()
     device = resolve_device(train_config.device)
     torch.manual_seed(0)
     model = RadianceModel(train_config.model_config(scene_extent(norm))).to(device).eval()
-    render = estimate_render(ws, model, render_views, device, "untrained field")
+    model = trained_like(model, ws)
+    what = "a field with a trained one's occupancy" if model.occupancy is not None else "the vanilla field"
+    render = estimate_render(ws, model, render_views, device, what)
     if render is not None:
         out.append(render)
     x = torch.rand(1 << 17, 3, device=device) * 2 - 1
     with torch.no_grad():
+        model.field.density(x[:1024])  # untimed: the first call's set-up
         t = _timed(lambda: model.field.density(x))
     points = mesh_resolution ** 3
     out.append(Estimate("mesh", points * t / len(x), f"{mesh_resolution}^3 density queries at {len(x) / t:,.0f}/s"))
@@ -125,29 +188,73 @@ def estimate_render(ws: Workspace, model, num_views: float, device, what: str) -
     test = [views[n] for n in ws.split().test if n in views]
     if not test or num_views <= 0:
         return None
-    small = resized_view(test[0], 48)
+    norm = ws.normalization()
+    small = resized_view(test[0], 96)
     with torch.no_grad():
-        t = _timed(lambda: render_view(model, view_rays(small, ws.normalization(), False), device))
+        render_view(model, view_rays(resized_view(test[0], 8), norm, False), device)  # untimed: first-call set-up
+        t = _timed(lambda: render_view(model, view_rays(small, norm, False), device))
     per_ray = t / (small.camera.width * small.camera.height)
     rays = num_views * test[0].camera.width * test[0].camera.height
     return Estimate("render", rays * per_ray, f"{num_views:g} full views, {1 / per_ray:,.0f} rays/s ({what})")
 
 
-def format_plan(estimates: list[Estimate]) -> str:
+def estimate_tsdf(ws: Workspace, num_views: int, resolution: int) -> Estimate:
+    """TSDF fusion of ``num_views`` depth maps of the test cameras' size into a grid of
+    ``resolution`` voxels along the scene box's longest side, and its marching cubes."""
+    from mvgnerf.mesh import tsdf
+
+    views = {v.name: v for v in ws.views()}
+    cam = next((views[n] for n in ws.split().test if n in views), None) or next(iter(views.values()))
+    norm = ws.normalization()
+    size = norm.box_max - norm.box_min
+    voxel = float(size.max()) / resolution
+    cells = float(np.prod(np.clip(np.ceil(size / voxel), 2, None)))
+    n = 128
+    volume = tsdf.Volume.empty(norm.box_min, float(size.max()) / n, (n, n, n), 4 * float(size.max()) / n, True)
+    depth = np.full((cam.camera.height, cam.camera.width), float(np.linalg.norm(size)), np.float32)
+    view = tsdf.DepthView(cam.camera.K, cam.cam_from_world[:3], depth, np.zeros((*depth.shape, 3), np.float32))
+    tsdf.integrate(volume, view)  # untimed: the first call's set-up
+    per_voxel = _timed(lambda: tsdf.integrate(volume, view)) / n**3
+    g = (torch.arange(n, dtype=torch.float32) + 0.5) / n - 0.5
+    r = (g[:, None, None] ** 2 + g[None, :, None] ** 2 + g[None, None, :] ** 2).sqrt()
+    volume.tsdf = ((r - 0.3) * n / 4).clamp(-1, 1)  # a sphere: a surface's faces, as fused ones have
+    volume.weight.fill_(1.0)
+    mc = _timed(lambda: tsdf.extract_mesh(volume)) / n**3
+    seconds = cells * (num_views * per_voxel + mc)
+    return Estimate("tsdf", seconds, f"{num_views} views into {cells:,.0f} voxels, {per_voxel * 1e9:.1f} ns a voxel "
+                    f"and view, marching cubes {mc * 1e9:.0f} ns a voxel")
+
+
+def format_plan(estimates: list[Estimate], compile_seconds: float | None = None,
+                calibration_seconds: float | None = None) -> str:
     known = [e.seconds for e in estimates if e.seconds is not None]
+    width = max([len(e.stage) for e in estimates] + [len("total")])
     lines = ["plan (estimated on this machine):"]
     for e in estimates:
-        lines.append(f"  {e.stage:<11} {_fmt(e.seconds):>9}   {e.basis}")
-    lines.append(f"  {'total':<11} {_fmt(sum(known)):>9}" + ("" if len(known) == len(estimates) else "   (+ stages not estimated)"))
+        lines.append(f"  {e.stage:<{width}}  {_fmt(e.seconds):>9}   {e.basis}")
+    lines.append(f"  {'total':<{width}}  {_fmt(sum(known)):>9}"
+                 + ("" if len(known) == len(estimates) else "   (+ stages not estimated)"))
+    said = []
+    if compile_seconds is not None:
+        said.append(f"kernels ready in {compile_seconds:.1f} s" + (" (compiled: once per machine)"
+                                                                    if compile_seconds > 5 else ""))
+    if calibration_seconds is not None:
+        said.append(f"calibrated in {calibration_seconds:.1f} s")
+    if said:
+        lines.append(f"  ({'; '.join(said)})")
     return "\n".join(lines)
 
 
 def format_actuals(estimates: list[Estimate], actual: dict[str, float]) -> str:
     by = {e.stage: e.seconds for e in estimates}
+    width = max([len(s) for s in actual] + [len("total")])
     lines = ["time per stage (estimated -> actual):"]
     for stage, seconds in actual.items():
-        lines.append(f"  {stage:<11} {_fmt(by.get(stage)):>9} -> {_fmt(seconds)}")
-    lines.append(f"  {'total':<11} {_fmt(sum(x for x in by.values() if x is not None)):>9} -> {_fmt(sum(actual.values()))}")
+        est = by.get(stage)
+        ratio = f"   x{seconds / est:.2f}" if est and est > 0 else ""
+        lines.append(f"  {stage:<{width}}  {_fmt(est):>9} -> {_fmt(seconds):>9}{ratio}")
+    lines.append(f"  {'total':<{width}}  {_fmt(sum(x for x in by.values() if x is not None)):>9} -> "
+                 f"{_fmt(sum(actual.values())):>9}")
     return "\n".join(lines)
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -270,3 +271,26 @@ def test_per_class_recall_sees_a_missing_object():
     assert r["per_class"]["shiny"]["recall"] == 0.0 and r["per_class"]["shiny"]["num_mesh_samples"] == 0
     assert r["recall"] == pytest.approx(r["per_class"]["textured"]["recall"] / 2, abs=0.01)
     assert "per_class" not in evaluate_geometry(icosphere(0.5, (-1.0, 0, 0)), gt, tau=0.02, num_samples=2000)
+
+
+def test_masks_region_falls_back_to_the_imported_masks(small_scene, tmp_path):
+    """A workspace without gt/masks but with masks/NAME.png (an RGBA or masked import) gets
+    the same visual hull from them; one with neither is told so."""
+    import shutil
+
+    from mvgnerf.data.workspace import Workspace
+    from mvgnerf.eval.geometry import build_region
+
+    ws, _ = small_scene
+    copy = Workspace(tmp_path / "ws")
+    shutil.copytree(ws.root, copy.root, ignore=shutil.ignore_patterns("nerf", "compare", "stereo"))
+    gt_region = build_region(EvalMeshConfig(copy.gt_dir / "mesh.ply", gt=copy.gt_dir / "points.ply", workspace=copy.root, region="masks"))
+    copy.masks_dir.mkdir()
+    for v in copy.views():
+        (copy.gt_dir / "masks" / f"{Path(v.name).stem}.png").rename(copy.mask_path(v.name))
+    imported = build_region(EvalMeshConfig(copy.gt_dir / "mesh.ply", gt=copy.gt_dir / "points.ply", workspace=copy.root, region="masks"))
+    pts = load_ground_truth(ws.gt_dir / "points.ply")[0].points
+    assert np.array_equal(gt_region.contains(pts), imported.contains(pts)) and 0 < imported.contains(pts).mean() < 1
+    shutil.rmtree(copy.masks_dir)
+    with pytest.raises(MvgnerfError, match="neither gt/masks nor masks/"):
+        build_region(EvalMeshConfig(copy.gt_dir / "mesh.ply", gt=copy.gt_dir / "points.ply", workspace=copy.root, region="masks"))

@@ -164,3 +164,19 @@ def test_command_end_to_end_and_errors(tmp_path, capsys):
         match_images(tmp_path / "empty", tmp_path / "gt")
     with pytest.raises(MvgnerfError, match="does not exist"):
         match_images(tmp_path / "missing", tmp_path / "gt")
+
+
+def test_a_render_folder_matches_its_rgb_images_to_the_photos(tmp_path):
+    """`mvgnerf render` writes STEM_rgb.png beside STEM_depth.png: only the colour is scored,
+    against images/STEM.png; the other photos are not asked for."""
+    g = np.random.default_rng(3)
+    (tmp_path / "pred").mkdir()
+    (tmp_path / "gt").mkdir()
+    for stem in ("test_r_0", "test_r_8"):
+        write_png(tmp_path / "gt" / f"{stem}.png", g.random((8, 8, 3)))
+        write_png(tmp_path / "pred" / f"{stem}_rgb.png", g.random((8, 8, 3)))
+        write_png(tmp_path / "pred" / f"{stem}_depth.png", g.random((8, 8)))
+    write_png(tmp_path / "gt" / "train_r_0.png", g.random((8, 8, 3)))
+    pairs = match_images(tmp_path / "pred", tmp_path / "gt")
+    assert [(p.name, q.name) for p, q in pairs] == [("test_r_0_rgb.png", "test_r_0.png"),
+                                                    ("test_r_8_rgb.png", "test_r_8.png")]

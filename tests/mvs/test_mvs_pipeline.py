@@ -10,7 +10,7 @@ from mvgnerf.data.colmap import SparsePoints, write_model
 from mvgnerf.data.workspace import Workspace
 from mvgnerf.errors import MvgnerfError
 from mvgnerf.mvs import MvsConfig, register_existing, run_mvs
-from mvgnerf.mvs.inputs import resolve_device
+from mvgnerf.data.device import resolve_device
 from mvgnerf.mvs.metrics import depth_metrics, load_ground_truth, summarize
 from mvgnerf.data.stereo import read_patch_match_cfg
 

@@ -132,3 +132,15 @@ def test_run_report_opens_in_headless_chromium_and_the_viewer_draws(tmp_path):
     radius = np.tan(np.arcsin(0.25)) / np.tan(0.4) * 270  # as in the comparison's page: the same viewer
     assert drawn == pytest.approx(np.pi * radius**2, rel=0.05)
     assert "<td>view_003</td>" in dom
+
+
+def test_comparison_report_shows_each_stage_estimated_and_actual():
+    from mvgnerf.report.html import _plan_html
+
+    plan = {"estimates": [{"stage": "mvs", "seconds": 40.0, "basis": ""}, {"stage": "colmap-poisson", "seconds": None,
+                                                                          "basis": ""}],
+            "actual_seconds": {"mvs": 80.0, "colmap-poisson": 12.0}}
+    text = _plan_html(plan)
+    assert "<td>mvs</td><td>40 s</td><td>80 s</td><td>2.00</td>" in text.replace("\n", "")
+    assert "<td>colmap-poisson</td><td>-</td><td>12 s</td><td>-</td>" in text.replace("\n", "")
+    assert _plan_html(None) == ""

@@ -373,7 +373,7 @@ class EvalMeshConfig:
     workspace: Path | None = None
     """Workspace whose normalisation box (or gt/masks) bounds the region (default: the workspace holding --gt or the mesh)."""
     region: Literal["box", "masks", "none"] = "box"
-    """Evaluation region: the workspace's scene box, the visual hull of WS/gt/masks, or everything."""
+    """Evaluation region: the workspace's scene box, the visual hull of the foreground masks (WS/gt/masks of a built-in scene, else WS/masks/ that `mvgnerf sfm --poses known` keeps from alpha or a capture's masks), or everything."""
     box_min: tuple[float, float, float] | None = None
     """Lower corner of the evaluation box in world units (overrides the workspace's)."""
     box_max: tuple[float, float, float] | None = None
@@ -426,15 +426,19 @@ def build_region(config: EvalMeshConfig) -> BoxRegion | MaskRegion | None:
         hi = np.array(config.box_max) if config.box_max is not None else norm.box_max
         return BoxRegion(lo, hi)
     if ws is None:
-        raise MvgnerfError("--region masks needs a workspace with gt/masks", hint="pass --workspace")
+        raise MvgnerfError("--region masks needs a workspace with gt/masks or masks/", hint="pass --workspace")
     from mvgnerf.data.images import read_mask
 
     views = ws.views()
     masks = {}
-    for v in views:
+    for v in views:  # the exact masks of a built-in scene, else the import's (alpha or a source's masks)
         path = ws.gt_dir / "masks" / f"{Path(v.name).stem}.png"
+        path = path if path.is_file() else ws.mask_path(v.name)
         if path.is_file():
             masks[v.name] = read_mask(path)
+    if not masks:
+        raise MvgnerfError(f"--region masks: {ws.root} has neither gt/masks nor masks/",
+                           hint="import photos with alpha or masks (`mvgnerf sfm --poses known`), or use --region box")
     return MaskRegion(views, masks, dilate_px=config.mask_dilate)
 
 

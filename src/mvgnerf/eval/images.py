@@ -128,16 +128,25 @@ def load_lpips(device: torch.device | str | None = None) -> tuple[LpipsFn | None
     return fn, None
 
 
+RENDER_SUFFIX = "_rgb"  # mvgnerf render's colour images: STEM_rgb.png
+
+
 def match_images(pred_dir: Path, gt_dir: Path) -> list[tuple[Path, Path]]:
-    """Pairs ``(pred, gt)``, matched by file name, else by stem (``a.png`` ~ ``a.jpg``)."""
+    """Pairs ``(pred, gt)``, matched by file name, else by stem (``a.png`` ~ ``a.jpg``).
+    A folder of ``mvgnerf render`` (``STEM_rgb.png`` beside ``STEM_depth.png`` ...)
+    contributes its ``STEM_rgb.png`` only, matched by ``STEM``."""
     preds, gts = list_images(pred_dir), list_images(gt_dir)
     if not preds:
         raise MvgnerfError(f"no images in {pred_dir}", hint="pass the folder of rendered images")
+    rendered = [p for p in preds if p.stem.endswith(RENDER_SUFFIX)]
+    if rendered:
+        preds = rendered
     by_name = {p.name: p for p in gts}
     by_stem = {p.stem: p for p in gts}
     pairs, missing = [], []
     for p in preds:
-        g = by_name.get(p.name) or by_stem.get(p.stem)
+        stem = p.stem.removesuffix(RENDER_SUFFIX) if rendered else p.stem
+        g = by_name.get(p.name) or by_stem.get(stem) or by_name.get(stem)
         if g is None:
             missing.append(p.name)
         else:
@@ -213,7 +222,7 @@ class EvalImagesConfig:
     pred_dir: tyro.conf.Positional[Annotated[Path, tyro.conf.arg(metavar="PRED_DIR")]]
     """Folder of rendered images."""
     gt_dir: tyro.conf.Positional[Annotated[Path, tyro.conf.arg(metavar="GT_DIR")]]
-    """Folder of reference photos (matched by file name, else by stem)."""
+    """Folder of reference photos (matched by file name, else by stem; a folder of `mvgnerf render` is matched by its STEM_rgb.png only, e.g. WS/nerf/RUN/renders/test against WS/images)."""
     lpips: bool = True
     """Compute LPIPS (AlexNet, `lpips` package) when its weights load; otherwise it is reported as unavailable."""
     device: str = "cpu"

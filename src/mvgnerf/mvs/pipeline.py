@@ -60,7 +60,8 @@ from mvgnerf.data.workspace import Workspace
 from mvgnerf.errors import MvgnerfError
 from mvgnerf.mvs.config import MvsConfig
 from mvgnerf.mvs.geometry import src_from_ref
-from mvgnerf.mvs.inputs import KINDS, load_gray, load_viewset, resolve_device
+from mvgnerf.data.device import resolve_device
+from mvgnerf.mvs.inputs import KINDS, load_gray, load_viewset
 from mvgnerf.mvs.patchmatch import PatchMatchOptions, ViewSet, patch_match, resolve_kernel
 from mvgnerf.mvs.planar import PlanarOptions, consistent_candidates, planar_candidates, window_variance
 from mvgnerf.data.preview import write_preview

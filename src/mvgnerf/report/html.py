@@ -297,6 +297,21 @@ def _error_shares_html(results: dict) -> str:
 and of the ground-truth points missed (no mesh sample within tau).</p>"""
 
 
+def _plan_html(plan: dict | None) -> str:
+    """The time of each stage, as the plan estimated it before and as it took."""
+    if not plan:
+        return ""
+    est = {e["stage"]: e["seconds"] for e in plan.get("estimates", [])}
+    act = plan.get("actual_seconds", {})
+    fmt = (lambda x: "-" if x is None else f"{x:.0f} s")
+    rows = [[s, fmt(est.get(s)), fmt(act.get(s)), f"{act[s] / est[s]:.2f}" if est.get(s) and s in act else "-"]
+            for s in dict.fromkeys([*est, *act])]
+    return f"""
+<h2>Time per stage</h2>
+{html_table(["stage", "estimated", "actual", "actual / estimated"], rows, "timings")}
+<p class="note">Estimated before the stages ran, from rates measured on this machine (the plan printed at the start).</p>"""
+
+
 def write_report(
     path: Path,
     results: dict,
@@ -320,7 +335,7 @@ held-out test views; depth MAE (world units) and normal error on their ground-tr
 {_claim_html(results.get('claim'))}
 <ul class="note">{notes}</ul>
 <h2>Figures</h2>
-{_figures_html(figures)}"""
+{_figures_html(figures)}{_plan_html(results.get("plan"))}"""
     write_page(path, f"mvgnerf comparison: {results.get('title', '')}", results.get("subtitle", ""), body, meshes,
                results.get("settings", {}), max_faces, view)
 
