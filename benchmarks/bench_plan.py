@@ -61,7 +61,9 @@ def run_case(case: str, cache: Path, data: Path, scratch: Path) -> dict:
     stages = json.loads((ws / "manifest.json").read_text())["stages"]
     entry = stages.get("compare") or stages["run"]
     plan_lines = [line for line in log.read_text().splitlines() if "kernels ready" in line]
-    return {"estimates": {e["stage"]: e["seconds"] for e in entry["estimates"]}, "actual": entry["stage_seconds"],
+    return {"estimates": {e["stage"]: e["seconds"] for e in entry["estimates"]},
+            "upfront": {e["stage"]: e["seconds"] for e in entry.get("estimates_upfront", entry["estimates"])},
+            "actual": entry["stage_seconds"],
             "wall": wall, "kernels": plan_lines[0].strip() if plan_lines else ""}
 
 
@@ -94,19 +96,26 @@ def main() -> None:
             print(f"{key} ...", flush=True)
             results[key] = run_case(case, cache, args.data, args.scratch)
             results_path.write_text(json.dumps(results, indent=1))
-    rows, ratios = [], []
+    rows, ratios, first = [], [], []
     for key, r in results.items():
         for stage, seconds in r["actual"].items():
-            est = r["estimates"].get(stage)
+            est, up = r["estimates"].get(stage), r["upfront"].get(stage)
             ratio = None if not est else seconds / est
             if ratio is not None:
                 ratios.append(ratio)
-            rows.append([key, stage, "-" if est is None else round(est), round(seconds),
-                         "-" if ratio is None else round(ratio, 2)])
-    body = table(["run / kernel cache", "stage", "estimated (s)", "actual (s)", "actual / estimated"], rows)
+            if up:
+                first.append(seconds / up)
+            rows.append([key, stage, "-" if up is None else round(up), "-" if est is None else round(est),
+                         round(seconds), "-" if not up else round(seconds / up, 2), "-" if ratio is None else round(ratio, 2)])
+    body = table(["run / kernel cache", "stage", "planned (s)", "estimated before the stage (s)", "actual (s)",
+                  "actual / planned", "actual / estimated"], rows)
+    body += ("\n\nplanned: the plan printed after SfM (compare: before MVS); estimated before the stage: the same, "
+             "but the renders' part measured again on the trained field once it exists (run: its render stage; "
+             "compare: each NeRF row's renders and the +renders row).")
     if ratios:
         body += (f"\n\n{len(ratios)} estimated stages: actual / estimated from {min(ratios):.2f} to {max(ratios):.2f} "
-                 f"(target 0.5 to 2); {sum(0.5 <= x <= 2 for x in ratios)} of {len(ratios)} within.")
+                 f"(target 0.5 to 2), {sum(0.5 <= x <= 2 for x in ratios)} of {len(ratios)} within; actual / planned "
+                 f"from {min(first):.2f} to {max(first):.2f}, {sum(0.5 <= x <= 2 for x in first)} of {len(first)} within.")
     body += "\n\nKernels (the plan's line): " + "; ".join(f"{k}: {r['kernels']}" for k, r in results.items())
     print(body)
     if args.record:

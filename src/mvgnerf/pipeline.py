@@ -289,7 +289,9 @@ def _geometry(mesh_path: Path, gt, region, tau: float | None, classes: dict[int,
     return {k: r[k] for k in keys if k in r}
 
 
-def _run_nerf(ws: Workspace, method: str, config: CompareConfig, out: Path, gt, region, classes) -> dict:
+def _run_nerf(ws: Workspace, method: str, config: CompareConfig, out: Path, gt, region, classes,
+              trained=None) -> dict:
+    """``trained(method)`` is called between the training and the renders (the plan's)."""
     from mvgnerf.mesh import MeshConfig, run_mesh
     from mvgnerf.nerf import RenderConfig, run_render, run_train
 
@@ -297,6 +299,8 @@ def _run_nerf(ws: Workspace, method: str, config: CompareConfig, out: Path, gt, 
     t = time.perf_counter()
     run_train(train_config(ws.root, method, config))
     seconds["train"] = time.perf_counter() - t
+    if trained is not None:
+        trained(method)
     run_dir = ws.run_dir(method)
     t = time.perf_counter()
     run_render(RenderConfig(workspace=ws.root, run=method, views="test", device=config.device))
@@ -487,10 +491,11 @@ def _compare_plan(ws: Workspace, config: CompareConfig) -> list:
     if todo:
         parts = {e.stage: e for e in estimate_nerf(ws, train_config(ws.root, todo[0], config), len(ws.split().test),
                                                    config.mesh_resolution)}
-        known = [parts[k].seconds for k in ("train", "render", "mesh") if k in parts]
-        seconds = None if any(x is None for x in known) else sum(known)
+        known = {k: parts[k].seconds for k in ("train", "render", "mesh") if k in parts}
+        seconds = None if any(x is None for x in known.values()) else sum(known.values())
         basis = "; ".join(f"{k} {parts[k].basis}" for k in ("train", "render", "mesh") if k in parts)
-        estimates += [Estimate(m, seconds, basis if i == 0 else "as above") for i, m in enumerate(todo)]
+        estimates += [Estimate(m, seconds, basis if i == 0 else "as above", None if seconds is None else known)
+                      for i, m in enumerate(todo)]
         split = ws.split()
         render = parts.get("render")
         per_train = (None if render is None or render.seconds is None or not split.test
@@ -500,7 +505,8 @@ def _compare_plan(ws: Workspace, config: CompareConfig) -> list:
             fusion = estimate_tsdf(ws, len(split.train), config.mesh_resolution)
             seconds = None if per_train is None else per_train + fusion.seconds
             later = [Estimate(f"{m}+renders", seconds, f"render of the {len(split.train)} training views as the "
-                              f"test views' above ({_fmt_s(per_train)}), then TSDF fusion ({fusion.basis})")
+                              f"test views' above ({_fmt_s(per_train)}), then TSDF fusion ({fusion.basis})",
+                              None if seconds is None else {"render": per_train, "tsdf": fusion.seconds})
                      for m in rows]
     if config.baseline and (config.overwrite or not (config.output_dir() / "methods" / "colmap-poisson.json").is_file()):
         estimates.append(Estimate("colmap-poisson", None, "not estimated (fusion + Poisson, usually well under a minute)"))
@@ -508,6 +514,31 @@ def _compare_plan(ws: Workspace, config: CompareConfig) -> list:
     if estimates:
         print(f"\n{format_plan(estimates, compile_s, time.perf_counter() - t)}", flush=True)
     return estimates
+
+
+def _refine_compare_plan(ws: Workspace, config: CompareConfig, estimates: list, method: str) -> list:
+    """After ``method``'s training, before its renders: the render part of its row and of
+    its ``+renders`` row again, from the trained field (a field trained for minutes can
+    still be a fog that costs many times what the plan's stand-in did); printed."""
+    from mvgnerf.data.device import resolve_device
+    from mvgnerf.nerf import load_model
+    from mvgnerf.plan import estimate_render
+
+    rows = {e.stage: e for e in estimates if e.parts and "render" in e.parts}
+    if method not in rows and f"{method}+renders" not in rows:
+        return estimates
+    device = resolve_device(config.device)
+    model, _ = load_model(ws.root, device, method)
+    split = ws.split()
+    new = dict(rows)
+    for row, views in ((method, len(split.test)), (f"{method}+renders", len(split.train))):
+        if row in rows:
+            r = estimate_render(ws, model.eval(), views, device, "its trained field")
+            if r is not None:
+                new[row] = rows[row].with_part("render", r.seconds, f"{rows[row].basis}; render again: {r.basis}")
+                print(f"plan: {row}: render about {_fmt_s(r.seconds)} from the trained field "
+                      f"(was {_fmt_s(rows[row].parts['render'])}); the row {_fmt_s(new[row].seconds)}", flush=True)
+    return [new.get(e.stage, e) for e in estimates]
 
 
 def _fmt_s(seconds: float | None) -> str:
@@ -573,6 +604,7 @@ def run_compare(config: CompareConfig) -> int:
     out.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}
     estimates = _compare_plan(ws, config)
+    upfront = [e.to_dict() for e in estimates]  # the plan as printed before the stages (estimates may be refined)
     _ensure_priors(ws, config, timings)
 
     gt_path = config.gt if config.gt is not None else (ws.gt_dir / "points.ply" if (ws.gt_dir / "points.ply").is_file() else None)
@@ -599,7 +631,11 @@ def run_compare(config: CompareConfig) -> int:
             parent = next(m for m in methods if m["name"] == name.removesuffix("+renders"))
             result = _run_from_renders(ws, parent, config, out, gt, region, classes)
         else:
-            result = _run_nerf(ws, name, config, out, gt, region, classes)
+            def trained(method: str) -> None:
+                nonlocal estimates
+                estimates = _refine_compare_plan(ws, config, estimates, method)
+
+            result = _run_nerf(ws, name, config, out, gt, region, classes, trained)
         atomic_write_text(cached, json.dumps(result, indent=2) + "\n")
         methods.append(result)
 
@@ -633,7 +669,7 @@ def run_compare(config: CompareConfig) -> int:
     results["figures"] = [{"title": title, "path": _rel(p, out), "caption": c} for title, p, c in figures]
     actual = {**{k: v for k, v in timings.items() if k in ("mvs", "confidence")},
               **{m["name"]: sum(m["seconds"].values()) for m in methods if "seconds" in m}}  # a row's own work
-    results["plan"] = {"estimates": [e.to_dict() for e in estimates],
+    results["plan"] = {"estimates": [e.to_dict() for e in estimates], "upfront": upfront,
                        "actual_seconds": {k: round(v, 1) for k, v in actual.items()}}
     atomic_write_text(out / "results.json", json.dumps(results, indent=2) + "\n")
     atomic_write_text(out / "table.md", tables.to_markdown(results))
@@ -650,7 +686,8 @@ def run_compare(config: CompareConfig) -> int:
     ws.record_stage("compare", {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(config).items()},
                     outputs={"report": _rel(out / "report.html", ws.root), "results": _rel(out / "results.json", ws.root)},
                     seconds=total, claim=(results["claim"] or {}).get("holds"),
-                    stage_seconds=results["plan"]["actual_seconds"], estimates=results["plan"]["estimates"])
+                    stage_seconds=results["plan"]["actual_seconds"], estimates=results["plan"]["estimates"],
+                    estimates_upfront=upfront)
     print("\n" + tables.to_markdown(results))
     if results["claim"]:
         for c in results["claim"]["checks"]:
@@ -781,7 +818,7 @@ def run_all(config: RunConfig) -> int:
     ]
     steps = [s for s in steps if s is not None]
     actual: dict[str, float] = {}
-    estimates = []
+    estimates, upfront = [], []
     for k, (stage, fn) in enumerate(steps, 1):
         if done(stage):
             print(f"\n[{k}/{len(steps)}] {stage}: already done in {ws.root} (--overwrite redoes it)")
@@ -793,13 +830,14 @@ def run_all(config: RunConfig) -> int:
         if stage == "sfm":
             estimates = _plan(ws, [s for s, _ in steps[k:] if not done(s)], mvs, train, config.mesh_resolution,
                               config.render_downscale, config.mesh_from)
+            upfront = [e.to_dict() for e in estimates]  # as printed (the render estimate is refined after training)
         if stage == "train" and not done("render"):
             estimates = _replan_render(ws, config, estimates)
     report = _run_report(ws, config, estimates, actual)
     ws.record_stage("run", {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(config).items()},
                     outputs={"report": "report.html"}, seconds=time.perf_counter() - start,
                     stage_seconds={k: round(v, 1) for k, v in actual.items()},
-                    estimates=[e.to_dict() for e in estimates])
+                    estimates=[e.to_dict() for e in estimates], estimates_upfront=upfront)
     print("\n" + format_actuals(estimates, actual))
     mesh = (ws.stage("mesh") or {}).get("outputs", {}).get("mesh")
     print(f"\nrun finished in {time.perf_counter() - start:.0f} s; workspace {ws.root.resolve()}"

@@ -42,10 +42,17 @@ class Estimate:
     stage: str
     seconds: float | None  # None: not estimated
     basis: str  # how it was estimated
+    parts: dict[str, float] | None = None  # a row of several stages: each one's seconds (they sum to seconds)
 
     def to_dict(self) -> dict:
-        return {"stage": self.stage, "seconds": None if self.seconds is None else round(self.seconds, 1),
-                "basis": self.basis}
+        d = {"stage": self.stage, "seconds": None if self.seconds is None else round(self.seconds, 1),
+             "basis": self.basis}
+        return d if self.parts is None else {**d, "parts": {k: round(v, 1) for k, v in self.parts.items()}}
+
+    def with_part(self, name: str, seconds: float, basis: str) -> "Estimate":
+        """This row with part ``name`` estimated again (``seconds``, said in ``basis``)."""
+        parts = {**(self.parts or {}), name: seconds}
+        return Estimate(self.stage, sum(parts.values()), basis, parts)
 
 
 def _timed(fn) -> float:
