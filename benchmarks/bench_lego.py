@@ -16,11 +16,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import shutil
 import subprocess
 import sys
 import time
 from pathlib import Path
+
+import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import record, table  # noqa: E402
@@ -47,6 +48,35 @@ def sh(args: list, log: Path) -> float:
     return time.perf_counter() - t
 
 
+def mvs_on_background(ws: Path) -> dict:
+    """What MVS made of the training views' empty (white) background: the share of
+    background and of foreground pixels (the alpha mask) with a depth, and their mean
+    confidence there."""
+    from mvgnerf.data.arrays import read_array, resample_nearest
+    from mvgnerf.data.images import read_mask
+    from mvgnerf.data.workspace import Workspace
+
+    w = Workspace(ws)
+    acc = {"bg_px": 0, "bg_depth": 0, "bg_conf": 0.0, "fg_px": 0, "fg_depth": 0, "fg_conf": 0.0}
+    for name in w.split().train:
+        path = w.depth_map_path(name, "geometric")
+        if not path.is_file() or not w.mask_path(name).is_file():
+            continue
+        depth = read_array(path)
+        conf = read_array(w.confidence_map_path(name)) if w.confidence_map_path(name).is_file() else np.zeros_like(depth)
+        mask = read_mask(w.mask_path(name))
+        if mask.shape != depth.shape:
+            mask = resample_nearest(mask.astype(np.float32), *depth.shape) > 0.5
+        for key, sel in (("bg", ~mask), ("fg", mask)):
+            acc[f"{key}_px"] += int(sel.sum())
+            acc[f"{key}_depth"] += int((depth[sel] > 0).sum())
+            acc[f"{key}_conf"] += float(conf[sel].sum())
+    return {"background_with_depth": acc["bg_depth"] / max(acc["bg_px"], 1),
+            "foreground_with_depth": acc["fg_depth"] / max(acc["fg_px"], 1),
+            "background_mean_confidence": acc["bg_conf"] / max(acc["bg_px"], 1),
+            "foreground_mean_confidence": acc["fg_conf"] / max(acc["fg_px"], 1)}
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", type=Path, default=Path("../shared/data/lego"))
@@ -65,6 +95,8 @@ def main() -> None:
     if any(m != "nerf" for m in args.methods) and "mvs_s" not in results:
         results["mvs_s"] = sh(MVGNERF + ["mvs", ws], log)
         results["confidence_s"] = sh(MVGNERF + ["confidence", ws], log)
+        results["mvs_background"] = mvs_on_background(ws)
+        results_path.write_text(json.dumps(results, indent=1))
     for method in args.methods:
         for minutes in args.budgets:
             key = f"{method}@{minutes:g}"
@@ -95,6 +127,13 @@ def main() -> None:
                  rows)
     body += "\n\nPublished, for reference (not measured here):\n\n" + table(
         ["method", "PSNR", "resolution", "hardware, time", "source"], [list(x) for x in PUBLISHED])
+    if "mvs_s" in results:
+        b = results.get("mvs_background", {})
+        body += (f"\n\nMVS priors (mvg-nerf): `mvgnerf mvs` {results['mvs_s'] / 60:.1f} min and `mvgnerf confidence` "
+                 f"{results['confidence_s'] / 60:.1f} min on the 100 training views, not counted in the budgets. On the "
+                 f"white background (alpha mask 0) {b.get('background_with_depth', 0):.1%} of the pixels have a depth "
+                 f"(mean confidence {b.get('background_mean_confidence', 0):.2f}); on the object "
+                 f"{b.get('foreground_with_depth', 0):.1%} (mean confidence {b.get('foreground_mean_confidence', 0):.2f}).")
     print(body)
     if args.record:
         record("Lego (NeRF-synthetic) view synthesis against training time on 2 CPU cores", body, id="lego-time-to-quality")

@@ -95,12 +95,15 @@ def estimate_mvs(ws: Workspace, mvs_config, confidence: bool) -> list[Estimate]:
     size = f"{full.width}x{full.height}"
     out = [Estimate("mvs", work * per_px_src * (1 + geom),
                     f"{len(names)} images at {size}, {seconds:.1f} s for one photometric pass at {w}x{h}")]
-    if confidence:
-        depth = result["r"].depth
-        K = torch.tensor(resized_view(by_name[ref], small).camera.K, dtype=torch.float32, device=device)
+    if confidence:  # at the maps' full size, K = 4 of 4 sources: the stage's own shape of work
+        depth = torch.nn.functional.interpolate(result["r"].depth[None, None], size=(full.height, full.width),
+                                                mode="nearest")[0, 0]
+        K = torch.tensor(full.K, dtype=torch.float32, device=device)
         pose = torch.eye(3, 4, device=device)
-        t = _timed(lambda: pixel_errors(depth, K, [(depth, K, pose)], k=1))
-        out.append(Estimate("confidence", work * t / (h * w), f"{t * 1e3:.0f} ms for one reprojection at {w}x{h}"))
+        pixel_errors(depth[:8, :8], K, [(depth[:8, :8], K, pose)], k=1)  # untimed: the first call's set-up
+        t = _timed(lambda: pixel_errors(depth, K, [(depth, K, pose)] * 4, k=4))
+        out.append(Estimate("confidence", work * t / (4 * full.width * full.height),
+                            f"{t * 1e3:.0f} ms for 4 reprojections at {full.width}x{full.height}"))
     return out
 
 
