@@ -867,7 +867,7 @@ def _plan(ws: Workspace, todo: list[str], mvs, train, mesh_resolution: int, rend
     t = time.perf_counter()
     estimates = []
     if "mvs" in todo:
-        estimates += estimate_mvs(ws, mvs, "confidence" in todo)
+        estimates += estimate_mvs(ws, mvs, "confidence" in todo, confidence_previews=True)  # run writes them
     views = _run_render_views(ws, render_downscale, mesh_from)
     estimates += [e for e in estimate_nerf(ws, train, views, mesh_resolution) if e.stage in todo]
     if mesh_from == "renders" and "mesh" in todo:  # fusion of the renders, not density queries

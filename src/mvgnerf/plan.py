@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -61,8 +62,26 @@ def _timed(fn) -> float:
     return time.perf_counter() - t
 
 
-def estimate_mvs(ws: Workspace, mvs_config, confidence: bool) -> list[Estimate]:
-    """``mvs`` (and ``confidence``) from one small PatchMatch pass on this workspace."""
+def _preview_seconds(ws: Workspace, name: str, width: int, height: int) -> float:
+    """One four-panel preview (image | depth | normal | confidence) at ``width x height``, written."""
+    import tempfile
+
+    from mvgnerf.data.images import read_image, resize_image
+    from mvgnerf.data.preview import confidence_panel, write_preview
+
+    g = np.random.default_rng(0)
+    depth, normal = g.uniform(1, 2, (height, width)).astype(np.float32), g.normal(size=(height, width, 3))
+    with tempfile.TemporaryDirectory() as tmp:
+        def once():
+            rgb = resize_image(read_image(ws.images_dir / name), width, height)
+            write_preview(Path(tmp) / "p.png", rgb, depth, normal.astype(np.float32),
+                          [confidence_panel(g.uniform(0, 1, (height, width)).astype(np.float32))])
+        return _timed(once)
+
+
+def estimate_mvs(ws: Workspace, mvs_config, confidence: bool, confidence_previews: bool = False) -> list[Estimate]:
+    """``mvs`` (and ``confidence``, with its previews when ``confidence_previews``) from one
+    small PatchMatch pass on this workspace."""
     from mvgnerf.confidence.reprojection import pixel_errors
     from mvgnerf.data.device import resolve_device
     from mvgnerf.mvs.inputs import load_viewset
@@ -102,8 +121,12 @@ def estimate_mvs(ws: Workspace, mvs_config, confidence: bool) -> list[Estimate]:
         pose = torch.eye(3, 4, device=device)
         pixel_errors(depth[:8, :8], K, [(depth[:8, :8], K, pose)], k=1)  # untimed: the first call's set-up
         t = _timed(lambda: pixel_errors(depth, K, [(depth, K, pose)] * 4, k=4))
-        out.append(Estimate("confidence", work * t / (4 * full.width * full.height),
-                            f"{t * 1e3:.0f} ms for 4 reprojections at {full.width}x{full.height}"))
+        seconds, basis = work * t / (4 * full.width * full.height), f"{t * 1e3:.0f} ms for 4 reprojections"
+        if confidence_previews:
+            p = _preview_seconds(ws, ref, full.width, full.height)
+            seconds += len(names) * p
+            basis += f", {p * 1e3:.0f} ms a preview"
+        out.append(Estimate("confidence", seconds, f"{basis} at {full.width}x{full.height}"))
     return out
 
 
