@@ -33,8 +33,17 @@ def test_estimates_come_from_this_workspace_and_the_budget(small_scene):
     assert all(e.seconds > 0 and math.isfinite(e.seconds) for e in big + small)
     assert f"{len(ws.split().train)} images at 96x72" in big[0].basis and "at 48x36" in small[0].basis
     assert big[0].seconds > small[0].seconds  # four times the pixels
-    with_previews = estimate_mvs(ws, MvsConfig(workspace=ws.root, max_image_size=96), True, confidence_previews=True)
-    assert with_previews[1].seconds > big[1].seconds and "a preview at 96x72" in with_previews[1].basis
+    from mvgnerf import plan
+
+    assert plan._preview_seconds(ws, ws.split().train[0], 96, 72) > 0
+    real = plan._preview_seconds
+    try:  # run writes one preview per training image: a second each here
+        plan._preview_seconds = lambda *a: 1.0
+        with_previews = estimate_mvs(ws, MvsConfig(workspace=ws.root, max_image_size=96), True, confidence_previews=True)
+    finally:
+        plan._preview_seconds = real
+    n = len(ws.split().train)
+    assert n <= with_previews[1].seconds < n + 1 and "1000 ms a preview at 96x72" in with_previews[1].basis
     train = TrainConfig(ws.root, max_minutes=2.5)
     parts = {e.stage: e for e in estimate_nerf(ws, train, render_views=3, mesh_resolution=64)}
     assert parts["train"].seconds == 150.0 and parts["render"].seconds > 0 and parts["mesh"].seconds > 0
