@@ -117,14 +117,18 @@ def main() -> None:
             results_path.write_text(json.dumps(results, indent=1))
             print(key, {k: r.get(k) for k in ("psnr", "ssim")}, flush=True)
     rows = []
-    for r in results["runs"].values():
+    for r in sorted(results["runs"].values(), key=lambda r: (r["method"], r["minutes"])):
         rep = r["report"]
         lp = rep.get("lpips")
+        run_dir = ws / "nerf" / f"{r['method']}-{r['minutes']:g}min"
+        steps = [json.loads(line) for line in (run_dir / "log.jsonl").read_text().splitlines() if '"rays"' in line]
+        train_psnr = np.mean([e["psnr"] for e in steps[-20:]])
+        spr = steps[-1]["samples"] / steps[-1]["rays"]
         rows.append([r["method"], r["minutes"], round(r["train_s"] / 60, 2), r.get("steps") or "",
                      round(rep["psnr"], 2), round(rep["ssim"], 4), lp if isinstance(lp, float) else "unavailable",
-                     round(r["render_s"], 1)])
-    body = table(["method", "budget (min)", "train wall (min)", "steps", "test PSNR", "SSIM", "LPIPS", "render 25 views (s)"],
-                 rows)
+                     round(float(train_psnr), 2), round(spr, 1), round(r["render_s"], 1)])
+    body = table(["method", "budget (min)", "train wall (min)", "steps", "test PSNR", "SSIM", "LPIPS",
+                  "train-batch PSNR (last 20 logs)", "samples/ray (last step)", "render 25 views (s)"], rows)
     body += "\n\nPublished, for reference (not measured here):\n\n" + table(
         ["method", "PSNR", "resolution", "hardware, time", "source"], [list(x) for x in PUBLISHED])
     if "mvs_s" in results:

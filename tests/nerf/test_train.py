@@ -511,3 +511,24 @@ def test_the_budget_holds_the_evaluations_checkpoints_and_set_up(scene_copy, mon
     assert abs(wall - budget) < 0.05 * budget, wall
     last = json.loads((scene_copy / "nerf" / "mvg-nerf-fast" / "log.jsonl").read_text().splitlines()[-1])
     assert last["final"] and budget - 0.6 < last["time"] <= budget * 1.05  # the logged time: the stage's
+
+
+def test_priors_outside_the_foreground_mask_are_dropped(scene_copy):
+    """masks/NAME.png (an RGBA import's alpha): background pixels get no depth, normal or
+    confidence; the foreground keeps the maps as they are."""
+    from mvgnerf.data.images import write_png
+
+    ws = Workspace(scene_copy)
+    before = load_priors(ws, "view_000.png", (48, 64))
+    mask = np.zeros((48, 64), bool)
+    mask[:, 20:] = True
+    ws.masks_dir.mkdir()
+    write_png(ws.mask_path("view_000.png"), mask)
+    after = load_priors(ws, "view_000.png", (48, 64))
+    assert before.depth[:, :20].max() > 0  # there was something to drop
+    assert np.all(after.depth[:, :20] == 0) and np.all(after.normal[:, :20] == 0) and np.all(after.confidence[:, :20] == 0)
+    assert np.array_equal(after.depth[:, 20:], before.depth[:, 20:])
+    assert np.array_equal(after.normal[:, 20:], before.normal[:, 20:])
+    assert np.array_equal(after.confidence[:, 20:], before.confidence[:, 20:])
+    assert after.sources["mask"] == "masks/view_000.png.png"
+    assert load_priors(ws, "view_001.png", (48, 64)).depth[:, :20].max() > 0  # no mask: untouched

@@ -13,6 +13,11 @@ Any of them may be missing; non-finite values become "no estimate" (0). Maps mad
 smaller ``max_image_size`` (the image's aspect ratio, COLMAP's rounding) are read at the
 image's pixel centres, nearest map pixel (:func:`mvgnerf.data.arrays.resample_nearest`):
 z-depth and camera-frame normals do not change with the image size.
+
+Where the workspace has a foreground mask of the image (``masks/NAME.png``, an RGBA
+photo's alpha or a capture's own mask), its background pixels get no prior: they see an
+empty backdrop, on which MVS depth is noise (on lego's white background 10 % of the pixels
+had one), and a confident noise depth pulls density into empty space.
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ import numpy as np
 
 from mvgnerf.data.arrays import read_array, resample_nearest
 from mvgnerf.data.camera import capped_size
+from mvgnerf.data.images import read_mask
 from mvgnerf.data.workspace import Workspace
 from mvgnerf.errors import MvgnerfError
 
@@ -78,6 +84,17 @@ def load_priors(ws: Workspace, name: str, size: tuple[int, int] | None = None,
             a[a < 0] = 0.0
         setattr(out, kind, a)
         out.sources[kind] = str(path.relative_to(ws.root))
+    mask_path = ws.mask_path(name)
+    if out.depth is not None and mask_path.is_file():
+        mask = read_mask(mask_path)
+        if mask.shape != out.depth.shape:
+            mask = resample_nearest(mask, *out.depth.shape)
+        out.depth = np.where(mask, out.depth, 0.0).astype(np.float32)
+        if out.normal is not None:
+            out.normal = np.where(mask[..., None], out.normal, 0.0).astype(np.float32)
+        if out.confidence is not None:
+            out.confidence = np.where(mask, out.confidence, 0.0).astype(np.float32)
+        out.sources["mask"] = str(mask_path.relative_to(ws.root))
     return out
 
 
