@@ -476,7 +476,8 @@ def _figures(ws: Workspace, config: CompareConfig, out: Path, methods: list[dict
 def _compare_plan(ws: Workspace, config: CompareConfig) -> list:
     """The comparison's stages with estimates (:mod:`mvgnerf.plan`), printed; those whose results exist are left out."""
     from mvgnerf.mvs import MvsConfig
-    from mvgnerf.plan import Estimate, estimate_mvs, estimate_nerf, estimate_tsdf, format_plan, warm_kernels
+    from mvgnerf.plan import (Estimate, estimate_mvs, estimate_nerf, estimate_tsdf, format_plan, format_seconds,
+                              warm_kernels)
 
     geometric = any(m != "nerf" for m in config.methods) or config.baseline
     compile_s = warm_kernels(mvs=geometric and ws.stage("mvs") is None)
@@ -505,7 +506,7 @@ def _compare_plan(ws: Workspace, config: CompareConfig) -> list:
             fusion = estimate_tsdf(ws, len(split.train), config.mesh_resolution)
             seconds = None if per_train is None else per_train + fusion.seconds
             later = [Estimate(f"{m}+renders", seconds, f"render of the {len(split.train)} training views as the "
-                              f"test views' above ({_fmt_s(per_train)}), then TSDF fusion ({fusion.basis})",
+                              f"test views' above ({format_seconds(per_train)}), then TSDF fusion ({fusion.basis})",
                               None if seconds is None else {"render": per_train, "tsdf": fusion.seconds})
                      for m in rows]
     if config.baseline and (config.overwrite or not (config.output_dir() / "methods" / "colmap-poisson.json").is_file()):
@@ -522,7 +523,7 @@ def _refine_compare_plan(ws: Workspace, config: CompareConfig, estimates: list, 
     still be a fog that costs many times what the plan's stand-in did); printed."""
     from mvgnerf.data.device import resolve_device
     from mvgnerf.nerf import load_model
-    from mvgnerf.plan import estimate_render
+    from mvgnerf.plan import estimate_render, format_seconds
 
     rows = {e.stage: e for e in estimates if e.parts and "render" in e.parts}
     if method not in rows and f"{method}+renders" not in rows:
@@ -536,13 +537,9 @@ def _refine_compare_plan(ws: Workspace, config: CompareConfig, estimates: list, 
             r = estimate_render(ws, model.eval(), views, device, "its trained field")
             if r is not None:
                 new[row] = rows[row].with_part("render", r.seconds, f"{rows[row].basis}; render again: {r.basis}")
-                print(f"plan: {row}: render about {_fmt_s(r.seconds)} from the trained field "
-                      f"(was {_fmt_s(rows[row].parts['render'])}); the row {_fmt_s(new[row].seconds)}", flush=True)
+                print(f"plan: {row}: render about {format_seconds(r.seconds)} from the trained field "
+                      f"(was {format_seconds(rows[row].parts['render'])}); the row {format_seconds(new[row].seconds)}", flush=True)
     return [new.get(e.stage, e) for e in estimates]
-
-
-def _fmt_s(seconds: float | None) -> str:
-    return "?" if seconds is None else f"{seconds:.0f} s"
 
 
 def _priors_figure(ws: Workspace, names: list[str], path: Path) -> tuple[str, Path, str] | None:

@@ -264,8 +264,8 @@ def format_plan(estimates: list[Estimate], compile_seconds: float | None = None,
     width = max([len(e.stage) for e in estimates] + [len("total")])
     lines = ["plan (estimated on this machine):"]
     for e in estimates:
-        lines.append(f"  {e.stage:<{width}}  {_fmt(e.seconds):>9}   {e.basis}")
-    lines.append(f"  {'total':<{width}}  {_fmt(sum(known)):>9}"
+        lines.append(f"  {e.stage:<{width}}  {format_seconds(e.seconds):>9}   {e.basis}")
+    lines.append(f"  {'total':<{width}}  {format_seconds(sum(known)):>9}"
                  + ("" if len(known) == len(estimates) else "   (+ stages not estimated)"))
     said = []
     if compile_seconds is not None:
@@ -285,13 +285,14 @@ def format_actuals(estimates: list[Estimate], actual: dict[str, float]) -> str:
     for stage, seconds in actual.items():
         est = by.get(stage)
         ratio = f"   x{seconds / est:.2f}" if est and est > 0 else ""
-        lines.append(f"  {stage:<{width}}  {_fmt(est):>9} -> {_fmt(seconds):>9}{ratio}")
-    lines.append(f"  {'total':<{width}}  {_fmt(sum(x for x in by.values() if x is not None)):>9} -> "
-                 f"{_fmt(sum(actual.values())):>9}")
+        lines.append(f"  {stage:<{width}}  {format_seconds(est):>9} -> {format_seconds(seconds):>9}{ratio}")
+    lines.append(f"  {'total':<{width}}  {format_seconds(sum(x for x in by.values() if x is not None)):>9} -> "
+                 f"{format_seconds(sum(actual.values())):>9}")
     return "\n".join(lines)
 
 
-def _fmt(seconds: float | None) -> str:
+def format_seconds(seconds: float | None) -> str:
+    """``42 s``, ``1.5 min``, ``2.0 h``; ``?`` for None."""
     if seconds is None:
         return "?"
     if seconds < 60:

@@ -449,7 +449,7 @@ class _Run:
     def eval_rays(self) -> int:
         """Rays an evaluation renders (its views at --eval-downscale)."""
         d = self.config.eval_downscale
-        return sum((vr.width // d) * (vr.height // d) if d > 1 else vr.width * vr.height for vr in self.eval_views)
+        return sum((vr.width // d) * (vr.height // d) for vr in self.eval_views)  # resize_view's sizes
 
     def train_step(self) -> dict[str, float]:
         cfg, model, method = self.config, self.model, self.method
@@ -569,6 +569,7 @@ def _train(config: TrainConfig) -> int:
     last_save = time.perf_counter()
     eval_s = save_s = None  # the last measured evaluation and checkpoint (main rank)
     train_s, train_rays = 0.0, 0
+    eval_rays = run.eval_rays()
     try:
         tick = clock()
         while run.step < total_steps and run.progress() < 1.0:
@@ -581,7 +582,7 @@ def _train(config: TrainConfig) -> int:
             run.elapsed, tick = run.elapsed + now - tick, now
             due = config.checkpoint_minutes > 0 and time.perf_counter() - last_save >= 60.0 * config.checkpoint_minutes
             if main:  # the final evaluation and checkpoint, taken out of the budget beforehand
-                guess = run.eval_rays() * train_s / max(train_rays, 1)  # before one is measured: at the training rate
+                guess = eval_rays * train_s / max(train_rays, 1)  # before one is measured: at the training rate
                 run.reserve = (eval_s if eval_s is not None else guess) * bool(run.eval_views) + (save_s or 0.0)
             if group.active:  # one collective: the slowest rank's time (all stop at the same step), rank 0's clock
                 run.elapsed, flag, run.reserve = distributed.reduce_values(
