@@ -78,18 +78,59 @@ def test_cli_preset_supplies_defaults_and_explicit_options_win(monkeypatch, tmp_
     assert cli.main(["train", "--preset", "paper"]) == 2  # the workspace is still required
 
 
+# The paper's protocol, written from the paper (Orsingher et al. 2022, sections 3-4) and
+# the vanilla NeRF it trains (Mildenhall et al. 2020, section 5.3 and appendix A), not
+# from an output of this code.
+PAPER = {
+    "mlp": {"depth": 8, "width": 256, "skip_after": 4, "pos_freqs": 10, "dir_freqs": 4, "color_width": 128},
+    "coarse_samples": 64, "fine_samples": 128, "batch_rays": 1024, "steps": 250_000,
+    "lr": 5e-4, "lr_end": 5e-5, "lambda_geom": 0.1,
+    "normals": "every sample",  # N̂ = Σ_i w_i n_i over the ray's samples
+    "background": None,  # no background model: a ray that leaves its samples composites over black
+    "tau": 50.0, "mesh_resolution": 256,
+}
+
+
 def test_train_paper_preset_is_the_papers_protocol():
     cfg = TrainConfig.from_preset("paper", workspace=Path("ws"))
-    assert (cfg.field, cfg.batch_rays, cfg.steps, cfg.max_minutes) == ("vanilla", 1024, 250_000, 0.0)
-    assert cfg.resolved_lr() == 5e-4 and cfg.resolved_lr() * cfg.lr_final == pytest.approx(5e-5)
-    assert cfg.lambda_geom == 0.1 and cfg.lambda_dist == 0.0 and cfg.normal_points == "all"
+    assert (cfg.field, cfg.batch_rays, cfg.steps, cfg.max_minutes) == ("vanilla", PAPER["batch_rays"], PAPER["steps"], 0.0)
+    assert cfg.resolved_lr() == PAPER["lr"] and cfg.resolved_lr() * cfg.lr_final == pytest.approx(PAPER["lr_end"])
+    assert cfg.lambda_geom == PAPER["lambda_geom"] and cfg.lambda_dist == 0.0 and cfg.lambda_free == 0.0
     m = cfg.model_config((1.0, 1.0, 1.0))
-    assert (m.field, m.coarse_samples, m.fine_samples, m.normal_samples) == ("vanilla", 64, 128, 0)
+    assert (m.field, m.coarse_samples, m.fine_samples) == ("vanilla", PAPER["coarse_samples"], PAPER["fine_samples"])
+    assert (m.normal_samples, m.normal_weight_min) == (0, 0.0)  # every sample, no weight floor
+    # the field that is built: NeRF's MLP, and no background model (a fixed black, no parameters)
+    from mvgnerf.nerf.model import RadianceModel
+
+    model = RadianceModel(m)
+    mlp = PAPER["mlp"]
+    for field in (model.coarse, model.field):
+        assert [(layer.in_features, layer.out_features) for layer in field.layers] == (
+            [(3 * (1 + 2 * mlp["pos_freqs"]), mlp["width"])] + [(mlp["width"], mlp["width"])] * mlp["skip_after"]
+            + [(mlp["width"] + 3 * (1 + 2 * mlp["pos_freqs"]), mlp["width"])]
+            + [(mlp["width"], mlp["width"])] * (mlp["depth"] - mlp["skip_after"] - 2))
+        assert field.color_hidden.in_features == mlp["width"] + 3 * (1 + 2 * mlp["dir_freqs"])
+        assert field.color_hidden.out_features == mlp["color_width"]
+    assert model.background.kind == "black" and not list(model.background.parameters())
+    # on photos whose alpha was composited over white at import, the preset's colour is that white
+    assert cfg.background == "composite"
     # an explicit option wins over the preset
     assert TrainConfig.from_preset("paper", workspace=Path("ws"), steps=100).steps == 100
     default = TrainConfig(workspace=Path("ws"))
     assert (default.field, default.lambda_geom, default.normal_points) == ("fast", 0.3, "heaviest")
     assert default.model_config((1.0, 1.0, 1.0)).normal_samples == 8
+
+
+def test_paper_preset_background_is_the_photos_composite(tmp_path):
+    """No background model: black, or white where the import composited the photos' alpha over white."""
+    from mvgnerf.data.workspace import Workspace
+
+    ws = Workspace(tmp_path / "ws")
+    ws.root.mkdir()
+    ws.record_stage("sfm", {}, {}, 0.0, alpha={"composited": True, "background": "white"})
+    paper = TrainConfig.from_preset("paper", workspace=ws.root)
+    assert ws.alpha_background() == "white" and paper.model_config((1.0, 1.0, 1.0)).background == "white"
+    assert TrainConfig.from_preset("paper", workspace=tmp_path / "none").model_config((1, 1, 1)).background == "black"
 
 
 def test_compare_paper_preset_and_its_caption():
@@ -101,17 +142,29 @@ def test_compare_paper_preset_and_its_caption():
     backend = mvs_backend_for(cfg)
     assert backend == ("colmap" if getattr(pycolmap, "has_cuda", False) else "builtin")
     assert mvs_backend_for(CompareConfig(workspace=Path("ws"))) == "builtin"
-    text = protocol_caption(cfg, {"backend": "builtin", "config": {"max_src": 6}})
+    from mvgnerf.mvs import MvsConfig
+
+    builtin = {"backend": "builtin", "config": MvsConfig(workspace=Path("ws")).to_dict()}
+    text = protocol_caption(cfg, builtin)
     assert text.startswith("Protocol: the paper's (--preset paper)") and "250,000 steps" in text
-    assert "builtin PatchMatch (at most 6 sources), not COLMAP's" in text and "tau = 50.0 on 256^3" in text
-    assert "lambda_geom 0.1, as in the paper; normals over every sample" in text
-    default = protocol_caption(CompareConfig(workspace=Path("ws")), {"backend": "colmap"})
+    assert "tau = 50.0 on 256^3" in text and "lambda_geom 0.1, as in the paper; normals over every sample" in text
+    # the builtin PatchMatch is named, with every setting that is not COLMAP's default
+    assert "builtin PatchMatch, not COLMAP's" in text and "as in the paper)" not in text.split("MVS priors")[1]
+    for differs in ("maps of at most 480 px (COLMAP: full size)", "at most 6 sources (COLMAP: 20)",
+                    "sigma_color 0.1 (COLMAP: 0.2)", "window_step 2 (COLMAP: 1)", "num_iterations 2 (COLMAP: 5)",
+                    "planar fill of textureless holes (COLMAP: none)"):
+        assert differs in text
+    assert "background: none (black, NeRF's composite)" in text  # no background model, for every method
+    colmap = {"backend": "colmap", "config": MvsConfig(workspace=Path("ws"), backend="colmap",
+                                                       colmap_defaults=True).to_dict()}
+    assert "MVS priors from COLMAP's PatchMatch at its defaults (as in the paper)" in protocol_caption(cfg, colmap)
+    mapped = {"backend": "colmap", "config": MvsConfig(workspace=Path("ws"), backend="colmap").to_dict()}
+    default = protocol_caption(CompareConfig(workspace=Path("ws")), mapped)
     assert default.startswith("Protocol: mvgnerf's defaults, beyond the paper") and "2.5 min" in default
-    assert "COLMAP's PatchMatch (as in the paper)" in default
+    assert "COLMAP's PatchMatch, not at its defaults: maps of at most 480 px" in default
     assert "lambda_geom 0.3, the paper: 0.1; normals at each ray's 8 heaviest samples (beyond the paper)" in default
     assert ("background by method: nerf an MLP of the direction, nerf-depth learned equirectangular textures, "
             "mvg-nerf learned equirectangular textures") in default
-    assert "background: an MLP of the direction" in text  # the paper's preset keeps the MLP for every method
     explicit = protocol_caption(CompareConfig(workspace=Path("ws")).with_train(lambda_geom=0.1, normal_points="all"), None)
     assert "lambda_geom 0.1, as in the paper; normals over every sample" in explicit
 
@@ -132,16 +185,17 @@ COMPARE_TRAIN_BEFORE = {
 # options added since, whose defaults leave these methods' training as it was (off, or mvg-sdf's only)
 COMPARE_TRAIN_BEFORE |= {"occ_prior_steps": 0, "lambda_eikonal": 0.001, "sdf_beta": 0.01, "lambda_free": 0.0,
                          "free_margin": 0.03}
-# the same with `--preset paper` (`mvgnerf train --preset paper`'s settings)
-PAPER_TRAIN_BEFORE = {**COMPARE_TRAIN_BEFORE, "preset": "paper", "field": "vanilla", "steps": 250000, "max_minutes": 0.0,
-                      "batch_rays": 1024, "lr": 0.0005, "lambda_geom": 0.1, "normal_points": "all"}
 # changed on purpose since: the background is the method's (`auto`: envmap with an MVS depth
-# term, the MLP for rgb-only nerf); the paper's preset keeps the MLP
+# term, the MLP for rgb-only nerf)
 COMPARE_TRAIN_BEFORE["background"] = "auto"
 # and the trainer evaluates no test view: the comparison renders them itself at full resolution
-COMPARE_TRAIN_BEFORE["eval_views"] = PAPER_TRAIN_BEFORE["eval_views"] = 0
+COMPARE_TRAIN_BEFORE["eval_views"] = 0
 # and the occupancy grid holds the cells of confident MVS points occupied (methods with priors only)
-COMPARE_TRAIN_BEFORE["occ_hold_steps"] = PAPER_TRAIN_BEFORE["occ_hold_steps"] = 100_000_000
+COMPARE_TRAIN_BEFORE["occ_hold_steps"] = 100_000_000
+# `--preset paper`: every NeRF at `mvgnerf train --preset paper` (checked against the paper
+# in test_train_paper_preset_is_the_papers_protocol), but for the comparison's own settings
+PAPER_COMPARE_TRAIN = {**TrainConfig.from_preset("paper", workspace=Path("ws"), overwrite=True, eval_views=0).to_dict(),
+                      "method": "mvg-nerf", "run_name": "mvg-nerf"}
 
 
 @pytest.mark.parametrize("method", ["nerf", "nerf-depth", "mvg-nerf"])
@@ -150,7 +204,7 @@ def test_compare_trains_each_method_as_before_the_options_were_nested(method):
     want = {"method": method, "run_name": method}
     assert train_config(ws, method, CompareConfig(workspace=ws)).to_dict() == {**COMPARE_TRAIN_BEFORE, **want}
     paper = CompareConfig.from_preset("paper", workspace=ws)
-    assert train_config(ws, method, paper).to_dict() == {**PAPER_TRAIN_BEFORE, **want}
+    assert train_config(ws, method, paper).to_dict() == {**PAPER_COMPARE_TRAIN, **want}
     # the command line gives the same
     assert train_config(ws, method, parse(CompareConfig, ["ws"], "mvgnerf compare")) == train_config(
         ws, method, CompareConfig(workspace=ws))
@@ -176,7 +230,7 @@ def test_compare_preset_paper_with_nested_train_options(monkeypatch, tmp_path):
     assert cli.main(["compare", str(tmp_path), "--train.steps", "7", "--preset", "paper"]) == 0
     c = seen["config"]
     t = train_config(tmp_path, "mvg-nerf", c).to_dict()
-    assert t == {**PAPER_TRAIN_BEFORE, "workspace": str(tmp_path), "steps": 7}
+    assert t == {**PAPER_COMPARE_TRAIN, "workspace": str(tmp_path), "steps": 7}
     assert (c.preset, c.threshold, c.mesh_resolution) == ("paper", 50.0, 256)
     # explicit values win over the preset, also ones equal to the class default
     assert cli.main(["compare", str(tmp_path), "--preset=paper", "--train.field", "fast", "--train.max-minutes", "2.5",
@@ -189,4 +243,4 @@ def test_compare_preset_paper_with_nested_train_options(monkeypatch, tmp_path):
     assert cli.main(["compare", "--preset", "paper"]) == 2  # the workspace is still required
     # library code: a dict of training options merges with the preset's too
     lib = CompareConfig.from_preset("paper", workspace=tmp_path, train={"steps": 7})
-    assert train_config(tmp_path, "mvg-nerf", lib).to_dict() == {**PAPER_TRAIN_BEFORE, "workspace": str(tmp_path), "steps": 7}
+    assert train_config(tmp_path, "mvg-nerf", lib).to_dict() == {**PAPER_COMPARE_TRAIN, "workspace": str(tmp_path), "steps": 7}

@@ -96,7 +96,7 @@ class CompareConfig:
     workspace: tyro.conf.Positional[Annotated[Path, tyro.conf.arg(metavar="WORKSPACE")]]
     """Workspace with images, poses and a split (from `mvgnerf scene` or `mvgnerf sfm`); MVS priors are made if missing."""
     preset: Literal["default", "paper"] = "default"
-    """default: the settings below (a fast field and a budget in minutes, beyond the paper); paper: the paper's protocol as the defaults (options given explicitly win): each NeRF at `mvgnerf train --preset paper` (vanilla 8x256 field, 1,024 rays, 64 + 128 samples, 250k steps, lr 5e-4 to 5e-5), meshes at tau = 50 on 256^3, MVS priors from COLMAP's PatchMatch where pycolmap has CUDA, else from the builtin PatchMatch (the table's caption says which)."""
+    """default: the settings below (a fast field and a budget in minutes, beyond the paper); paper: the paper's protocol as the defaults (options given explicitly win): each NeRF at `mvgnerf train --preset paper` (vanilla 8x256 field, 1,024 rays, 64 + 128 samples, 250k steps, lr 5e-4 to 5e-5, no background model), meshes at tau = 50 on 256^3, MVS priors from COLMAP's PatchMatch at its defaults where pycolmap has CUDA, else from the builtin PatchMatch (the table's caption says which, and lists every setting that differs from COLMAP's)."""
     methods: tuple[MethodName, ...] = ("nerf", "nerf-depth", "mvg-nerf")
     """NeRF variants to train, in table order (ablations: mvg-nerf-noconf, mvg-nerf-binary)."""
     baseline: bool = True
@@ -146,8 +146,8 @@ class CompareConfig:
 
 
 def mvs_backend_for(config: CompareConfig) -> str:
-    """The MVS backend that makes missing priors: COLMAP's PatchMatch for the paper's
-    protocol where pycolmap has CUDA, else the builtin one."""
+    """The MVS backend that makes missing priors: COLMAP's PatchMatch (at its defaults) for
+    the paper's protocol where pycolmap has CUDA, else the builtin one."""
     if config.preset == "paper":
         import pycolmap
 
@@ -169,12 +169,18 @@ def protocol_caption(config: CompareConfig, mvs: dict | None) -> str:
     """Table 1's caption: which protocol produced its numbers, and where it is not the paper's."""
     if mvs is None:
         priors = "no MVS priors"
-    elif mvs.get("backend") == "colmap":
-        priors = "MVS priors from COLMAP's PatchMatch (as in the paper)"
     else:
-        src = (mvs.get("config") or {}).get("max_src")
-        priors = ("MVS priors from mvgnerf's builtin PatchMatch" + (f" (at most {src} sources)" if src else "")
-                  + ", not COLMAP's" + (" (pycolmap has no CUDA here)" if config.preset == "paper" else ""))
+        from mvgnerf.mvs import colmap_differences
+
+        recorded = {**(mvs.get("config") or {}), "backend": mvs.get("backend")}
+        differs = colmap_differences(recorded)
+        if mvs.get("backend") == "colmap":
+            priors = ("MVS priors from COLMAP's PatchMatch at its defaults (as in the paper)" if not differs else
+                      "MVS priors from COLMAP's PatchMatch, not at its defaults: " + ", ".join(differs))
+        else:
+            priors = ("MVS priors from mvgnerf's builtin PatchMatch, not COLMAP's"
+                      + (" (pycolmap has no CUDA here)" if config.preset == "paper" else "")
+                      + "; where it differs from COLMAP's defaults: " + ", ".join(differs))
     mesh = f"meshes by marching cubes at tau = {config.threshold} on {config.mesh_resolution}^3"
     if config.renders_rows():
         mesh += (f" (+renders rows: TSDF fusion of the field's median-depth renders of the training views on "
@@ -189,7 +195,8 @@ def protocol_caption(config: CompareConfig, mvs: dict | None) -> str:
             else f"vanilla NeRF (8x256 MLP, 64 + 128 samples), {train.batch_rays:,} rays per step")
     backgrounds = {m: train_config(Path(config.workspace), m, config).model_config((1.0, 1.0, 1.0)).background
                    for m in config.methods}
-    names = {"learned": "an MLP of the direction", "envmap": "learned equirectangular textures"}
+    names = {"learned": "an MLP of the direction", "envmap": "learned equirectangular textures",
+             "black": "none (black, NeRF's composite)", "white": "none (white, the photos' composite colour)"}
     if len(set(backgrounds.values())) == 1:
         b = next(iter(backgrounds.values()), "learned")
         nerf += f"; background: {names.get(b, b)}"
@@ -221,7 +228,9 @@ def _ensure_priors(ws: Workspace, config: CompareConfig, timings: dict) -> None:
     if ws.stage("mvs") is None:
         print("\n[compare] mvs: PatchMatch depth and normal maps of the training views", flush=True)
         t = time.perf_counter()
-        run_mvs(MvsConfig(workspace=ws.root, backend=mvs_backend_for(config), device=config.device))
+        backend = mvs_backend_for(config)
+        run_mvs(MvsConfig(workspace=ws.root, backend=backend, colmap_defaults=backend == "colmap",
+                          device=config.device))
         timings["mvs"] = time.perf_counter() - t
     for mode in _missing_confidence(ws, config.methods):
         print(f"\n[compare] confidence: {'forward-backward reprojection' if mode == 'reprojection' else mode} "

@@ -1,6 +1,7 @@
 """``mvgnerf mvs`` on a small synthetic workspace: layout, manifest, resume, accuracy, errors."""
 
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -153,6 +154,74 @@ def test_colmap_backend_needs_cuda(tmp_path, mvs_scene):
     with pytest.raises(MvgnerfError, match="CUDA") as exc:
         run_mvs(MvsConfig(workspace=ws.root, backend="colmap"))
     assert "--backend builtin" in exc.value.hint
+
+
+def _capture_patch_match(monkeypatch) -> dict:
+    """COLMAP's PatchMatch replaced by a stand-in that records what it was given, then stops
+    the stage (the maps are another test's: the CUDA machine's check)."""
+    import pycolmap
+
+    seen = {}
+
+    class Captured(Exception):
+        pass
+
+    def patch_match_stereo(path, options=None, **kw):
+        seen.update(options=options, cfg=(Path(path) / "stereo" / "patch-match.cfg").read_text(), kw=kw)
+        raise Captured
+
+    monkeypatch.setattr(pycolmap, "has_cuda", True, raising=False)
+    monkeypatch.setattr(pycolmap, "patch_match_stereo", patch_match_stereo)
+    seen["error"] = Captured
+    return seen
+
+
+@pytest.mark.parametrize("defaults", [True, False])
+def test_colmap_backend_at_colmap_defaults_or_with_our_settings(tmp_path, mvs_scene, monkeypatch, defaults):
+    """--colmap-defaults hands COLMAP its own PatchMatchOptions() and `__auto__, 20`
+    sources (the paper's protocol); without it our settings are mapped onto COLMAP's."""
+    import pycolmap
+
+    from mvgnerf.mvs import PatchMatchOptions, colmap_differences
+
+    ws = _copy(mvs_scene, tmp_path / "ws")
+    seen = _capture_patch_match(monkeypatch)
+    cfg = MvsConfig(workspace=ws.root, backend="colmap", colmap_defaults=defaults, max_image_size=64,
+                    patchmatch=PatchMatchOptions(window_step=2, sigma_color=0.1, num_iterations=2))
+    with pytest.raises(seen["error"]):
+        run_mvs(cfg)
+    got, ref = seen["options"], pycolmap.PatchMatchOptions()
+    fields = ("max_image_size", "window_radius", "window_step", "sigma_color", "num_iterations", "geom_consistency",
+              "geom_consistency_regularizer", "filter_min_num_consistent", "filter_geom_consistency_max_cost",
+              "depth_min", "depth_max", "num_samples", "filter_min_triangulation_angle")
+    train = sorted(ws.split().train)
+    if defaults:
+        assert all(getattr(got, f) == getattr(ref, f) for f in fields)
+        assert seen["cfg"].split("\n")[1::2][: len(train)] == ["__auto__, 20"] * len(train)
+        assert colmap_differences(cfg.to_dict()) == []
+    else:
+        assert (got.max_image_size, got.window_step, got.num_iterations) == (64, 2, 2)
+        assert got.sigma_color == pytest.approx(0.1)
+        assert "__auto__" not in seen["cfg"]  # the sources our view selection chose
+        assert colmap_differences(cfg.to_dict()) == [
+            "maps of at most 64 px (COLMAP: full size)", "window_step 2 (COLMAP: 1)", "sigma_color 0.1 (COLMAP: 0.2)",
+            "num_iterations 2 (COLMAP: 5)"]
+
+
+def test_colmap_differences_of_the_builtin_backend():
+    """Every builtin setting with a COLMAP counterpart is compared with pycolmap's own default."""
+    from dataclasses import replace
+
+    from mvgnerf.mvs import PatchMatchOptions, colmap_differences
+    from mvgnerf.mvs.planar import PlanarOptions
+
+    same = PatchMatchOptions(window_step=1, sigma_color=0.2, num_iterations=5, filter_min_angle_deg=3.0)
+    cfg = MvsConfig(workspace=Path("ws"), max_image_size=0, max_src=20, patchmatch=same,
+                    planar=PlanarOptions(enable=False))
+    assert colmap_differences(cfg.to_dict()) == ["its own matching cost, view selection and propagation"]
+    cfg = replace(cfg, planar=PlanarOptions(enable=True), patchmatch=replace(same, geom_weight=0.5))
+    assert colmap_differences(cfg.to_dict())[1:] == [
+        "geom_weight 0.5 (COLMAP: 0.3)", "planar fill of textureless holes (COLMAP: none)"]
 
 
 def test_cli_exit_codes(tmp_path, mvs_scene, monkeypatch, capsys):

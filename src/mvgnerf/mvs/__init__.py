@@ -7,13 +7,14 @@ matching cost. This package imports :mod:`mvgnerf.data` and :mod:`mvgnerf.errors
 only, never another stage.
 """
 
-from mvgnerf.mvs.config import MvsConfig
+from mvgnerf.mvs.config import MvsConfig, colmap_differences
 from mvgnerf.mvs.patchmatch import PatchMatchOptions, PatchMatchResult, ViewSet, patch_match
 from mvgnerf.mvs.pipeline import fuse, register_existing, run_mvs
 from mvgnerf.mvs.views import select_sources
 
 __all__ = [
     "MvsConfig",
+    "colmap_differences",
     "PatchMatchOptions",
     "PatchMatchResult",
     "ViewSet",

@@ -20,6 +20,17 @@ from mvgnerf.mvs.planar import PlanarOptions
 # `mvs-size-budget`).
 MAX_IMAGE_SIZE = 480
 
+# COLMAP's undistorter writes `__auto__, 20` into patch-match.cfg: its sources per image
+COLMAP_SOURCES = 20
+# our PatchMatch options -> pycolmap.PatchMatchOptions fields of the same meaning;
+# the colmap backend sets the first ones (COLMAP_MAPPED) from ours, the rest stay COLMAP's
+COLMAP_MAPPED = {"window_radius": "window_radius", "window_step": "window_step", "sigma_color": "sigma_color",
+                 "num_iterations": "num_iterations", "geom_weight": "geom_consistency_regularizer",
+                 "filter_min_consistent": "filter_min_num_consistent",
+                 "filter_geom_max_error": "filter_geom_consistency_max_cost"}
+COLMAP_NAMES = {**COLMAP_MAPPED, "sigma_spatial": "sigma_spatial", "geom_max_error": "geom_consistency_max_cost",
+                "filter_min_angle_deg": "filter_min_triangulation_angle"}
+
 
 @dataclass
 class MvsConfig:
@@ -33,6 +44,8 @@ class MvsConfig:
     """Longest image side of the maps in pixels (COLMAP's max_image_size; 0: the images' size). Larger images are area-averaged to it and the maps keep that size, with their cameras scaled to match. On DTU scan 24 (800x600) 480 took 0.37x the time of full size and kept 96 % of its depths, 99 % of them within 1 %; see benchmarks/RESULTS.md, `mvs-size-budget`."""
     max_src: int = 6
     """Most source views per reference image, chosen from shared sparse points, triangulation angle and scale (6 vs 4: +6 % completeness for +40 % time, see benchmarks/RESULTS.md, `mvs-sweeps`, `mvs-stage`)."""
+    colmap_defaults: bool = False
+    """--backend colmap: COLMAP's PatchMatch at its own defaults (every pycolmap.PatchMatchOptions() value, full-size maps, `__auto__, 20` sources), as the paper ran it, instead of this command's settings mapped onto COLMAP's."""
     geometric: bool = True
     """Run COLMAP's geometric-consistency pass after the photometric one and write NAME.geometric.bin maps."""
     patchmatch: tyro.conf.OmitArgPrefixes[PatchMatchOptions] = field(default_factory=PatchMatchOptions)
@@ -68,3 +81,35 @@ class MvsConfig:
         pm = {k: fields.pop(k) for k in list(fields) if k in names}
         planar = {k[len("planar_"):]: fields.pop(k) for k in list(fields) if k.startswith("planar_")}
         return cls(workspace=workspace, patchmatch=PatchMatchOptions(**pm), planar=PlanarOptions(**planar), **fields)
+
+
+def colmap_differences(config: dict) -> list[str]:
+    """Where the MVS run recorded as ``config`` (``MvsConfig.to_dict()``) is not COLMAP's
+    PatchMatch at its defaults, one phrase each (``"sigma_color 0.1 (COLMAP: 0.2)"``);
+    empty for ``--backend colmap --colmap-defaults``."""
+    import math
+
+    import pycolmap
+
+    colmap = config.get("backend") == "colmap"
+    if colmap and config.get("colmap_defaults"):
+        return []
+    ref = pycolmap.PatchMatchOptions()
+    out = [] if colmap else ["its own matching cost, view selection and propagation"]
+    if (config.get("max_image_size") or 0) > 0:
+        out.append(f"maps of at most {config['max_image_size']} px (COLMAP: full size)")
+    if not colmap and config.get("max_src") != COLMAP_SOURCES:
+        out.append(f"at most {config.get('max_src')} sources (COLMAP: {COLMAP_SOURCES})")
+    pm = config.get("patchmatch") or {}
+    for ours, theirs in (COLMAP_MAPPED if colmap else COLMAP_NAMES).items():
+        value, default = pm.get(ours), float(getattr(ref, theirs))
+        if value is not None and not math.isclose(float(value), default, rel_tol=1e-6):
+            out.append(f"{ours} {value:g} (COLMAP: {default:.3g})")
+    if not config.get("geometric", True):
+        out.append("no geometric-consistency pass (COLMAP: one)")
+    if not colmap and config.get("geometric", True) and (config.get("planar") or {}).get("enable"):
+        out.append("planar fill of textureless holes (COLMAP: none)")
+    for end in ("depth_min", "depth_max"):
+        if config.get(end) is not None:
+            out.append(f"{end} {config[end]:g} (COLMAP: from the sparse points)")
+    return out

@@ -53,12 +53,13 @@ from mvgnerf.data.arrays import array_shape, read_array, write_array
 from mvgnerf.data.atomic import atomic_path
 from mvgnerf.data.camera import View, capped_size, resized_view
 from mvgnerf.data.executor import Executor, make_executor
+from mvgnerf.data import stereo
 from mvgnerf.data.colmap_log import colmap_log
 from mvgnerf.data.colmap import SparsePoints, to_colmap_dense_pixels, write_model
 from mvgnerf.data.images import read_image, read_mask, resize_image, write_png
 from mvgnerf.data.workspace import Workspace
 from mvgnerf.errors import MvgnerfError
-from mvgnerf.mvs.config import MvsConfig
+from mvgnerf.mvs.config import COLMAP_MAPPED, COLMAP_SOURCES, MvsConfig
 from mvgnerf.mvs.geometry import src_from_ref
 from mvgnerf.data.device import resolve_device
 from mvgnerf.mvs.inputs import KINDS, load_gray, load_viewset
@@ -365,22 +366,22 @@ def run_colmap(ws: Workspace, config: MvsConfig, names: list[str]) -> dict:
             "a CUDA machine and register its maps with `mvgnerf mvs WS --backend existing`",
         )
     opts = pycolmap.PatchMatchOptions()
-    opts.window_radius = config.patchmatch.window_radius
-    opts.window_step = config.patchmatch.window_step
-    opts.sigma_color = config.patchmatch.sigma_color
-    opts.num_iterations = config.patchmatch.num_iterations
-    opts.geom_consistency = config.geometric
-    opts.geom_consistency_regularizer = config.patchmatch.geom_weight
-    opts.filter = True
-    opts.filter_min_num_consistent = config.patchmatch.filter_min_consistent
-    opts.filter_geom_consistency_max_cost = config.patchmatch.filter_geom_max_error
-    if config.depth_min is not None:
-        opts.depth_min = config.depth_min
-    if config.depth_max is not None:
-        opts.depth_max = config.depth_max
-    opts.max_image_size = config.max_image_size if config.max_image_size > 0 else -1
+    max_size = config.max_image_size
+    if config.colmap_defaults:  # COLMAP's own settings, sources and map size: the paper's protocol
+        max_size = 0
+        stereo.write_stereo_configs(ws.stereo_dir, {n: None for n in names}, COLMAP_SOURCES)
+    else:
+        for ours, theirs in COLMAP_MAPPED.items():
+            setattr(opts, theirs, getattr(config.patchmatch, ours))
+        opts.geom_consistency = config.geometric
+        opts.filter = True
+        if config.depth_min is not None:
+            opts.depth_min = config.depth_min
+        if config.depth_max is not None:
+            opts.depth_max = config.depth_max
+        opts.max_image_size = max_size if max_size > 0 else -1
     views = ws.views()
-    sizes = {v.name: capped_size(v.camera.width, v.camera.height, config.max_image_size) for v in views}
+    sizes = {v.name: capped_size(v.camera.width, v.camera.height, max_size) for v in views}
     for sub in ("depth_maps", "normal_maps", "consistency_graphs"):
         (ws.stereo_dir / sub).mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()

@@ -53,13 +53,16 @@ from mvgnerf.presets import from_preset
 from mvgnerf.presets import parse as parse_config
 
 
-# `--preset paper`: the paper's NeRF (vanilla 8x256 MLP, 64 + 128 samples, which are the
-# vanilla field's own), 1,024 rays per step, lr 5e-4 decaying to 5e-5 over 250k steps,
-# the loss as written (normals over every sample); every field is one of TrainOptions'
 DEFAULT_STEPS = 5000  # --steps auto without a time budget
 UNBOUNDED_STEPS = 10**12  # --steps auto with one: the budget ends the run
+
+# `--preset paper`: the paper's NeRF (vanilla 8x256 MLP, 64 + 128 samples, which are the
+# vanilla field's own), 1,024 rays per step, lr 5e-4 decaying to 5e-5 over 250k steps,
+# the loss as written (normals over every sample), and no background model (a ray that
+# leaves its samples gets NeRF's composite: black, or the photos' own composite colour);
+# every field is one of TrainOptions'
 PAPER_TRAIN = {"field": "vanilla", "batch_rays": 1024, "steps": 250_000, "max_minutes": 0.0, "lr": 5e-4,
-               "lr_final": 0.1, "lambda_geom": 0.1, "lambda_dist": 0.0, "normal_points": "all", "background": "learned"}
+               "lr_final": 0.1, "lambda_geom": 0.1, "lambda_dist": 0.0, "normal_points": "all", "background": "composite"}
 
 
 # `mvgnerf train`'s options are split in three dataclasses so that `mvgnerf compare` can
@@ -128,8 +131,8 @@ class TrainOptions:
     """Samples whose normals enter N̂ = Σ w n: all: every sample the renderer keeps (the paper's integral, --preset paper); heaviest (the default, beyond the paper): each ray's 8 heaviest samples with w > 0.01, which measured far better at a CPU budget (mvg-nerf F-score 0.66 against 0.06 with all on object, 0.31 against 0.12 on truck, with 2.4x the steps in 2 minutes; benchmarks/RESULTS.md, `compare-loss-balance-object`, `compare-loss-balance-truck`). Both leave out points where the density is flat or saturated (∇σ = 0: the normal is undefined there, and its loss gradient made long runs diverge). Rendered normal maps skip samples of weight below 1e-4 either way."""
     bound: float = ModelConfig.bound
     """Half-size of the field's box as a multiple of the scene box's on each axis (the scene box, from the SfM points, has largest half-size 1 NeRF unit; the rest holds surroundings). Following the scene box's shape keeps empty air out of the box, where floaters grew in front of the test views."""
-    background: Literal["auto", "learned", "envmap", "white", "black"] = "auto"
-    """Colour of rays leaving the box by direction: a small MLP on the direction's spherical harmonics (learned), learned equirectangular textures (envmap), or fixed. auto: the colour the workspace's photos' alpha was composited over at import, where they had alpha (white for Blender captures: manifest stages.sfm.alpha), else envmap for methods with an MVS depth term, learned for rgb-only nerf. Surroundings sharper than the MLP's degree-3 harmonics (the built-in scenes' banded horizon) were painted as density into the box's far side: at the demo's setting envmap raised mvg-nerf's test PSNR from 19.6 to 23.8 dB on truck and from 27.9 to 28.5 on object, and rays/s 2.0x and 1.4x (the grid no longer holds the painting); at half that compute mvg-nerf gained 2.5 dB and 0.21 F-score on truck and nerf-depth 2.1 dB and 0.21 F, and on object mvg-nerf stayed level. Rgb-only nerf lost F-score with it on both scenes (0.17 to 0.09 on object, 0.32 to 0.13 on truck: with no depth to hold the geometry, the textures absorb the scene), so it keeps the MLP (benchmarks/RESULTS.md, `nerf-background-demo`, `compare-variants-object`, `compare-variants-truck`)."""
+    background: Literal["auto", "learned", "envmap", "white", "black", "composite"] = "auto"
+    """Colour of rays leaving the box by direction: a small MLP on the direction's spherical harmonics (learned), learned equirectangular textures (envmap), or fixed. composite (--preset paper): no background model, as in NeRF: the colour the photos' alpha was composited over at import where they had alpha (white for Blender captures), else black, which is what volume rendering gives a ray that leaves its samples. auto: the colour the workspace's photos' alpha was composited over at import, where they had alpha (white for Blender captures: manifest stages.sfm.alpha), else envmap for methods with an MVS depth term, learned for rgb-only nerf. Surroundings sharper than the MLP's degree-3 harmonics (the built-in scenes' banded horizon) were painted as density into the box's far side: at the demo's setting envmap raised mvg-nerf's test PSNR from 19.6 to 23.8 dB on truck and from 27.9 to 28.5 on object, and rays/s 2.0x and 1.4x (the grid no longer holds the painting); at half that compute mvg-nerf gained 2.5 dB and 0.21 F-score on truck and nerf-depth 2.1 dB and 0.21 F, and on object mvg-nerf stayed level. Rgb-only nerf lost F-score with it on both scenes (0.17 to 0.09 on object, 0.32 to 0.13 on truck: with no depth to hold the geometry, the textures absorb the scene), so it keeps the MLP (benchmarks/RESULTS.md, `nerf-background-demo`, `compare-variants-object`, `compare-variants-truck`)."""
     samples: int = ModelConfig.samples
     """Fast field: stratified candidate samples per ray before occupancy filtering."""
     log2_table: int = ModelConfig.log2_table
@@ -176,7 +179,8 @@ class TrainOptions:
         """``extent``: the scene box's half-extents in NeRF units (:func:`scene_extent`)."""
         return ModelConfig(
             field=self.field, bound=self.bound, extent=extent,
-            background=ModelConfig.background if self.background == "auto" else self.background, samples=self.samples,
+            background={"auto": ModelConfig.background, "composite": "black"}.get(self.background, self.background),
+            samples=self.samples,
             log2_table=self.log2_table,
             normals=self.normals, normal_step=self.normal_step,
             # heaviest: ModelConfig's own selection of the points (its k heaviest above its weight floor)
@@ -215,7 +219,7 @@ class TrainConfig(TrainOptions, TrainTarget):
         (the method is the run's, not an option)."""
         cfg = super().model_config(extent)
         method = METHODS[self.method]
-        composited = self._composited_background() if self.background == "auto" else None
+        composited = self._composited_background() if self.background in ("auto", "composite") else None
         if composited is not None:  # the photos' own background is known exactly
             cfg = dataclasses.replace(cfg, background=composited)
         elif self.background == "auto" and not method.depth:
