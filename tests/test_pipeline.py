@@ -43,7 +43,9 @@ def test_compare_writes_table_results_figures_and_report(compared):
         assert m["lpips"] is None and m["lpips_status"]["available"] is False
         assert (out / m["mesh"]).is_file()
     base = results["methods"][2]
-    assert base.get("error") or np.isfinite(base["chamfer"])
+    # the COLMAP fusion + Poisson row is a result, not an optional one
+    assert "error" not in base and np.isfinite(base["chamfer"]) and np.isfinite(base["fscore"])
+    assert (out / base["mesh"]).is_file()
     assert base.get("psnr") is None  # a mesh has no image metrics
     assert {c["id"] for c in results["claim"]["checks"]} >= {"lowest_chamfer", "chamfer_20pct_below_nerf", "psnr_within_half_db"}
     # the nested training options reached every NeRF's training, and the results record them

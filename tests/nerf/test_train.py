@@ -302,11 +302,19 @@ def test_training_and_rendering_run_on_the_device(scene_copy, device, field):
     run_dir = scene_copy / "nerf" / f"mvg-nerf-{field}"
     log = [json.loads(line) for line in (run_dir / "log.jsonl").read_text().splitlines()]
     steps = [e for e in log if "total" in e]
-    assert len(steps) == 4 and all(np.isfinite(e["total"]) and e["normal"] >= 0 for e in steps)
+    # the field's normals are not the priors' yet: a normal term that is 0 was not computed
+    assert len(steps) == 4 and all(np.isfinite(e["total"]) and e["normal"] > 0 and e["depth"] > 0 for e in steps)
     field_obj, _, _ = load_field(run_dir, device=str(device))
     assert next(field_obj.parameters()).device.type == device.type
     assert run_render(RenderConfig(scene_copy, run=f"mvg-nerf-{field}", downscale=4, device=str(device))) == 0
-    assert any((run_dir / "renders" / "test").glob("*_normal.bin"))
+    normal_maps = sorted((run_dir / "renders" / "test").glob("*_normal.bin"))
+    assert normal_maps
+    for path in normal_maps:  # N̂ = Σ w n: at most unit length
+        length = np.linalg.norm(read_array(path), axis=-1)
+        assert np.isfinite(length).all() and length.max() <= 1.0 + 1e-3
+        # and not left zero where the field has density (4 steps leave the vanilla MLP's at its
+        # initial zero nearly everywhere: test_paper_config checks its normals)
+        assert field == "vanilla" or (length > 0.1).mean() > 0.05
 
 
 def test_configs_parse_like_the_cli():
