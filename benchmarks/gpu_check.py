@@ -2,8 +2,9 @@
 
 On the built-in ``object`` scene:
 
-1. **MVS backends side by side**: COLMAP's PatchMatch (``--backend colmap``, where
-   pycolmap has CUDA; otherwise the row says why not) and the builtin PatchMatch on
+1. **MVS backends side by side**: COLMAP's PatchMatch at its own defaults (``--backend
+   colmap --colmap-defaults``, the paper's) and with mvgnerf's settings (``--backend
+   colmap``), where pycolmap has CUDA (otherwise the rows say why not), and the builtin PatchMatch on
    ``--device``, each scored against the exact depth and normals (within 1 %, median
    normal error, completeness of the textured objects) with its time per image.
 2. **Field throughput** on ``--device``: the fast and the vanilla field training
@@ -59,15 +60,19 @@ def mvs_backends(scene: Path, root: Path, device: str, quick: bool) -> tuple[lis
 
     quick_opts = dict(max_src=4, num_iterations=1, num_scales=1, geom_iterations=1, window_radius=4) if quick else {}
     rows, builtin_ws = [], None
-    runs = [("colmap", "cuda (COLMAP)"), ("builtin", device)]
-    for backend, where in runs:
+    # COLMAP at its own defaults (the paper's, `compare --preset paper`), COLMAP with our
+    # settings mapped onto it, and the builtin PatchMatch
+    runs = [("colmap-defaults", "cuda (COLMAP)"), ("colmap", "cuda (COLMAP)"), ("builtin", device)]
+    for name, where in runs:
+        backend = name.split("-")[0]
         if backend == "colmap" and not getattr(pycolmap, "has_cuda", False):
-            rows.append([backend, where, "skipped: this pycolmap has no CUDA", "-", "-", "-", "-", "-"])
+            rows.append([name, where, "skipped: this pycolmap has no CUDA", "-", "-", "-", "-", "-"])
             continue
-        dst = root / f"mvs-{backend}"
+        dst = root / f"mvs-{name}"
         shutil.rmtree(dst, ignore_errors=True)
         shutil.copytree(scene, dst, ignore=shutil.ignore_patterns("stereo"))
-        opts = {"backend": backend, **({"device": device, **quick_opts} if backend == "builtin" else {})}
+        opts = {"backend": backend, **({"device": device, **quick_opts} if backend == "builtin" else {}),
+                **({"colmap_defaults": True} if name == "colmap-defaults" else {})}
         _sync(device)
         t0 = time.perf_counter()
         run_mvs(MvsConfig.from_flat(dst, **opts))
@@ -80,7 +85,7 @@ def mvs_backends(scene: Path, root: Path, device: str, quick: bool) -> tuple[lis
         per = [depth_metrics(read_array(ws.depth_map_path(n, kind)), read_array(ws.normal_map_path(n, kind)),
                              *load_ground_truth(ws, n)) for n in names]
         s = summarize(per)
-        rows.append([backend, where, kind, len(names), round(seconds / len(names), 2), round(s["within_1pct"], 3),
+        rows.append([name, where, kind, len(names), round(seconds / len(names), 2), round(s["within_1pct"], 3),
                      round(s["median_normal_deg"], 2), round(s["completeness_textured"], 3)])
         if backend == "builtin":
             run_confidence(ConfidenceConfig(workspace=dst, device=device))
