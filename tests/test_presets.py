@@ -104,13 +104,13 @@ def test_train_paper_preset_is_the_papers_protocol():
 
     model = RadianceModel(m)
     mlp = PAPER["mlp"]
-    for field in (model.coarse, model.field):
-        assert [(layer.in_features, layer.out_features) for layer in field.layers] == (
+    for net in (model.coarse, model.field):
+        assert [(layer.in_features, layer.out_features) for layer in net.layers] == (
             [(3 * (1 + 2 * mlp["pos_freqs"]), mlp["width"])] + [(mlp["width"], mlp["width"])] * mlp["skip_after"]
             + [(mlp["width"] + 3 * (1 + 2 * mlp["pos_freqs"]), mlp["width"])]
             + [(mlp["width"], mlp["width"])] * (mlp["depth"] - mlp["skip_after"] - 2))
-        assert field.color_hidden.in_features == mlp["width"] + 3 * (1 + 2 * mlp["dir_freqs"])
-        assert field.color_hidden.out_features == mlp["color_width"]
+        assert net.color_hidden.in_features == mlp["width"] + 3 * (1 + 2 * mlp["dir_freqs"])
+        assert net.color_hidden.out_features == mlp["color_width"]
     assert model.background.kind == "black" and not list(model.background.parameters())
     # on photos whose alpha was composited over white at import, the preset's colour is that white
     assert cfg.background == "composite"
