@@ -95,7 +95,8 @@ def main() -> None:
         record_results(results, preset, 0.0, None, args.note or "recorded from an earlier `mvgnerf compare` run")
         return
 
-    from mvgnerf.pipeline import DemoConfig, run_compare
+    from mvgnerf.compare import run_compare
+    from mvgnerf.demo import DemoConfig
     from mvgnerf.scenes.synthetic import generate_scene
 
     for preset in args.presets:
@@ -154,7 +155,11 @@ def apply_overrides(cfg, overrides: dict):
 _CHILD = inspect.getsource(apply_overrides) + """
 import json, sys
 from pathlib import Path
-from mvgnerf.pipeline import DemoConfig, run_compare
+try:
+    from mvgnerf.compare import run_compare
+    from mvgnerf.demo import DemoConfig
+except ImportError:  # an older src/, before the commands had their own modules
+    from mvgnerf.pipeline import DemoConfig, run_compare
 ws, preset, train_minutes, clock, threads, overrides = sys.argv[1:]
 demo = DemoConfig(preset=preset, train_minutes=float(train_minutes)) if float(train_minutes) > 0 else DemoConfig(preset=preset)
 cfg = apply_overrides(demo.compare_config(Path(ws)),
@@ -169,7 +174,7 @@ def variants_side_by_side(args, preset: str) -> None:
 
     from mvgnerf.confidence import ConfidenceConfig, run_confidence
     from mvgnerf.mvs import MvsConfig, run_mvs
-    from mvgnerf.pipeline import DemoConfig
+    from mvgnerf.demo import DemoConfig
     from mvgnerf.scenes.synthetic import generate_scene
 
     variants = [_parse_variant(v) for v in args.variants]
@@ -305,7 +310,7 @@ def timeline(ws_root: Path, minutes: list[float], clock: str, threads: int) -> N
     ``WS/compare-timeline/Nmin``, one training per budget (the lr schedule follows the
     budget, as in every comparison), beside the comparison's COLMAP fusion + Poisson,
     whose time is the MVS priors' and its own."""
-    from mvgnerf.pipeline import CompareConfig, run_compare
+    from mvgnerf.compare import CompareConfig, run_compare
 
     main_results = json.loads((ws_root / "compare" / "results.json").read_text())
     manifest = json.loads((ws_root / "manifest.json").read_text())

@@ -56,7 +56,7 @@ _CHILD = """
 import json, sys
 from dataclasses import replace
 from pathlib import Path
-from mvgnerf.pipeline import CompareConfig, run_compare
+from mvgnerf.compare import CompareConfig, run_compare
 ws, minutes, seed, lam, normals = sys.argv[1:]
 cfg = CompareConfig(workspace=Path(ws), methods=("mvg-nerf",), baseline=False, from_renders=(), lpips=False)
 cfg = cfg.with_train(max_minutes=float(minutes), clock="process", threads=1, progress=False, seed=int(seed),
@@ -78,7 +78,7 @@ def scene_workspace(scene: str, root: Path, data: Path) -> Path:
 
             run_sfm(SfmConfig(images=data / scene, output=base, poses="known", max_image_size=DTU_SIZE, overwrite=True))
         else:
-            from mvgnerf.pipeline import DemoConfig
+            from mvgnerf.demo import DemoConfig
             from mvgnerf.scenes.synthetic import generate_scene
             from dataclasses import replace
 

@@ -122,7 +122,7 @@ QUICK_PAPER_TRAIN = {"batch_rays": 64, "field": "fast"}
 
 
 def paper_compare(ws: Path, device: str, steps: int, quick: bool) -> str:
-    from mvgnerf.pipeline import CompareConfig, run_compare
+    from mvgnerf.compare import CompareConfig, run_compare
 
     # train: merged into the preset's training options (`--train.steps ...` on the command line)
     cfg = CompareConfig.from_preset("paper", workspace=ws, device=device, lpips=False, overwrite=True,

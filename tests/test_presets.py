@@ -10,7 +10,8 @@ import pytest
 
 from mvgnerf import cli
 from mvgnerf.nerf.train import TrainConfig, TrainOptions
-from mvgnerf.pipeline import CompareConfig, DemoConfig, mvs_backend_for, protocol_caption, train_config
+from mvgnerf.compare import CompareConfig, mvs_backend_for, protocol_caption, train_config
+from mvgnerf.demo import DemoConfig
 from mvgnerf.presets import from_preset, parse
 
 
@@ -224,9 +225,9 @@ def test_compare_preset_paper_with_nested_train_options(monkeypatch, tmp_path):
         seen["config"] = config
         return 0
 
-    from mvgnerf import pipeline
+    import mvgnerf.compare
 
-    monkeypatch.setattr(pipeline, "run_compare", fake_run)
+    monkeypatch.setattr(mvgnerf.compare, "run_compare", fake_run)
     assert cli.main(["compare", str(tmp_path), "--train.steps", "7", "--preset", "paper"]) == 0
     c = seen["config"]
     t = train_config(tmp_path, "mvg-nerf", c).to_dict()

@@ -86,15 +86,15 @@ COMMANDS: dict[str, Command] = {
     ),
     "compare": Command(
         "The paper's Table 1 on a workspace: nerf, nerf-depth, mvg-nerf and COLMAP+Poisson, figures, HTML report.",
-        "mvgnerf.pipeline:CompareConfig:run_compare",
+        "mvgnerf.compare:CompareConfig:run_compare",
     ),
     "run": Command(
         "Photos to a mesh: sfm, mvs, confidence, train, render and mesh in order (resumable).",
-        "mvgnerf.pipeline:RunConfig:run_all",
+        "mvgnerf.run:RunConfig:run_all",
     ),
     "demo": Command(
         "Generate the built-in scene and run the whole comparison on it, with its HTML report.",
-        "mvgnerf.pipeline:DemoConfig:run_demo",
+        "mvgnerf.demo:DemoConfig:run_demo",
     ),
 }
 

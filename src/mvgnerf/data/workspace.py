@@ -60,6 +60,15 @@ def jsonable(value: Any) -> Any:
     return value
 
 
+def relative_path(path: Path, root: Path) -> str:
+    """``path`` relative to ``root`` where it lies inside it (for records that move with
+    the workspace), else ``path`` as it is."""
+    try:
+        return str(Path(path).resolve().relative_to(Path(root).resolve()))
+    except ValueError:
+        return str(path)
+
+
 def render_path(run_dir: Path, subset: str, stem: str, what: str) -> Path:
     """``RUN_DIR/renders/SUBSET/STEM_WHAT``: ``what`` is ``rgb.png``, ``depth.png``, ``depth.bin``,
     ``normal.png`` or ``normal.bin``, ``STEM`` the image name without its extension (or a frame's)."""

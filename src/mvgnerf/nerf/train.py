@@ -255,6 +255,14 @@ def keep_freed_memory() -> None:
 MIN_EXTENT = 0.25  # of the largest axis: a flat scene box still leaves room around it
 
 
+def check_budget(minutes: float, steps: int, flags: str) -> None:
+    """A clear error for a negative budget; ``flags``: the command's names of the two
+    options, for the message (steps 0 is auto: 5000 without a time budget, none with one)."""
+    if minutes < 0 or steps < 0:
+        raise MvgnerfError(f"{flags} must not be negative (got {minutes:g} and {steps})",
+                           hint="0 minutes: no time budget; 0 steps: auto (5000 without a time budget, no limit with one)")
+
+
 def scene_extent(norm: Normalization) -> tuple[float, float, float]:
     """The scene box's half-extents in NeRF units (the largest is 1), each at least
     ``MIN_EXTENT``."""

@@ -13,6 +13,7 @@ import trimesh
 from PIL import Image, ImageDraw, ImageFont
 
 from mvgnerf.data.camera import View
+from mvgnerf.data.workspace import Workspace
 
 BACKGROUND = 1.0  # white behind meshes and between panels
 
@@ -182,3 +183,28 @@ def cameras_figure(
         panels.append(np.asarray(im, np.float32) / 255.0)
     gap = np.ones((size, 4, 3), np.float32)
     return np.concatenate([panels[0], gap, panels[1]], axis=1)
+
+
+def priors_figure(ws: Workspace, names: list[str], path: Path) -> tuple[str, Path, str] | None:
+    """image | MVS depth | normal | confidence of ``names`` (those with maps), or None."""
+    from mvgnerf.data.arrays import read_array
+    from mvgnerf.data.images import read_image, resize_image, write_png
+    from mvgnerf.data.preview import confidence_panel, depth_panel, normal_panel
+
+    rows, labels = [], []
+    for name in names:
+        kind = next((k for k in ("geometric", "photometric") if ws.depth_map_path(name, k).is_file()), None)
+        if kind is None:
+            continue
+        d_path, n_path = ws.depth_map_path(name, kind), ws.normal_map_path(name, kind)
+        c_path = ws.confidence_map_path(name)
+        depth = read_array(d_path)
+        rows.append([resize_image(read_image(ws.images_dir / name), depth.shape[1], depth.shape[0]), depth_panel(depth),
+                     normal_panel(read_array(n_path)) if n_path.is_file() else None,
+                     confidence_panel(read_array(c_path)) if c_path.is_file() else None])
+        labels.append(Path(name).stem)
+    if not rows:
+        return None
+    write_png(path, grid(rows, labels, ["image", "MVS depth", "MVS normal", "confidence"]))
+    return ("MVS priors of training views", path, "PatchMatch depth and normals with the reprojection "
+            "confidence c = exp(-(e/e_bar)^2) (white = 1); black = no estimate. The paper's Fig. 5.")
