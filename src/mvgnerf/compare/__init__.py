@@ -9,7 +9,7 @@ from mvgnerf.compare.command import run_compare
 from mvgnerf.compare.config import (
     COMPARE_TRAIN,
     DEFAULT_FROM_RENDERS,
-    LABELS,
+    BASELINE_LABEL,
     PAPER_COMPARE,
     CompareConfig,
     mvs_backend_for,
@@ -17,5 +17,5 @@ from mvgnerf.compare.config import (
     train_config,
 )
 
-__all__ = ["COMPARE_TRAIN", "DEFAULT_FROM_RENDERS", "LABELS", "PAPER_COMPARE", "CompareConfig", "mvs_backend_for",
+__all__ = ["COMPARE_TRAIN", "DEFAULT_FROM_RENDERS", "BASELINE_LABEL", "PAPER_COMPARE", "CompareConfig", "mvs_backend_for",
            "protocol_caption", "run_compare", "train_config"]

@@ -13,15 +13,7 @@ from mvgnerf.nerf.train import PAPER_TRAIN, TrainOptions
 from mvgnerf.presets import from_preset
 
 
-LABELS = {
-    "nerf": "NeRF (rgb only)",
-    "nerf-depth": "NeRF + depth",
-    "mvg-nerf": "MVG-NeRF",
-    "mvg-nerf-noconf": "MVG-NeRF, c = 1",
-    "mvg-nerf-binary": "MVG-NeRF, binary c",
-    "mvg-sdf": "MVG-NeRF as an SDF (beyond the paper)",
-    "colmap-poisson": "COLMAP fusion + Poisson",
-}
+BASELINE_LABEL = "COLMAP fusion + Poisson"
 
 
 # The comparison's training where it differs from `mvgnerf train`'s defaults: a budget in

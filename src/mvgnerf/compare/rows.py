@@ -7,7 +7,8 @@ from pathlib import Path
 
 from mvgnerf.data.workspace import Workspace, relative_path, render_path
 from mvgnerf.errors import MvgnerfError
-from mvgnerf.compare.config import LABELS, CompareConfig, train_config
+from mvgnerf.nerf.losses import METHODS
+from mvgnerf.compare.config import BASELINE_LABEL, CompareConfig, train_config
 
 
 def _image_and_map_metrics(ws: Workspace, run_dir: Path, config: CompareConfig) -> dict:
@@ -83,7 +84,7 @@ def nerf_row(ws: Workspace, method: str, config: CompareConfig, out: Path, gt, r
         seconds["eval_mesh"] = time.perf_counter() - t
     train_stage = (ws.stage("train") or {}).get("runs", {}).get(method, {})
     result.update({
-        "name": method, "label": LABELS.get(method, method), "kind": "nerf", "field": config.train.field,
+        "name": method, "label": METHODS[method].label, "kind": "nerf", "field": config.train.field,
         "steps": train_stage.get("steps"), "train_seconds": train_stage.get("train_seconds", seconds["train"]),
         "mesh": relative_path(mesh_path, out), "run": relative_path(run_dir, ws.root), "seconds": seconds,
         "total_seconds": sum(seconds.values()),
@@ -135,7 +136,7 @@ def baseline_row(ws: Workspace, config: CompareConfig, out: Path, gt, region, cl
     from mvgnerf.mesh import BaselineConfig, run_baseline
 
     mesh_path = out / "baseline" / "mesh.ply"
-    result = {"name": "colmap-poisson", "label": LABELS["colmap-poisson"], "kind": "baseline", "mesh": relative_path(mesh_path, out),
+    result = {"name": "colmap-poisson", "label": BASELINE_LABEL, "kind": "baseline", "mesh": relative_path(mesh_path, out),
               "fused": relative_path(out / "baseline" / "fused.ply", out)}
     t = time.perf_counter()
     try:

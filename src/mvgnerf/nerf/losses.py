@@ -78,6 +78,7 @@ class Method:
     depth: bool  # use L_depth
     normal: bool  # use L_norm
     confidence: str  # "map", "ones" or "binary"; unused without geometric terms
+    label: str  # the method's name in tables
     eikonal: bool = False  # add L_eik on the log-density read as a signed distance (mvg-sdf)
 
     @property
@@ -101,12 +102,12 @@ class Method:
 METHODS: dict[str, Method] = {
     m.name: m
     for m in (
-        Method("nerf", False, False, "map"),
-        Method("nerf-depth", True, False, "map"),
-        Method("mvg-nerf", True, True, "map"),
-        Method("mvg-nerf-noconf", True, True, "ones"),
-        Method("mvg-nerf-binary", True, True, "binary"),
-        Method("mvg-sdf", True, True, "map", eikonal=True),
+        Method("nerf", False, False, "map", "NeRF (rgb only)"),
+        Method("nerf-depth", True, False, "map", "NeRF + depth"),
+        Method("mvg-nerf", True, True, "map", "MVG-NeRF"),
+        Method("mvg-nerf-noconf", True, True, "ones", "MVG-NeRF, c = 1"),
+        Method("mvg-nerf-binary", True, True, "binary", "MVG-NeRF, binary c"),
+        Method("mvg-sdf", True, True, "map", "MVG-NeRF as an SDF (beyond the paper)", eikonal=True),
     )
 }
 
