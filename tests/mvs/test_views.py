@@ -6,14 +6,13 @@ import pytest
 from mvgnerf.data.camera import Camera, View, look_at
 from mvgnerf.data.colmap import SparsePoints
 from mvgnerf.data.normalization import Normalization
-from mvgnerf.data.stereo import read_patch_match_cfg
+from mvgnerf.data.stereo import read_patch_match_cfg, write_stereo_configs
 from mvgnerf.errors import MvgnerfError
 from mvgnerf.mvs.views import (
     angle_weight,
     depth_range,
     scale_weight,
     select_sources,
-    write_stereo_configs,
 )
 
 CAM = Camera.pinhole(64, 48, 50.0, 50.0, 32.0, 24.0)
@@ -82,7 +81,7 @@ def test_isolated_image_is_a_clear_error():
 def test_stereo_configs_are_what_colmap_parses(tmp_path):
     views = [_view(f"v{i}.png", _eye(8 * i)) for i in range(4)]
     choices = select_sources(views, _points(views), [v.name for v in views], 2)
-    write_stereo_configs(tmp_path, choices)
+    write_stereo_configs(tmp_path, {n: list(c.sources) for n, c in choices.items()})  # as `mvgnerf mvs` writes it
     text = (tmp_path / "patch-match.cfg").read_text().splitlines()
     assert text[0] == "v0.png" and text[1] == ", ".join(choices["v0.png"].sources)  # COLMAP splits on ","
     assert read_patch_match_cfg(tmp_path / "patch-match.cfg") == {k: list(c.sources) for k, c in choices.items()}

@@ -20,11 +20,10 @@ def resolve_depth_kind(ws: Workspace, names: list[str], kind: str) -> str:
 
     Raises :class:`MvgnerfError` when none of ``names`` has a depth map of that kind.
     """
-    stereo_dir = ws.stereo_dir
     have = {k: [n for n in names if ws.depth_map_path(n, k).exists()] for k in DEPTH_KINDS}
     hint = "run `mvgnerf mvs WS` first: it writes stereo/depth_maps/NAME.geometric.bin for the training images"
     if not any(have.values()):
-        where = stereo_dir / "depth_maps"
+        where = ws.depth_maps_dir
         found = sorted(p.name for p in where.glob("*.bin"))[:3] if where.is_dir() else []
         detail = f" (found {', '.join(found)}, none for a training image)" if found else ""
         raise MvgnerfError(f"no MVS depth maps for the training images in {where}{detail}", hint=hint)
@@ -35,7 +34,7 @@ def resolve_depth_kind(ws: Workspace, names: list[str], kind: str) -> str:
     if not have[kind]:
         other = [k for k in DEPTH_KINDS if k != kind][0]
         raise MvgnerfError(
-            f"no {kind} depth maps in {stereo_dir / 'depth_maps'} (there are {other} ones)",
+            f"no {kind} depth maps in {ws.depth_maps_dir} (there are {other} ones)",
             hint=f"pass --depth-kind {other} or --depth-kind auto",
         )
     return kind

@@ -397,7 +397,7 @@ def _write_previews(ws: Workspace, refs: list[str], paths: dict[str, Path], kind
         depth = read_array(paths[name])
         depth = np.where(np.isfinite(depth), depth, 0.0)
         h, w = depth.shape
-        normal_file = ws.stereo_dir / "normal_maps" / f"{name}.{kind}.bin"
+        normal_file = ws.normal_map_path(name, kind)
         normal = read_array(normal_file) if normal_file.exists() else None
         if normal is None or normal.shape != (h, w, 3):
             normal = np.zeros((h, w, 3), dtype=np.float32)  # black panel: no normals to show

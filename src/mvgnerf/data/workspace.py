@@ -111,12 +111,41 @@ class Workspace:
     def manifest_path(self) -> Path:
         return self.root / "manifest.json"
 
+    @property
+    def depth_maps_dir(self) -> Path:
+        return self.stereo_dir / "depth_maps"
+
+    @property
+    def normal_maps_dir(self) -> Path:
+        return self.stereo_dir / "normal_maps"
+
+    @property
+    def patch_match_cfg_path(self) -> Path:
+        return self.stereo_dir / "patch-match.cfg"
+
+    @property
+    def fusion_cfg_path(self) -> Path:
+        return self.stereo_dir / "fusion.cfg"
+
+    @property
+    def fused_path(self) -> Path:
+        return self.stereo_dir / "fused.ply"
+
+    def make_map_dirs(self) -> None:
+        """COLMAP's map folders: ``stereo/depth_maps``, ``normal_maps``, ``consistency_graphs``."""
+        for d in (self.depth_maps_dir, self.normal_maps_dir, self.stereo_dir / "consistency_graphs"):
+            d.mkdir(parents=True, exist_ok=True)
+
     def depth_map_path(self, name: str, kind: str) -> Path:
         """``stereo/depth_maps/NAME.KIND.bin`` (COLMAP's name; ``NAME`` with its extension)."""
-        return self.stereo_dir / "depth_maps" / f"{name}.{kind}.bin"
+        return self.depth_maps_dir / f"{name}.{kind}.bin"
 
     def normal_map_path(self, name: str, kind: str) -> Path:
-        return self.stereo_dir / "normal_maps" / f"{name}.{kind}.bin"
+        return self.normal_maps_dir / f"{name}.{kind}.bin"
+
+    def relative(self, path: Path) -> str:
+        """``path`` relative to the root, as the manifest records outputs."""
+        return relative_path(path, self.root)
 
     def planar_mask_path(self, name: str) -> Path:
         """``stereo/planar_masks/NAME.png``: the pixels of the geometric maps that the planar fill gave a depth."""

@@ -162,20 +162,20 @@ def stage_fusion_workspace(ws: Workspace, names: list[str], maps: str, stage: Pa
         more = f" and {len(missing) - 5} more" if len(missing) > 5 else ""
         hint = "run `mvgnerf mvs` first" if maps != "gt" else "--maps gt needs a synthetic scene (`mvgnerf scene`)"
         raise MvgnerfError(f"missing fusion inputs: {', '.join(missing[:5])}{more}", hint=hint)
-    (stage / "stereo" / "depth_maps").mkdir(parents=True)
-    (stage / "stereo" / "normal_maps").mkdir(parents=True)
-    _link_or_copy(ws.images_dir, stage / "images")
+    dense = Workspace(stage)  # a COLMAP dense workspace: the same layout
+    dense.make_map_dirs()
+    _link_or_copy(ws.images_dir, dense.images_dir)
     if move_centers:
         sizes = {n: array_shape(map_paths(ws, n, maps)[0])[::-1] for n in names}  # maps may be smaller than images
-        write_model(stage / "sparse", *to_colmap_dense_pixels(*ws.model(), sizes))
+        write_model(dense.sparse_dir, *to_colmap_dense_pixels(*ws.model(), sizes))
     else:
-        _link_or_copy(ws.sparse_dir, stage / "sparse")
+        _link_or_copy(ws.sparse_dir, dense.sparse_dir)
     suffix = MAP_SUFFIX[maps]
     for name in names:
         depth, normal = map_paths(ws, name, maps)
-        _link_or_copy(depth, stage / "stereo" / "depth_maps" / f"{name}.{suffix}.bin")
-        _link_or_copy(normal, stage / "stereo" / "normal_maps" / f"{name}.{suffix}.bin")
-    (stage / "stereo" / "fusion.cfg").write_text("".join(f"{n}\n" for n in names))
+        _link_or_copy(depth, dense.depth_map_path(name, suffix))
+        _link_or_copy(normal, dense.normal_map_path(name, suffix))
+    dense.fusion_cfg_path.write_text("".join(f"{n}\n" for n in names))
 
 
 def fuse(stage: Path, out_ply: Path, input_type: str, config: BaselineConfig, box: tuple[np.ndarray, np.ndarray] | None) -> int:

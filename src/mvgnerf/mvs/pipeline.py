@@ -66,7 +66,7 @@ from mvgnerf.mvs.inputs import KINDS, load_gray, load_viewset
 from mvgnerf.mvs.patchmatch import PatchMatchOptions, ViewSet, patch_match, resolve_kernel
 from mvgnerf.mvs.planar import PlanarOptions, consistent_candidates, planar_candidates, window_variance
 from mvgnerf.data.preview import write_preview
-from mvgnerf.mvs.views import SourceChoice, depth_range, observed_points, select_sources, write_stereo_configs
+from mvgnerf.mvs.views import SourceChoice, depth_range, observed_points, select_sources
 
 SFM_HINT = "run `mvgnerf sfm PHOTOS -o WS` (or `mvgnerf scene -o WS`) first"
 
@@ -99,7 +99,7 @@ def choose_sources(ws: Workspace, views: list[View], points: SparsePoints, train
                    max_src: int) -> dict[str, SourceChoice]:
     """Select the sources and write ``patch-match.cfg`` and ``fusion.cfg``."""
     choices = select_sources(views, points, train, max_src)
-    write_stereo_configs(ws.stereo_dir, choices)
+    stereo.write_stereo_configs(ws.stereo_dir, {n: list(c.sources) for n, c in choices.items()})
     return choices
 
 
@@ -382,8 +382,7 @@ def run_colmap(ws: Workspace, config: MvsConfig, names: list[str]) -> dict:
         opts.max_image_size = max_size if max_size > 0 else -1
     views = ws.views()
     sizes = {v.name: capped_size(v.camera.width, v.camera.height, max_size) for v in views}
-    for sub in ("depth_maps", "normal_maps", "consistency_graphs"):
-        (ws.stereo_dir / sub).mkdir(parents=True, exist_ok=True)
+    ws.make_map_dirs()
     start = time.perf_counter()
     with colmap_dense_view(ws, sizes) as dense, colmap_log(ws.root, "patch-match"):  # writes into ws/stereo through the link
         pycolmap.patch_match_stereo(str(dense), workspace_format="COLMAP", pmvs_option_name="option-all",
@@ -525,21 +524,17 @@ def run_mvs(config: MvsConfig) -> int:
             report = run_colmap(ws, config, names)
         else:
             report = register_existing(ws, names, "geometric" if config.geometric else "photometric")
-    outputs = {
-        "depth_maps": "stereo/depth_maps",
-        "normal_maps": "stereo/normal_maps",
-        "patch_match_cfg": "stereo/patch-match.cfg",
-        "fusion_cfg": "stereo/fusion.cfg",
-    }
+    outputs = {"depth_maps": ws.relative(ws.depth_maps_dir), "normal_maps": ws.relative(ws.normal_maps_dir),
+               "patch_match_cfg": ws.relative(ws.patch_match_cfg_path), "fusion_cfg": ws.relative(ws.fusion_cfg_path)}
     if config.previews and config.backend == "builtin":
-        outputs["previews"] = "stereo/previews"
+        outputs["previews"] = ws.relative(ws.stereo_dir / "previews")
     if (ws.stereo_dir / "planar_masks").is_dir():
-        outputs["planar_masks"] = "stereo/planar_masks"
+        outputs["planar_masks"] = ws.relative(ws.stereo_dir / "planar_masks")
     if config.fuse:
         t0 = time.perf_counter()
         fuse(ws, report["kind"])
         report["timings"]["fusion"] = round(time.perf_counter() - t0, 3)
-        outputs["fused"] = "stereo/fused.ply"
+        outputs["fused"] = ws.relative(ws.fused_path)
     seconds = time.perf_counter() - start
     valid = [s[report["kind"]]["valid_fraction"] for s in report["per_image"].values()]
     ws.record_stage("mvs", config.to_dict(), outputs, seconds, **report)

@@ -26,12 +26,10 @@ its frustum, else of the corners of the workspace's normalisation box.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 from scipy import sparse
 
-from mvgnerf.data import stereo
 from mvgnerf.data.camera import View
 from mvgnerf.data.colmap import SparsePoints
 from mvgnerf.data.normalization import Normalization
@@ -142,11 +140,6 @@ def select_sources(
             "`mvgnerf sfm`, or check that sparse/ holds 3-D points with tracks",
         )
     return choices
-
-
-def write_stereo_configs(stereo_dir: Path, choices: dict[str, SourceChoice]) -> None:
-    """``patch-match.cfg`` with each reference's chosen sources, and ``fusion.cfg``."""
-    stereo.write_stereo_configs(stereo_dir, {n: list(c.sources) for n, c in choices.items()})
 
 
 def depth_range(

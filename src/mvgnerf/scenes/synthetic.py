@@ -216,8 +216,8 @@ def generate_scene(config: SceneConfig) -> Workspace:
             "scene",
             config_dict,
             outputs={
-                "images": "images",
-                "sparse": "sparse",
+                "images": ws.relative(ws.images_dir),
+                "sparse": ws.relative(ws.sparse_dir),
                 "gt_sparse": "gt/sparse",
                 "gt_depth_maps": "gt/depth_maps",
                 "gt_normal_maps": "gt/normal_maps",

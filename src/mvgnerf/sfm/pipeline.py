@@ -42,7 +42,7 @@ import numpy as np
 from mvgnerf.data.atomic import atomic_directory
 from mvgnerf.data.colmap import SparsePoints, points_from_reconstruction, write_model
 from mvgnerf.data.colmap_log import colmap_log
-from mvgnerf.data.stereo import write_stereo_configs as write_patch_match_and_fusion
+from mvgnerf.data.stereo import write_stereo_configs
 from mvgnerf.data.images import composite, has_alpha, read_rgba, write_image
 from mvgnerf.data.readers import PosedImages, detect_formats, read_poses
 from mvgnerf.data.split import Split, given_split, make_split
@@ -83,12 +83,11 @@ def _size_text(config: SfmConfig) -> str:
 # --------------------------------------------------------------------------- shared
 
 
-def write_stereo_configs(stereo: Path, names: list[str], num_sources: int = 20) -> None:
+def write_dense_layout(ws: Workspace, names: list[str], num_sources: int = 20) -> None:
     """COLMAP's dense layout as its undistorter writes it: the map folders, ``patch-match.cfg``
     with ``__auto__, N`` (PatchMatch picks the N images sharing most sparse points) and ``fusion.cfg``."""
-    for sub in ("depth_maps", "normal_maps", "consistency_graphs"):
-        (stereo / sub).mkdir(parents=True, exist_ok=True)
-    write_patch_match_and_fusion(stereo, {n: None for n in names}, num_sources)
+    ws.make_map_dirs()
+    write_stereo_configs(ws.stereo_dir, {n: None for n in names}, num_sources)
 
 
 def _bounds_and_split(ws: Workspace, config: SfmConfig, hint: dict | None = None,
@@ -242,7 +241,8 @@ def build_estimated(config: SfmConfig) -> Workspace:
             steps.undistort(config, model_dir, photos.folder, tmp)
         ws = Workspace(tmp)
         bounds, split, num_points = _bounds_and_split(ws, config)
-        outputs = {"images": "images", "sparse": "sparse", "stereo": "stereo"}
+        outputs = {k: ws.relative(d) for k, d in (("images", ws.images_dir), ("sparse", ws.sparse_dir),
+                                                  ("stereo", ws.stereo_dir))}
         if config.keep_database:
             shutil.move(str(scratch), str(tmp / KEPT))
             used = found.database.relative_to(scratch).as_posix()  # the retries' own database, if one was kept
@@ -312,15 +312,16 @@ def build_known(config: SfmConfig) -> Workspace:
                     shutil.move(str(scratch), str(tmp / KEPT))
                 else:
                     shutil.rmtree(scratch)
-        write_stereo_configs(ws.stereo_dir, [v.name for v in views])
+        write_dense_layout(ws, [v.name for v in views])
         bounds, split, num_points = _bounds_and_split(ws, config, posed.normalization,
                                                       _given_split(posed, views, config))
         if num_points == 0:
             print("warning: the workspace has no sparse points; --triangulate adds them (view selection, bounds)",
                   file=sys.stderr)
-        outputs = {"images": "images", "sparse": "sparse", "stereo": "stereo"}
+        outputs = {k: ws.relative(d) for k, d in (("images", ws.images_dir), ("sparse", ws.sparse_dir),
+                                                  ("stereo", ws.stereo_dir))}
         if written.masks:
-            outputs["masks"] = "masks"
+            outputs["masks"] = ws.relative(ws.masks_dir)
         if triangulate and config.keep_database:
             outputs["database"] = f"{KEPT}/database.db"
         _finish(ws, config, start, progress, outputs, poses=f"known ({posed.format})", source=str(config.images),
