@@ -110,7 +110,7 @@ def run_all(args) -> dict:
     done_path = args.root / "results.json"
     done = json.loads(done_path.read_text()) if done_path.exists() else {}
     bases = {s: scene_workspace(s, args.root, args.data) for s in args.scenes}
-    jobs = [(seed, s, c) for seed in args.seeds for s in args.scenes for c in CONFIGS
+    jobs = [(seed, s, c) for seed in args.seeds for s in args.scenes for c in args.configs
             if f"{s}/{c}/{seed}" not in done]
     running: list = []
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
@@ -166,7 +166,7 @@ def decide(done: dict, scenes, seeds) -> tuple[str, dict]:
     """The rule of the module doc: which configuration the defaults should be."""
     verdicts = {}
     for c in CONFIGS:
-        if c == REFERENCE:
+        if c == REFERENCE or not any(k.split("/")[1] == c for k in done):
             continue
         wins = losses = 0
         gain = []
@@ -190,6 +190,8 @@ def report(args, done: dict) -> None:
     rows, summary = [], []
     for s in args.scenes:
         for c, (lam, normals) in CONFIGS.items():
+            if c not in args.configs:
+                continue
             rs = [done[k] for k in (f"{s}/{c}/{seed}" for seed in args.seeds) if k in done]
             if not rs:
                 continue
@@ -236,6 +238,8 @@ def main() -> None:
     p.add_argument("--scenes", nargs="+", default=list(SCENES), choices=SCENES)
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--minutes", type=float, default=2.5, help="process-clock minutes per NeRF (the demo's: 2.5)")
+    p.add_argument("--configs", nargs="+", default=list(CONFIGS), choices=list(CONFIGS),
+                   help="the configurations to run (the reference, paper, is needed for the paired differences)")
     p.add_argument("--parallel", type=int, default=2, help="runs at once (one torch thread each)")
     p.add_argument("--report-only", action="store_true", help="record the finished runs under --root")
     args = p.parse_args()
