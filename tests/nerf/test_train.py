@@ -369,7 +369,8 @@ def test_train_config_splits_into_shared_options_and_the_run():
     for method, want in (("nerf", "learned"), ("nerf-depth", "envmap"), ("mvg-nerf", "envmap"), ("mvg-sdf", "envmap")):
         assert TrainConfig(Path("ws"), method=method).model_config(box).background == want, method
         assert TrainConfig(Path("ws"), method=method, background="white").model_config(box).background == "white"
-    assert TrainConfig.from_preset("paper", workspace=Path("ws"), method="mvg-nerf").model_config(box).background == "learned"
+    # the paper's NeRF has no background model: black where the photos had no alpha
+    assert TrainConfig.from_preset("paper", workspace=Path("ws"), method="mvg-nerf").model_config(box).background == "black"
     opts = TrainOptions(steps=9, lambda_geom=0.1)
     run = TrainConfig.from_options(opts, workspace=Path("ws"), method="nerf", steps=10)
     assert (run.method, run.lambda_geom, run.steps) == ("nerf", 0.1, 10)  # the fields given win over the options
