@@ -6,7 +6,7 @@
 The paper writes λ_geom = 0.1 and the normal term over every sample of a ray; the
 defaults are λ_geom = 0.3 and the normals of each ray's 8 heaviest samples. Four
 configurations (the 2 × 2 of both choices) train ``mvg-nerf`` as ``mvgnerf compare``
-does (its defaults: fast field, the demo's 2.5 min per NeRF unless ``--minutes``),
+does (its defaults: fast field, 2.5 min per NeRF unless ``--minutes``; the demo gives 2),
 on one copy per run of one workspace per scene (same MVS priors and confidence),
 with seeds 0, 1, 2 (the field's initialisation and its rays). Each run is a process
 with 1 torch thread on the process clock, two at once on 2 cores, so the budget is
@@ -237,7 +237,7 @@ def main() -> None:
     p.add_argument("--root", type=Path, default=Path("/tmp/mvgnerf-bench-defaults"))
     p.add_argument("--scenes", nargs="+", default=list(SCENES), choices=SCENES)
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    p.add_argument("--minutes", type=float, default=2.5, help="process-clock minutes per NeRF (the demo's: 2.5)")
+    p.add_argument("--minutes", type=float, default=2.5, help="process-clock minutes per NeRF (compare's default: 2.5; the demo's: 2)")
     p.add_argument("--configs", nargs="+", default=list(CONFIGS), choices=list(CONFIGS),
                    help="the configurations to run (the reference, paper, is needed for the paired differences)")
     p.add_argument("--parallel", type=int, default=2, help="runs at once (one torch thread each)")
