@@ -87,72 +87,96 @@ def run_stage_configs(config: RunConfig, ws_root: Path):
     return sfm, mvs, train
 
 
+def stages_of(config: RunConfig) -> list[str]:
+    """The stages ``run`` chains for ``config``'s method, in order."""
+    mode = METHODS[config.method].confidence_mode  # the confidence maps the method reads (None: none)
+    return ["sfm", *(["mvs"] if config.method != "nerf" else []), *(["confidence"] if mode is not None else []),
+            "train", "render", "mesh"]
+
+
+def stage_done(ws: Workspace, config: RunConfig, stage: str) -> bool:
+    """Whether a rerun skips ``stage``: recorded in the manifest (and, for render and mesh,
+    with the --mesh-from this run asks for), unless --overwrite."""
+    from mvgnerf.confidence import STAGE
+
+    name = STAGE[METHODS[config.method].confidence_mode or "reprojection"] if stage == "confidence" else stage
+    recorded = not config.overwrite and ws.exists() and ws.stage(name) is not None
+    if recorded and stage == "render" and config.mesh_from == "renders":  # a rerun that switched --mesh-from
+        return all(ws.render_path(config.method, "train", Path(n).stem, "depth.bin").is_file() for n in ws.split().train)
+    if recorded and stage == "mesh":
+        return ws.stage("mesh").get("config", {}).get("source", "density") == config.mesh_from
+    return recorded
+
+
+def render_configs(ws: Workspace, config: RunConfig) -> list:
+    """The held-out views for the report, an orbit, and the training views a --mesh-from renders fuses."""
+    from mvgnerf.nerf import RenderConfig
+
+    common = {"workspace": ws.root, "run": config.method, "device": config.device}
+    return [RenderConfig(views="test", downscale=config.render_downscale, **common),
+            RenderConfig(views="none", path_frames=ORBIT_FRAMES, downscale=ORBIT_DOWNSCALE, normals=False, **common),
+            *([RenderConfig(views="train", normals=False, depth=TSDF_DEPTH, **common)]
+              if config.mesh_from == "renders" else [])]
+
+
+def run_stage(ws: Workspace, config: RunConfig, stage: str, sfm, mvs, train) -> None:
+    """One stage's entry point with the config ``run`` passes it."""
+    if stage == "sfm":
+        from mvgnerf.sfm import run_sfm
+
+        run_sfm(sfm)
+    elif stage == "mvs":
+        from mvgnerf.mvs import run_mvs
+
+        run_mvs(mvs)
+    elif stage == "confidence":
+        make_confidence(ws, METHODS[config.method].confidence_mode, config.device, previews=True,
+                        overwrite=config.overwrite)
+    elif stage == "train":
+        from mvgnerf.nerf import run_train
+
+        run_train(train)
+    elif stage == "render":
+        from mvgnerf.nerf import run_render
+
+        for r in render_configs(ws, config):
+            run_render(r)
+    elif stage == "mesh":
+        from mvgnerf.mesh import MeshConfig, run_mesh
+
+        run_mesh(MeshConfig(workspace=ws.root, run=config.method, source=config.mesh_from,
+                            resolution=config.mesh_resolution, threshold=config.threshold, device=config.device))
+    else:
+        raise ValueError(f"unknown stage {stage!r}")
+
+
 def run_all(config: RunConfig) -> int:
     """The stages in order on the user's photos: SfM, then the plan (each later stage with
     an estimate, :mod:`mvgnerf.plan`), the stages, and the report ``WS/report.html``."""
-    from mvgnerf.mesh import MeshConfig, run_mesh
-    from mvgnerf.mvs import run_mvs
-    from mvgnerf.nerf import RenderConfig, run_render, run_train
-    from mvgnerf.confidence import STAGE
     from mvgnerf.plan import format_actuals
-    from mvgnerf.sfm import run_sfm
 
     start = time.perf_counter()
     check_budget(config.train_minutes, config.steps, "--train-minutes and --steps")
     if config.render_downscale < 1:
         raise MvgnerfError(f"--render-downscale must be at least 1, got {config.render_downscale}")
     ws = Workspace(config.output)
-    geometric = config.method != "nerf"
-    mode = METHODS[config.method].confidence_mode  # the confidence maps the method reads (None: none)
-    confidence_stage = STAGE[mode or "reprojection"]
     sfm, mvs, train = run_stage_configs(config, ws.root)
-
-    def done(stage: str) -> bool:
-        recorded = (not config.overwrite and ws.exists()
-                    and ws.stage(confidence_stage if stage == "confidence" else stage) is not None)
-        if recorded and stage == "render" and config.mesh_from == "renders":  # a rerun that switched --mesh-from
-            return all(ws.render_path(config.method, "train", Path(n).stem, "depth.bin").is_file()
-                       for n in ws.split().train)
-        if recorded and stage == "mesh":
-            return ws.stage("mesh").get("config", {}).get("source", "density") == config.mesh_from
-        return recorded
-
-    renders = [  # the held-out views for the report, an orbit, and the training views a --mesh-from renders fuses
-        RenderConfig(workspace=ws.root, run=config.method, views="test", downscale=config.render_downscale,
-                     device=config.device),
-        RenderConfig(workspace=ws.root, run=config.method, views="none", path_frames=ORBIT_FRAMES,
-                     downscale=ORBIT_DOWNSCALE, normals=False, device=config.device),
-    ] + ([RenderConfig(workspace=ws.root, run=config.method, views="train", normals=False, depth=TSDF_DEPTH,
-                       device=config.device)]
-         if config.mesh_from == "renders" else [])
-
-    steps = [
-        ("sfm", lambda: run_sfm(sfm)),
-        ("mvs", lambda: run_mvs(mvs)) if geometric else None,
-        ("confidence", lambda: make_confidence(ws, mode, config.device, previews=True, overwrite=config.overwrite))
-        if mode is not None else None,
-        ("train", lambda: run_train(train)),
-        ("render", lambda: [run_render(r) for r in renders]),
-        ("mesh", lambda: run_mesh(MeshConfig(workspace=ws.root, run=config.method, source=config.mesh_from,
-                                             resolution=config.mesh_resolution, threshold=config.threshold,
-                                             device=config.device))),
-    ]
-    steps = [s for s in steps if s is not None]
+    stages = stages_of(config)
     actual: dict[str, float] = {}
     estimates, upfront = [], []
-    for k, (stage, fn) in enumerate(steps, 1):
-        if done(stage):
-            print(f"\n[{k}/{len(steps)}] {stage}: already done in {ws.root} (--overwrite redoes it)")
+    for k, stage in enumerate(stages, 1):
+        if stage_done(ws, config, stage):
+            print(f"\n[{k}/{len(stages)}] {stage}: already done in {ws.root} (--overwrite redoes it)")
         else:
-            print(f"\n[{k}/{len(steps)}] {stage}", flush=True)
+            print(f"\n[{k}/{len(stages)}] {stage}", flush=True)
             t = time.perf_counter()
-            fn()
+            run_stage(ws, config, stage, sfm, mvs, train)
             actual[stage] = time.perf_counter() - t
         if stage == "sfm":
-            estimates = _plan(ws, [s for s, _ in steps[k:] if not done(s)], mvs, train, config.mesh_resolution,
-                              config.render_downscale, config.mesh_from)
+            estimates = _plan(ws, [s for s in stages[k:] if not stage_done(ws, config, s)], mvs, train,
+                              config.mesh_resolution, config.render_downscale, config.mesh_from)
             upfront = [e.to_dict() for e in estimates]  # as printed (the render estimate is refined after training)
-        if stage == "train" and not done("render"):
+        if stage == "train" and not stage_done(ws, config, "render"):
             estimates = _replan_render(ws, config, estimates)
     report = _run_report(ws, config, estimates, actual)
     ws.record_stage("run", {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(config).items()},
