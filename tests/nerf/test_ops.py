@@ -13,7 +13,8 @@ import torch
 
 from mvgnerf.nerf import ops
 from mvgnerf.nerf.draws import hash32
-from mvgnerf.nerf.fields import FastField, OccupancyGrid, spherical_harmonics
+from mvgnerf.nerf.fields import FastField, spherical_harmonics
+from mvgnerf.nerf.occupancy import OccupancyGrid
 from mvgnerf.nerf.ops import composite, hash_mlp, march, normals, occupancy, sampling
 from mvgnerf.nerf.rendering import ray_aabb, stratified_samples
 

@@ -17,7 +17,7 @@ Samplers:
   inverse-CDF of the coarse weights; the fine network renders the sorted union (192).
 * ``fast``: ``samples`` stratified candidates in the field's box (in training jittered
   by :mod:`~mvgnerf.nerf.draws`, drawn in C++ on the CPU), of which only those in
-  occupied cells of the :class:`~mvgnerf.nerf.fields.OccupancyGrid` are evaluated.
+  occupied cells of the :class:`~mvgnerf.nerf.occupancy.OccupancyGrid` are evaluated.
   A density-only pass without gradients, front to back in rounds of
   ``early_stop_round`` samples per ray, first drops samples where the transmittance
   is below ``early_stop`` (the ray is already opaque); the rest are evaluated and
@@ -59,7 +59,8 @@ import torch
 from torch import nn
 
 from mvgnerf.nerf.draws import new_seed
-from mvgnerf.nerf.fields import Background, FastField, OccupancyGrid, VanillaField, spherical_harmonics
+from mvgnerf.nerf.fields import Background, FastField, VanillaField, spherical_harmonics
+from mvgnerf.nerf.occupancy import OccupancyGrid
 from mvgnerf.nerf.ops.composite import composite_packed
 from mvgnerf.nerf.ops.hash_mlp import MAX_LOG_SIGMA
 from mvgnerf.nerf.ops.march import SAVE_ALL, SAVE_LAST, march

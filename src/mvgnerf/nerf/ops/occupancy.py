@@ -3,7 +3,7 @@
 The grid has ``r^3`` cells of the box ``aabb [2, 3]``, cell ``(i, j, k)`` at index
 ``(i r + j) r + k``; ``occs [r^3]`` holds each cell's moving maximum of the density
 (``-1``: seen by no camera, never occupied) and ``binary [r^3]`` whether it is occupied.
-An update (:class:`~mvgnerf.nerf.fields.OccupancyGrid.update`) is
+An update (:meth:`~mvgnerf.nerf.occupancy.OccupancyGrid.update`) is
 :func:`occupancy_select` (decay the visited cells, a random point in each one to
 evaluate), the density at those points, then :func:`occupancy_finish`. The draws are
 :mod:`~mvgnerf.nerf.draws` of the cell index, so the kernel and torch pick the same cells.
