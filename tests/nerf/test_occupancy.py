@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 import torch
 
-from mvgnerf.nerf import ops
 from mvgnerf.nerf.occupancy import OccupancyGrid
 
 
