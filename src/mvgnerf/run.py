@@ -240,35 +240,17 @@ def _replan_render(ws: Workspace, config: RunConfig, estimates: list) -> list:
                                                                       else [new])
 
 
-def _run_report(ws: Workspace, config: RunConfig, estimates: list, actual: dict[str, float]) -> Path:
-    """``WS/report.html``: cameras and points, priors, test renders against the photos with
-    PSNR / SSIM, an orbit, the mesh and the time of each stage."""
-    from mvgnerf.data.images import read_image, write_png
-    from mvgnerf.data.preview import depth_panel, normal_panel
-    from mvgnerf.data.arrays import read_array
-    from mvgnerf.data.images import resize_image
+def _held_out_scores(ws: Workspace, config: RunConfig) -> tuple[dict[str, str], list[tuple[Path, Path]], dict | None]:
+    """The held-out views with renders (stem -> name), their (render, photo) pairs and
+    PSNR / SSIM against the photo averaged down to the render's size (--render-downscale)."""
+    from mvgnerf.data.images import read_image, resize_image
     from mvgnerf.eval.images import psnr, ssim
-    from mvgnerf.report.figures import cameras_figure, grid, load_mesh_for_figure
-    from mvgnerf.report.html import write_run_report
 
-    out = ws.root / "report"
-    figs: list[tuple[str, Path, str]] = []
-    views, points = ws.model()
-    split = ws.split()
-    centers = np.array([v.center for v in views])
-    axes = np.array([v.R[2] for v in views])
-    write_png(out / "cameras.png", cameras_figure(centers, axes, points.xyz, points.rgb))
-    figs.append(("Cameras and sparse points", out / "cameras.png",
-                 f"{len(views)} cameras (red, with their optical axes) and {len(points.xyz):,} sparse points, seen from "
-                 "above the plane of the cameras (left) and from its side (right)."))
-    prior = priors_figure(ws, list(split.train)[:2], out / "priors.png")
-    if prior is not None:
-        figs.append(prior)
-    run_dir = ws.run_dir(config.method)
-    stems = {Path(n).stem: n for n in split.test if ws.render_path(config.method, "test", Path(n).stem, "rgb.png").is_file()}
+    test = ws.split().test
+    stems = {Path(n).stem: n for n in test if ws.render_path(config.method, "test", Path(n).stem, "rgb.png").is_file()}
     pairs = [(ws.render_path(config.method, "test", s, "rgb.png"), ws.images_dir / n) for s, n in stems.items()]
     per_view = []
-    for render, photo in pairs:  # the photo averaged down to the render's size (--render-downscale)
+    for render, photo in pairs:
         pred = read_image(render)
         h, w = pred.shape[:2]
         f = read_image(photo)
@@ -276,8 +258,28 @@ def _run_report(ws: Workspace, config: RunConfig, estimates: list, actual: dict[
         per_view.append({"psnr": psnr(pred, gt), "ssim": ssim(pred, gt), "photo": gt})
     scores = ({"psnr": float(np.mean([m["psnr"] for m in per_view])), "ssim": float(np.mean([m["ssim"] for m in per_view])),
                "per_image": per_view} if per_view else None)
+    return stems, pairs, scores
+
+
+def _report_figures(ws: Workspace, config: RunConfig, stems: dict, pairs: list, scores: dict | None) -> list:
+    """Cameras and points, priors, held-out views against their photos, an orbit."""
+    from mvgnerf.data.arrays import read_array
+    from mvgnerf.data.images import read_image, write_png
+    from mvgnerf.data.preview import depth_panel, normal_panel
+    from mvgnerf.report.figures import cameras_figure, grid
+
+    out = ws.root / "report"
+    views, points = ws.model()
+    write_png(out / "cameras.png", cameras_figure(np.array([v.center for v in views]), np.array([v.R[2] for v in views]),
+                                                  points.xyz, points.rgb))
+    figs = [("Cameras and sparse points", out / "cameras.png",
+             f"{len(views)} cameras (red, with their optical axes) and {len(points.xyz):,} sparse points, seen from "
+             "above the plane of the cameras (left) and from its side (right).")]
+    prior = priors_figure(ws, list(ws.split().train)[:2], out / "priors.png")
+    if prior is not None:
+        figs.append(prior)
     rows, labels = [], []
-    for stem, (render, _), m in zip(stems, pairs[:3], per_view):
+    for stem, (render, _), m in zip(stems, pairs[:3], (scores or {}).get("per_image", [])):
         rows.append([m["photo"], read_image(render),
                      depth_panel(read_array(ws.render_path(config.method, "test", stem, "depth.bin"))),
                      normal_panel(read_array(ws.render_path(config.method, "test", stem, "normal.bin")))])
@@ -286,12 +288,24 @@ def _run_report(ws: Workspace, config: RunConfig, estimates: list, actual: dict[
         write_png(out / "test_views.png", grid(rows, labels, ["photo", "render", "depth", "normal"]))
         figs.append(("Held-out views", out / "test_views.png", f"Photos the NeRF never saw ({', '.join(list(stems)[:3])}), "
                      "beside its renders from their cameras (PSNR on the left)."))
-    orbit = sorted(render_path(run_dir, "path", "frame_*", "rgb.png").parent.glob("frame_*_rgb.png"))
+    orbit = sorted(render_path(ws.run_dir(config.method), "path", "frame_*", "rgb.png").parent.glob("frame_*_rgb.png"))
     if orbit:
         half = (len(orbit) + 1) // 2
-        cells = [[read_image(p) for p in orbit[:half]], [read_image(p) for p in orbit[half:]]]
-        write_png(out / "orbit.png", grid(cells))
+        write_png(out / "orbit.png", grid([[read_image(p) for p in orbit[:half]], [read_image(p) for p in orbit[half:]]]))
         figs.append(("An orbit", out / "orbit.png", f"{len(orbit)} renders on a circle at the cameras' mean distance."))
+    return figs
+
+
+def _run_report(ws: Workspace, config: RunConfig, estimates: list, actual: dict[str, float]) -> Path:
+    """``WS/report.html``: cameras and points, priors, test renders against the photos with
+    PSNR / SSIM, an orbit, the mesh and the time of each stage."""
+    from mvgnerf.report.figures import load_mesh_for_figure
+    from mvgnerf.report.html import write_run_report
+
+    views, points = ws.model()
+    split = ws.split()
+    stems, pairs, scores = _held_out_scores(ws, config)
+    figs = _report_figures(ws, config, stems, pairs, scores)
     mesh_rel = (ws.stage("mesh") or {}).get("outputs", {}).get("mesh")
     mesh = load_mesh_for_figure(ws.root / mesh_rel) if mesh_rel else None
     by = {e.stage: e.seconds for e in estimates}
