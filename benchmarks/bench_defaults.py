@@ -56,7 +56,10 @@ _CHILD = """
 import json, sys
 from dataclasses import replace
 from pathlib import Path
-from mvgnerf.compare import CompareConfig, run_compare
+try:
+    from mvgnerf.compare import CompareConfig, run_compare
+except ImportError:  # an older src/, before the commands had their own modules
+    from mvgnerf.pipeline import CompareConfig, run_compare
 ws, minutes, seed, lam, normals = sys.argv[1:]
 cfg = CompareConfig(workspace=Path(ws), methods=("mvg-nerf",), baseline=False, from_renders=(), lpips=False)
 cfg = cfg.with_train(max_minutes=float(minutes), clock="process", threads=1, progress=False, seed=int(seed),
@@ -187,7 +190,7 @@ def decide(done: dict, scenes, seeds) -> tuple[str, dict]:
 
 
 def report(args, done: dict) -> None:
-    rows, summary = [], []
+    summary = []
     for s in args.scenes:
         for c, (lam, normals) in CONFIGS.items():
             if c not in args.configs:
@@ -203,30 +206,31 @@ def report(args, done: dict) -> None:
             dp = paired(done, s, c, "psnr", args.seeds)
             diff = "-" if c == REFERENCE or len(dg) < 2 else f"{mean_sd(dg)[0]:+.3f} ± {mean_sd(dg)[1]:.3f}"
             pdiff = "-" if c == REFERENCE or len(dp) < 2 else f"{mean_sd(dp)[0]:+.2f} ± {mean_sd(dp)[1]:.2f}"
-            summary.append([s, c, lam, normals, len(rs), f"{g_m:.3f} ± {g_sd:.3f}", f"{min(geo):.3f}", diff,
-                            f"{p_m:.2f} ± {p_sd:.2f}", f"{min(psnr):.2f}", pdiff,
+            cds = [r["cd"] for r in rs if r.get("cd") is not None]
+            summary.append([s, c, lam, normals, f"{g_m:.3f} ± {g_sd:.3f}", f"{min(geo):.3f}", diff,
+                            " / ".join(f"{g:.3f}" for g in geo), f"{statistics.fmean(cds):.2e}" if cds else "-",
+                            f"{p_m:.2f} ± {p_sd:.2f}", f"{min(psnr):.2f}", pdiff, " / ".join(f"{x:.2f}" for x in psnr),
                             round(statistics.fmean(r["steps"] for r in rs))])
-            for seed, r in zip(args.seeds, rs):
-                rows.append([s, c, seed, f"{r['geometry']:.4f}", "-" if r.get("cd") is None else f"{r['cd']:.3e}",
-                             f"{r['psnr']:.2f}", r["steps"]])
     choice, verdicts = decide(done, args.scenes, args.seeds)
     verdict_rows = [[c, v["wins"], v["losses"], f"{v['gain']:+.4f}", "yes" if v["qualifies"] else "no"]
                     for c, v in verdicts.items()]
     body = (
-        table(["scene", "config", "λ_geom", "normals", "seeds", "geometry mean ± sd", "worst", "Δ vs paper (paired)",
-               "PSNR mean ± sd", "worst", "Δ PSNR vs paper", "steps"], summary)
+        table(["scene", "config", "λ_geom", "normals", "geometry mean ± sd", "worst", "Δ vs paper (paired)",
+               "per seed", "CD (mean)", "PSNR mean ± sd", "worst", "Δ PSNR vs paper", "per seed", "steps"], summary)
         + "\n\nGeometry: F-score at 1 % of the box (object, truck) or silhouette IoU on DTU's held-out masks "
         "(dtu_scan24). Δ: the mean ± sd over seeds of the paired difference to the paper's configuration "
-        "(same seed, same priors). Worst: the lowest of the seeds.\n\n"
+        "(same seed, same priors). Worst: the lowest of the seeds; per seed: seeds in order; CD: the paper's sum, "
+        "mean over seeds; steps: mean over seeds.\n\n"
         + table(["config", "scenes won beyond the spread (geometry)", "losses beyond the spread (geometry or PSNR)",
                  "mean geometry gain", "qualifies"], verdict_rows)
         + f"\n\n**Decision by the rule of `bench_defaults.py` (fixed before the runs): {choice}** "
-        f"(λ_geom {CONFIGS[choice][0]}, normals: {CONFIGS[choice][1]}).\n\nEvery run:\n\n"
-        + table(["scene", "config", "seed", "geometry", "CD", "PSNR", "steps"], rows)
-        + f"\n\n`mvgnerf compare --methods mvg-nerf` at its defaults ({args.minutes:g} min of process time per NeRF, "
+        f"(λ_geom {CONFIGS[choice][0]}, normals: {CONFIGS[choice][1]}).\n\n"
+        f"`mvgnerf compare --methods mvg-nerf` at its defaults ({args.minutes:g} min of process time per NeRF, "
         "1 torch thread, two runs at once on 2 cores), `--train.lambda-geom` and `--train.normal-points` as listed; "
         f"seeds {' '.join(map(str, args.seeds))}. DTU scan 24: `--poses known`, photos at {DTU_SIZE} px, MVS maps at "
-        f"{DTU_MAPS} px.")
+        f"{DTU_MAPS} px." + (f" The runs: `python benchmarks/bench_defaults.py --minutes {args.minutes:g} --seeds "
+                             f"{' '.join(map(str, args.seeds))} --configs {' '.join(args.configs)}`; recorded here with "
+                             "--report-only." if args.report_only else ""))
     record(f"Loss defaults over seeds: λ_geom and the normal samples at {args.minutes:g} min per NeRF", body,
            id=f"loss-defaults-{args.minutes:g}min".replace(".", "-"))
 

@@ -108,7 +108,7 @@ class TrainOptions:
     lr_final: float = 0.1
     """Learning rate at the end of the run, as a fraction of --lr (exponential decay)."""
     lambda_geom: float = 0.3
-    """λ_geom: weight of L_depth + L_norm against L_rgb (which sums the three colour channels, as the paper writes it). The paper's value is 0.1 (--preset paper); 0.3, the default, weighs geometry 3x more, which measured better at a CPU budget (benchmarks/RESULTS.md, `compare-loss-balance-object`, `compare-loss-balance-truck`: mvg-nerf F-score 0.80 against 0.66 on object, 0.77 against 0.31 on truck, at 2 minutes)."""
+    """λ_geom: weight of L_depth + L_norm against L_rgb (which sums the three colour channels, as the paper writes it); the paper's 0.1 with --preset paper (README, defaults table)."""
     lambda_dist: float = 0.0
     """Weight of mip-NeRF 360's distortion loss, fast field only (beyond the paper; 0: off, the default; README, options off by default)."""
     lambda_free: float = 0.0
@@ -128,7 +128,7 @@ class TrainOptions:
     normal_step: float = ModelConfig.normal_step
     """Step h of the central differences, in NeRF units."""
     normal_points: Literal["all", "heaviest"] = "heaviest"
-    """Samples whose normals enter N̂ = Σ w n: all: every sample the renderer keeps (the paper's integral, --preset paper); heaviest (the default, beyond the paper): each ray's 8 heaviest samples with w > 0.01, which measured far better at a CPU budget (mvg-nerf F-score 0.66 against 0.06 with all on object, 0.31 against 0.12 on truck, with 2.4x the steps in 2 minutes; benchmarks/RESULTS.md, `compare-loss-balance-object`, `compare-loss-balance-truck`). Both leave out points where the density is flat or saturated (∇σ = 0: the normal is undefined there, and its loss gradient made long runs diverge). Rendered normal maps skip samples of weight below 1e-4 either way."""
+    """Samples whose normals enter N̂ = Σ w n: all: every sample the renderer keeps (the paper's, --preset paper); heaviest: each ray's 8 heaviest samples with w > 0.01 (README, defaults table). Both leave out points where the density is flat or saturated, where the normal is undefined."""
     bound: float = ModelConfig.bound
     """Half-size of the field's box as a multiple of the scene box's on each axis (the scene box, from the SfM points, has largest half-size 1 NeRF unit; the rest holds the surroundings)."""
     background: Literal["auto", "learned", "envmap", "white", "black", "composite"] = "auto"
