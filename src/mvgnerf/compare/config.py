@@ -139,7 +139,7 @@ def protocol_caption(config: CompareConfig, mvs: dict | None) -> str:
     backgrounds = {m: train_config(Path(config.workspace), m, config).model_config((1.0, 1.0, 1.0)).background
                    for m in config.methods}
     names = {"learned": "an MLP of the direction", "envmap": "learned equirectangular textures",
-             "black": "none (black, NeRF's composite)", "white": "none (white, the photos' composite colour)"}
+             "black": "none (black, NeRF's composite)", "white": "none (white)"}
     if len(set(backgrounds.values())) == 1:
         b = next(iter(backgrounds.values()), "learned")
         nerf += f"; background: {names.get(b, b)}"

@@ -183,9 +183,6 @@ def evaluate_images(
 ) -> dict:
     """PSNR, SSIM and LPIPS per image pair and their means (module doc)."""
     lpips_fn, reason = load_lpips(device) if use_lpips else (None, "disabled (--no-lpips)")
-    sizes = [read_image(p).shape[:2] for p, _ in pairs] if lpips_fn is not None else []
-    if sizes and min(min(s) for s in sizes) < LPIPS_MIN_SIZE:
-        lpips_fn, reason = None, f"images smaller than AlexNet's {LPIPS_MIN_SIZE} px (the smallest: {min(min(s) for s in sizes)} px)"
     per_image = []
     for pred_path, gt_path in pairs:
         pred, gt = read_image(pred_path), read_image(gt_path)
@@ -195,6 +192,10 @@ def evaluate_images(
                 hint="render at the size of the reference photos",
             )
         entry = {"name": pred_path.name, "reference": str(gt_path), "psnr": psnr(pred, gt), "ssim": ssim(pred, gt, device)}
+        if lpips_fn is not None and min(pred.shape[:2]) < LPIPS_MIN_SIZE:  # one image too small: none is scored
+            lpips_fn, reason = None, f"images smaller than AlexNet's {LPIPS_MIN_SIZE} px ({pred.shape[1]}x{pred.shape[0]})"
+            for e in per_image:
+                e.pop("lpips")
         if lpips_fn is not None:
             a, b = _as_chw(pred, device)[None], _as_chw(gt, device)[None]
             entry["lpips"] = float(lpips_fn(a, b).mean())
