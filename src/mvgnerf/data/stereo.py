@@ -16,8 +16,11 @@ from mvgnerf.data.atomic import atomic_write_text
 from mvgnerf.errors import MvgnerfError
 
 
+COLMAP_AUTO_SOURCES = 20  # COLMAP's undistorter writes `__auto__, 20`: its sources per image
+
+
 def write_stereo_configs(stereo_dir: str | os.PathLike, sources: dict[str, list[str] | None],
-                         auto_sources: int = 20) -> None:
+                         auto_sources: int = COLMAP_AUTO_SOURCES) -> None:
     """``patch-match.cfg`` (``None`` sources: ``__auto__, auto_sources``) and ``fusion.cfg``, atomically."""
     stereo_dir = Path(stereo_dir)
     names = sorted(sources)

@@ -35,6 +35,7 @@ from mvgnerf.data.camera import View
 from mvgnerf.data.colmap import SparsePoints, read_model
 from mvgnerf.data.normalization import Normalization
 from mvgnerf.data.split import Split
+from mvgnerf.data.stereo import write_stereo_configs
 from mvgnerf.errors import MvgnerfError
 
 MANIFEST_FORMAT = "mvgnerf-workspace"
@@ -135,6 +136,13 @@ class Workspace:
         """COLMAP's map folders: ``stereo/depth_maps``, ``normal_maps``, ``consistency_graphs``."""
         for d in (self.depth_maps_dir, self.normal_maps_dir, self.stereo_dir / "consistency_graphs"):
             d.mkdir(parents=True, exist_ok=True)
+
+    def write_dense_layout(self, names: list[str]) -> None:
+        """COLMAP's dense layout as its undistorter writes it: the map folders, ``patch-match.cfg``
+        with ``__auto__, 20`` for each of ``names`` (PatchMatch picks the 20 images sharing
+        most sparse points) and ``fusion.cfg``."""
+        self.make_map_dirs()
+        write_stereo_configs(self.stereo_dir, {n: None for n in names})
 
     def depth_map_path(self, name: str, kind: str) -> Path:
         """``stereo/depth_maps/NAME.KIND.bin`` (COLMAP's name; ``NAME`` with its extension)."""

@@ -10,6 +10,7 @@ from typing import Literal
 import tyro
 
 from mvgnerf.data.executor import ClusterOptions
+from mvgnerf.data.stereo import COLMAP_AUTO_SOURCES
 from mvgnerf.data.workspace import jsonable
 from mvgnerf.mvs.patchmatch import PatchMatchOptions
 from mvgnerf.mvs.planar import PlanarOptions
@@ -20,8 +21,6 @@ from mvgnerf.mvs.planar import PlanarOptions
 # `mvs-size-budget`).
 MAX_IMAGE_SIZE = 480
 
-# COLMAP's undistorter writes `__auto__, 20` into patch-match.cfg: its sources per image
-COLMAP_SOURCES = 20
 # our PatchMatch options -> pycolmap.PatchMatchOptions fields of the same meaning;
 # the colmap backend sets the first ones (COLMAP_MAPPED) from ours, the rest stay COLMAP's
 COLMAP_MAPPED = {"window_radius": "window_radius", "window_step": "window_step", "sigma_color": "sigma_color",
@@ -98,8 +97,8 @@ def colmap_differences(config: dict) -> list[str]:
     out = [] if colmap else ["its own matching cost, view selection and propagation"]
     if (config.get("max_image_size") or 0) > 0:
         out.append(f"maps of at most {config['max_image_size']} px (COLMAP: full size)")
-    if not colmap and config.get("max_src") != COLMAP_SOURCES:
-        out.append(f"at most {config.get('max_src')} sources (COLMAP: {COLMAP_SOURCES})")
+    if not colmap and config.get("max_src") != COLMAP_AUTO_SOURCES:
+        out.append(f"at most {config.get('max_src')} sources (COLMAP: {COLMAP_AUTO_SOURCES})")
     pm = config.get("patchmatch") or {}
     for ours, theirs in (COLMAP_MAPPED if colmap else COLMAP_NAMES).items():
         value, default = pm.get(ours), float(getattr(ref, theirs))

@@ -59,7 +59,7 @@ from mvgnerf.data.colmap import SparsePoints, to_colmap_dense_pixels, write_mode
 from mvgnerf.data.images import read_image, read_mask, resize_image, write_png
 from mvgnerf.data.workspace import Workspace
 from mvgnerf.errors import MvgnerfError
-from mvgnerf.mvs.config import COLMAP_MAPPED, COLMAP_SOURCES, MvsConfig
+from mvgnerf.mvs.config import COLMAP_MAPPED, MvsConfig
 from mvgnerf.mvs.geometry import src_from_ref
 from mvgnerf.data.device import resolve_device
 from mvgnerf.mvs.inputs import KINDS, load_gray, load_viewset
@@ -369,7 +369,7 @@ def run_colmap(ws: Workspace, config: MvsConfig, names: list[str]) -> dict:
     max_size = config.max_image_size
     if config.colmap_defaults:  # COLMAP's own settings, sources and map size: the paper's protocol
         max_size = 0
-        stereo.write_stereo_configs(ws.stereo_dir, {n: None for n in names}, COLMAP_SOURCES)
+        ws.write_dense_layout(names)
     else:
         for ours, theirs in COLMAP_MAPPED.items():
             setattr(opts, theirs, getattr(config.patchmatch, ours))

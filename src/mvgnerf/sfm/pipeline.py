@@ -42,7 +42,6 @@ import numpy as np
 from mvgnerf.data.atomic import atomic_directory
 from mvgnerf.data.colmap import SparsePoints, points_from_reconstruction, write_model
 from mvgnerf.data.colmap_log import colmap_log
-from mvgnerf.data.stereo import write_stereo_configs
 from mvgnerf.data.images import composite, has_alpha, read_rgba, write_image
 from mvgnerf.data.readers import PosedImages, detect_formats, read_poses
 from mvgnerf.data.split import Split, given_split, make_split
@@ -81,13 +80,6 @@ def _size_text(config: SfmConfig) -> str:
 
 
 # --------------------------------------------------------------------------- shared
-
-
-def write_dense_layout(ws: Workspace, names: list[str], num_sources: int = 20) -> None:
-    """COLMAP's dense layout as its undistorter writes it: the map folders, ``patch-match.cfg``
-    with ``__auto__, N`` (PatchMatch picks the N images sharing most sparse points) and ``fusion.cfg``."""
-    ws.make_map_dirs()
-    write_stereo_configs(ws.stereo_dir, {n: None for n in names}, num_sources)
 
 
 def _bounds_and_split(ws: Workspace, config: SfmConfig, hint: dict | None = None,
@@ -312,7 +304,7 @@ def build_known(config: SfmConfig) -> Workspace:
                     shutil.move(str(scratch), str(tmp / KEPT))
                 else:
                     shutil.rmtree(scratch)
-        write_dense_layout(ws, [v.name for v in views])
+        ws.write_dense_layout([v.name for v in views])
         bounds, split, num_points = _bounds_and_split(ws, config, posed.normalization,
                                                       _given_split(posed, views, config))
         if num_points == 0:
